@@ -1,0 +1,111 @@
+"""Types shared by every 2D model adapter (grounders and segmenters), real or simulated.
+
+Boxes are always ``(x0, y0, x1, y1)`` (XYXY) in pixels of the ORIGINAL image given to the adapter,
+x to the right, y down, continuous coordinates (pixel i covers [i, i+1)).
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+BoxXYXY = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class Grounding:
+    """One grounder answer for one image and one query."""
+
+    found: bool
+    """Whether the model says the queried object is in the image (and gave a usable box)."""
+    box_xyxy: BoxXYXY | None
+    """Box in original-image pixels, XYXY, clipped to the image; None when not found."""
+    label: str = ""
+    """Short name of the object the model picked (e.g. "red mug")."""
+    category: str = ""
+    """Category word (e.g. "mug")."""
+    explanation: str = ""
+    """The model's short rationale."""
+    raw_text: str = ""
+    """The reply exactly as received (kept for reports and debugging)."""
+    error: str | None = None
+    """Why the answer is unusable (parse failure, timeout, server error), or None."""
+    latency_s: float = 0.0
+    """Wall-clock seconds spent obtaining this answer (model/server time, retries included)."""
+    extra: dict = field(default_factory=dict)
+    """Backend-specific details (score, attempts, model name, ...)."""
+
+
+@runtime_checkable
+class Grounder(Protocol):
+    """Anything that boxes the object a query means in an image."""
+
+    name: str
+
+    def ground(self, image: np.ndarray, query: str) -> Grounding:
+        """image: (H, W, 3) uint8 RGB. Never raises for bad model output (returns found=False + error)."""
+        ...
+
+
+async def aground_many(
+    grounder: Grounder, images: Sequence[np.ndarray], query: str, *, concurrency: int = 8
+) -> list[Grounding]:
+    """Ground ``query`` in many images concurrently (at most ``concurrency`` in flight), in order.
+
+    Uses the grounder's own ``aground`` coroutine when it has one, else runs ``ground`` in threads.
+    """
+    sem = asyncio.Semaphore(max(1, concurrency))
+    native = getattr(grounder, "aground", None)
+
+    async def one(img: np.ndarray) -> Grounding:
+        async with sem:
+            if native is not None:
+                return await native(img, query)
+            return await asyncio.to_thread(grounder.ground, img, query)
+
+    return list(await asyncio.gather(*(one(im) for im in images)))
+
+
+def ground_many(
+    grounder: Grounder, images: Sequence[np.ndarray], query: str, *, concurrency: int = 8
+) -> list[Grounding]:
+    """Synchronous wrapper of :func:`aground_many`."""
+    return asyncio.run(aground_many(grounder, images, query, concurrency=concurrency))
+
+
+@dataclass(frozen=True)
+class BoxMask:
+    """A segmenter's answer for one box prompt."""
+
+    mask: np.ndarray
+    """(H, W) bool mask in original-image pixels."""
+    score: float
+    """The segmenter's confidence (predicted IoU for SAM)."""
+    latency_s: float = 0.0
+
+
+@runtime_checkable
+class BoxSegmenter(Protocol):
+    """Anything that turns a box prompt into a mask (SAM-like)."""
+
+    name: str
+
+    def segment(self, image: np.ndarray, box_xyxy: BoxXYXY, *, image_key: str | None = None) -> BoxMask:
+        """image (H, W, 3) uint8; ``image_key`` identifies the image for embedding caching."""
+        ...
+
+
+@dataclass(frozen=True)
+class InstanceMasks:
+    """One view's instance masks (ids arbitrary per view unless ``associated``)."""
+
+    view: str
+    """Camera name the masks belong to."""
+    ids: np.ndarray
+    """(H, W) int32 id map; 0 = no mask."""
+    associated: bool = False
+    """True when ids are already consistent across views (skip association)."""
