@@ -1,0 +1,206 @@
+"""The identity field artifact: per-Gaussian features + a linear classifier to instance ids."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from realm._util import atomic_path, write_json_atomic
+from realm.errors import SceneFormatError
+from realm.scene import Cameras, GaussianScene
+
+FIELD_FORMAT = "realm-identity-field"
+FIELD_VERSION = 1
+
+
+@dataclass
+class IdentityField:
+    """Per-Gaussian identity features and the classifier that maps them to global ids 1..K.
+
+    features:   (N, D) float32.
+    weight:     (K, D) float32 classifier weight; class k predicts global id k + 1.
+    bias:       (K,) float32.
+    ids:        per global id a dict ({"id", "gaussians", ...}).
+    provenance: scene hash, mask source, config, timings.
+    """
+
+    features: Tensor
+    weight: Tensor
+    bias: Tensor
+    ids: list[dict[str, Any]] = field(default_factory=list)
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n, d = self.features.shape
+        assert self.weight.ndim == 2 and self.weight.shape[1] == d, (self.weight.shape, d)
+        assert self.bias.shape == (self.weight.shape[0],), self.bias.shape
+
+    @property
+    def num_gaussians(self) -> int:
+        return int(self.features.shape[0])
+
+    @property
+    def num_ids(self) -> int:
+        return int(self.weight.shape[0])
+
+    @property
+    def feature_dim(self) -> int:
+        return int(self.features.shape[1])
+
+    def to(self, device: torch.device | str) -> IdentityField:
+        return IdentityField(
+            self.features.to(device), self.weight.to(device), self.bias.to(device), self.ids, self.provenance
+        )
+
+    # ------------------------------------------------------------------ use
+    def classify(self, feats: Tensor) -> Tensor:
+        """(..., D) features -> (..., K) logits."""
+        return feats @ self.weight.T + self.bias
+
+    def gaussian_logits(self) -> Tensor:
+        """(N, K) per-Gaussian logits from each Gaussian's own feature."""
+        return self.classify(self.features)
+
+    def gaussian_labels(self) -> Tensor:
+        """(N,) int64 global id (1..K) of every Gaussian (argmax of its classified feature)."""
+        return self.gaussian_logits().argmax(-1) + 1
+
+    def render_ids(
+        self,
+        scene: GaussianScene,
+        cameras: Cameras,
+        *,
+        min_alpha: float = 0.5,
+        backend: str = "auto",
+        return_probs: bool = False,
+    ) -> Tensor | tuple[Tensor, Tensor]:
+        """(C, H, W) int64 rendered id maps (0 where the rendered opacity < ``min_alpha``)."""
+        from realm.render import render
+
+        assert scene.num_gaussians == self.num_gaussians, (scene.num_gaussians, self.num_gaussians)
+        with torch.no_grad():
+            out = render(
+                scene,
+                cameras,
+                features=self.features.to(scene.device),
+                rgb=False,
+                depth="none",
+                backend=backend,
+            )
+            logits = self.classify(out.features)
+            ids = logits.argmax(-1) + 1
+            ids[out.alpha[..., 0] < min_alpha] = 0
+        if return_probs:
+            return ids, logits.softmax(-1)
+        return ids
+
+    # ------------------------------------------------------------------ I/O
+    def save(self, path: str | Path) -> Path:
+        """Write the field as a folder ``path`` holding ``field.json`` and ``tensors.pt`` (atomic)."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        tensors = {
+            "features": self.features.detach().cpu().contiguous(),
+            "weight": self.weight.detach().cpu().contiguous(),
+            "bias": self.bias.detach().cpu().contiguous(),
+        }
+        with atomic_path(path / "tensors.pt") as tmp:
+            torch.save(tensors, tmp)
+        meta = {
+            "format": FIELD_FORMAT,
+            "version": FIELD_VERSION,
+            "num_gaussians": self.num_gaussians,
+            "feature_dim": self.feature_dim,
+            "num_ids": self.num_ids,
+            "ids": self.ids,
+            "provenance": self.provenance,
+        }
+        write_json_atomic(path / "field.json", meta)
+        return path
+
+    @staticmethod
+    def load(path: str | Path, *, device: torch.device | str = "cpu") -> IdentityField:
+        path = Path(path)
+        meta_path, tensor_path = path / "field.json", path / "tensors.pt"
+        if not meta_path.is_file() or not tensor_path.is_file():
+            raise SceneFormatError(path, "not an identity field (expected field.json and tensors.pt)")
+        try:
+            meta = json.loads(meta_path.read_text())
+        except json.JSONDecodeError as e:
+            raise SceneFormatError(meta_path, f"malformed JSON ({e.msg} at line {e.lineno})") from None
+        if meta.get("format") != FIELD_FORMAT:
+            raise SceneFormatError(meta_path, f"format is {meta.get('format')!r}, expected {FIELD_FORMAT!r}")
+        if int(meta.get("version", 0)) > FIELD_VERSION:
+            raise SceneFormatError(
+                meta_path, f"field version {meta['version']} is newer than this realm ({FIELD_VERSION})"
+            )
+        try:
+            t = torch.load(tensor_path, map_location=device, weights_only=True)
+        except Exception as e:  # noqa: BLE001 - any unpickling failure is a format problem
+            raise SceneFormatError(tensor_path, f"unreadable tensors ({type(e).__name__})") from None
+        f = IdentityField(
+            t["features"], t["weight"], t["bias"], meta.get("ids", []), meta.get("provenance", {})
+        )
+        if f.num_gaussians != meta["num_gaussians"]:
+            raise SceneFormatError(
+                tensor_path, f"holds {f.num_gaussians} features, field.json says {meta['num_gaussians']}"
+            )
+        return f
+
+    def check_scene(self, scene: GaussianScene, *, source: str | Path = "field") -> None:
+        """Raise a clear error when the field was built for a scene with another Gaussian count."""
+        if scene.num_gaussians != self.num_gaussians:
+            raise SceneFormatError(
+                source, f"field has {self.num_gaussians} Gaussians but the scene has {scene.num_gaussians}"
+            )
+
+
+def label_purity(labels: np.ndarray, gt: np.ndarray) -> float:
+    """Share of Gaussians whose predicted label's majority ground-truth id equals their own GT id."""
+    labels, gt = np.asarray(labels), np.asarray(gt)
+    if labels.size == 0:
+        return 0.0
+    total = 0
+    for lab in np.unique(labels):
+        sel = gt[labels == lab]
+        total += np.bincount(sel - sel.min()).max()
+    return float(total / labels.size)
+
+
+def best_match_iou(
+    pred_maps: list[np.ndarray], gt_maps: list[np.ndarray], gt_ids: list[int] | None = None
+) -> dict[int, float]:
+    """Per ground-truth id: the best IoU of any predicted id, pixels pooled over all views.
+
+    Maps are (H, W) int; 0 in the ground truth is ignored (empty); a pixel predicted 0 matches nothing.
+    """
+    inter: dict[tuple[int, int], int] = {}
+    gt_area: dict[int, int] = {}
+    pred_area: dict[int, int] = {}
+    for p, g in zip(pred_maps, gt_maps, strict=True):
+        assert p.shape == g.shape, (p.shape, g.shape)
+        p, g = p.astype(np.int64).ravel(), g.astype(np.int64).ravel()
+        for k, c in zip(*np.unique(g, return_counts=True), strict=True):
+            gt_area[int(k)] = gt_area.get(int(k), 0) + int(c)
+        for k, c in zip(*np.unique(p, return_counts=True), strict=True):
+            pred_area[int(k)] = pred_area.get(int(k), 0) + int(c)
+        both = (g > 0) & (p > 0)
+        pairs = g[both] * (1 << 32) + p[both]
+        for k, c in zip(*np.unique(pairs, return_counts=True), strict=True):
+            key = (int(k >> 32), int(k & 0xFFFFFFFF))
+            inter[key] = inter.get(key, 0) + int(c)
+    wanted = [k for k in gt_area if k > 0] if gt_ids is None else gt_ids
+    out = {}
+    for gid in wanted:
+        best = 0.0
+        for (g, p), i in inter.items():
+            if g == gid:
+                best = max(best, i / (gt_area[g] + pred_area[p] - i))
+        out[int(gid)] = best
+    return out
