@@ -1,1 +1,17 @@
-"""realm.agent."""
+"""The REALM agent: LMSeg on single views and global-to-local spatial grounding."""
+
+from realm.agent._config import QueryConfig
+from realm.agent._lmseg import LMSegResult, ground_views, id_under_mask, lmseg
+from realm.agent._oracle import GroundTruthOracle
+from realm.agent._query import QueryEngine, QueryResult
+
+__all__ = [
+    "GroundTruthOracle",
+    "LMSegResult",
+    "QueryConfig",
+    "QueryEngine",
+    "QueryResult",
+    "ground_views",
+    "id_under_mask",
+    "lmseg",
+]

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from realm._util import atomic_path
+from realm._util import atomic_path, resize_nearest
 from realm.field._config import TrainConfig
 from realm.field._field import IdentityField
 from realm.scene import Cameras, GaussianScene
@@ -26,14 +26,6 @@ def knn_indices(means: np.ndarray, k: int) -> np.ndarray:
     k = min(k, n - 1)
     _, idx = cKDTree(means).query(means, k=k + 1)
     return idx[:, 1:].astype(np.int64)
-
-
-def _resize_nearest(ids: np.ndarray, w: int, h: int) -> np.ndarray:
-    if ids.shape == (h, w):
-        return ids
-    ys = np.minimum((np.arange(h) + 0.5) * ids.shape[0] / h, ids.shape[0] - 1).astype(np.int64)
-    xs = np.minimum((np.arange(w) + 0.5) * ids.shape[1] / w, ids.shape[1] - 1).astype(np.int64)
-    return ids[ys][:, xs]
 
 
 def training_cameras(cameras: Cameras, max_side: int) -> Cameras:
@@ -75,7 +67,7 @@ def train_field(
     cams = training_cameras(cameras, cfg.max_side)
     targets = [
         torch.as_tensor(
-            _resize_nearest(m, int(cams.width[i]), int(cams.height[i])).astype(np.int64) - 1, device=dev
+            resize_nearest(m, int(cams.width[i]), int(cams.height[i])).astype(np.int64) - 1, device=dev
         )
         for i, m in enumerate(id_maps)
     ]  # class = id - 1, -1 = ignore

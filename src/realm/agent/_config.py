@@ -1,0 +1,56 @@
+"""Configuration of the global-to-local spatial grounding (GLSpaG) agent."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass(frozen=True)
+class QueryConfig:
+    """Every knob of ``realm query``; defaults follow the REALM paper."""
+
+    n_cluster: int = 24
+    """K-means clusters over the training camera poses (the paper's N_cluster)."""
+    n_global: int = 8
+    """Global views kept among the cluster representatives (the paper's N_global)."""
+    view_sampling: Literal["kmeans", "random"] = "kmeans"
+    """How candidate views are chosen: K-means representatives, or uniformly random cameras (ablation)."""
+    topk_ids: bool = True
+    """Keep the representatives whose id maps show the most distinct ids (False: keep them in cluster order)."""
+    use_global: bool = True
+    """Vote over several global views; False = one random view only (ablation 'no global stage')."""
+    use_local: bool = True
+    """Run the local stage (fresh masks from target-seeing views + close-ups, then refinement)."""
+    direction_weight: float = 1.0
+    """Weight of the viewing direction against the (scene-normalised) camera centre in K-means."""
+    render_max_side: int = 640
+    """Views are rendered for the MLLM with their longer side at most this many pixels."""
+    min_id_pixels: int = 30
+    """An id counts as shown in a view when it covers at least this many pixels."""
+    max_local_views: int = 6
+    """At most this many cluster representatives that see the target are used locally."""
+    n_closeups: int = 2
+    """Close-up views synthesised around the target."""
+    closeup_fill: float = 0.35
+    """A close-up moves the camera toward the target until the target spans this share of the frame's width/height."""
+    min_local_iou: float = 0.3
+    """A local 2D mask is used only when its IoU with the rendered coarse target region is at least this."""
+    steps: int = 50
+    """Local refinement steps (Adam on the per-Gaussian mask values, L1 loss)."""
+    refine_lr: float = 0.1
+    """Adam learning rate of the refinement (on mask logits)."""
+    refine_max_side: int = 320
+    """Local masks and renders in refinement use at most this many pixels on the longer side."""
+    init_logit: float = 2.0
+    """Coarse-mask Gaussians start at sigmoid(+init_logit), others at sigmoid(-init_logit)."""
+    threshold: float = 0.5
+    """Refined per-Gaussian mask values above this are in the 3D mask."""
+    candidate_margin_px: int = 8
+    """Gaussians projecting within this margin of a local target region take part in refinement."""
+    min_alpha: float = 0.5
+    """Rendered id maps are 0 where the opacity is below this."""
+    concurrency: int = 8
+    """MLLM requests in flight at once."""
+    seed: int = 0
+    """Seed of every random choice (K-means init, random views, close-up jitter)."""

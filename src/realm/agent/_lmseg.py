@@ -1,0 +1,162 @@
+"""LMSeg: ground a query in one rendered view, turn the box into a mask, name the instance id."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from realm.models._types import BoxSegmenter, Grounder, Grounding
+
+
+def is_simulated(model: Any) -> bool:
+    """Simulated (ground-truth reading) models take the view's ground truth as ``view=``."""
+    return str(getattr(model, "name", "")).startswith("simulated")
+
+
+@dataclass
+class LMSegResult:
+    """Everything a report needs about one view's answer."""
+
+    view: str
+    """Camera name."""
+    grounding: Grounding
+    """The grounder's answer (box in this view's pixels, label, rationale, raw text)."""
+    mask: np.ndarray | None = None
+    """(H, W) bool box mask from the segmenter, or None."""
+    target_id: int | None = None
+    """The instance id covering most of the mask (None when not found)."""
+    score: float = 0.0
+    """Share of the mask covered by ``target_id``."""
+    mask_score: float = 0.0
+    """The segmenter's own confidence."""
+    timings: dict[str, float] = field(default_factory=dict)
+    """Seconds: 'mllm' (grounder), 'sam' (segmenter), 'ids' (our intersection)."""
+
+    def summary(self) -> dict[str, Any]:
+        g = self.grounding
+        return {
+            "view": self.view,
+            "found": bool(g.found and self.target_id is not None),
+            "box_xyxy": [round(float(v), 2) for v in g.box_xyxy] if g.box_xyxy else None,
+            "label": g.label,
+            "category": g.category,
+            "rationale": g.explanation,
+            "id": self.target_id,
+            "score": round(float(self.score), 4),
+            "mask_score": round(float(self.mask_score), 4),
+            "error": g.error,
+            "raw_text": g.raw_text,
+            "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+        }
+
+
+def id_under_mask(mask: np.ndarray, id_map: np.ndarray) -> tuple[int | None, float]:
+    """The id covering most of ``mask`` in ``id_map`` (0 ignored) and its share of the mask."""
+    assert mask.shape == id_map.shape, (mask.shape, id_map.shape)
+    total = int(mask.sum())
+    if total == 0:
+        return None, 0.0
+    vals = id_map[mask]
+    vals = vals[vals > 0]
+    if vals.size == 0:
+        return None, 0.0
+    ids, counts = np.unique(vals, return_counts=True)
+    k = int(counts.argmax())
+    return int(ids[k]), float(counts[k] / total)
+
+
+async def _ground_all(
+    grounder: Grounder, images: Sequence[np.ndarray], query: str, views: Sequence[Any], concurrency: int
+) -> list[Grounding]:
+    sem = asyncio.Semaphore(max(1, concurrency))
+    sim = is_simulated(grounder)
+    native = getattr(grounder, "aground", None)
+
+    async def one(img: np.ndarray, view: Any) -> Grounding:
+        kw = {"view": view} if sim else {}
+        async with sem:
+            t0 = time.perf_counter()
+            if native is not None:
+                g = await native(img, query, **kw)
+            else:
+                g = await asyncio.to_thread(grounder.ground, img, query, **kw)
+            if not g.latency_s:
+                g = dataclasses.replace(g, latency_s=time.perf_counter() - t0)
+            return g
+
+    return list(await asyncio.gather(*(one(im, v) for im, v in zip(images, views, strict=True))))
+
+
+def ground_views(
+    grounder: Grounder,
+    images: Sequence[np.ndarray],
+    query: str,
+    *,
+    views: Sequence[Any] | None = None,
+    concurrency: int = 8,
+) -> tuple[list[Grounding], float]:
+    """Ground ``query`` in every image in parallel; returns the answers and the wall-clock seconds."""
+    t0 = time.perf_counter()
+    views = list(views) if views is not None else [None] * len(images)
+    try:
+        asyncio.get_running_loop()
+        running = True
+    except RuntimeError:
+        running = False
+    if running:  # called from inside an event loop (e.g. a notebook): run in a worker thread
+        import concurrent.futures
+
+        with concurrent.futures.ThreadPoolExecutor(1) as ex:
+            out = ex.submit(asyncio.run, _ground_all(grounder, images, query, views, concurrency)).result()
+    else:
+        out = asyncio.run(_ground_all(grounder, images, query, views, concurrency))
+    return out, time.perf_counter() - t0
+
+
+def finish_lmseg(
+    view: str,
+    image: np.ndarray,
+    id_map: np.ndarray,
+    grounding: Grounding,
+    segmenter: BoxSegmenter,
+    *,
+    sim_view: Any = None,
+) -> LMSegResult:
+    """Box -> mask -> id for one view whose grounding is known."""
+    res = LMSegResult(view=view, grounding=grounding, timings={"mllm": float(grounding.latency_s)})
+    if not grounding.found or grounding.box_xyxy is None:
+        return res
+    t0 = time.perf_counter()
+    kw = {"view": sim_view} if is_simulated(segmenter) else {}
+    bm = segmenter.segment(image, grounding.box_xyxy, image_key=view, **kw)
+    res.timings["sam"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    res.mask = bm.mask
+    res.mask_score = float(bm.score)
+    res.target_id, res.score = id_under_mask(bm.mask, id_map)
+    res.timings["ids"] = time.perf_counter() - t1
+    return res
+
+
+def lmseg(
+    view: str,
+    image: np.ndarray,
+    id_map: np.ndarray,
+    query: str,
+    grounder: Grounder,
+    segmenter: BoxSegmenter,
+    *,
+    sim_view: Any = None,
+) -> LMSegResult:
+    """LMSeg on one view: ground -> box mask -> intersect with the rendered id map -> id + score.
+
+    image: (H, W, 3) uint8 render; id_map: (H, W) int rendered instance ids (0 = none).
+    """
+    (g,), _ = ground_views(grounder, [image], query, views=[sim_view], concurrency=1)
+    return finish_lmseg(view, image, id_map, g, segmenter, sim_view=sim_view)

@@ -1,0 +1,475 @@
+"""Global-to-local spatial grounding: from a sentence to a refined 3D mask."""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from realm._util import resize_nearest
+from realm.agent._config import QueryConfig
+from realm.agent._lmseg import LMSegResult, finish_lmseg, ground_views
+from realm.agent._views import (
+    closeup_cameras,
+    estimate_up,
+    kmeans_representatives,
+    random_views,
+    top_by_distinct_ids,
+)
+from realm.field import IdentityField
+from realm.field._association import project_points
+from realm.models._types import BoxSegmenter, Grounder
+from realm.scene import Cameras, GaussianScene
+
+
+@dataclass
+class RenderedViews:
+    """Renders of some cameras at the MLLM's resolution: RGB (C,H,W,3) uint8 and id maps (C,H,W)."""
+
+    cameras: Cameras
+    images: list[np.ndarray]
+    id_maps: list[np.ndarray]
+    source: list[int]
+    """Index of each view in the training cameras (-1 for synthesised close-ups)."""
+
+
+@dataclass
+class QueryResult:
+    """The outcome of one query."""
+
+    query: str
+    found: bool
+    target_id: int | None
+    mask3d: np.ndarray
+    """(N,) bool refined per-Gaussian mask (all False when not found)."""
+    coarse_mask3d: np.ndarray
+    """(N,) bool mask from the classifier alone."""
+    votes: dict[int, int]
+    vote_scores: dict[int, float]
+    global_answers: list[LMSegResult]
+    local_answers: list[LMSegResult]
+    global_views: list[str]
+    local_views: list[str]
+    timings: dict[str, float]
+    """Seconds per stage; 'mllm_*' are grounder time, 'sam_*' segmenter time, 'ours_*' everything else."""
+    config: dict[str, Any] = field(default_factory=dict)
+    message: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "query": self.query,
+            "found": self.found,
+            "target_id": self.target_id,
+            "message": self.message,
+            "num_gaussians": int(self.mask3d.size),
+            "mask_gaussians": int(self.mask3d.sum()),
+            "coarse_mask_gaussians": int(self.coarse_mask3d.sum()),
+            "votes": {str(k): v for k, v in self.votes.items()},
+            "vote_scores": {str(k): round(v, 4) for k, v in self.vote_scores.items()},
+            "global_views": self.global_views,
+            "local_views": self.local_views,
+            "global_answers": [a.summary() for a in self.global_answers],
+            "local_answers": [a.summary() for a in self.local_answers],
+            "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+            "config": self.config,
+        }
+
+
+def _fit_max_side(cams: Cameras, max_side: int) -> Cameras:
+    s = min(1.0, max_side / float(max(int(cams.width.max()), int(cams.height.max()))))
+    return cams.scaled(s) if s < 1.0 else cams
+
+
+class QueryEngine:
+    """Runs queries on one scene and identity field; caches what does not depend on the query
+    (candidate views, their renders and id maps, per-Gaussian labels), so later queries skip it."""
+
+    def __init__(
+        self,
+        scene: GaussianScene,
+        field_: IdentityField,
+        cameras: Cameras,
+        *,
+        cfg: QueryConfig = QueryConfig(),
+        backend: str = "auto",
+        oracle: Any = None,
+    ):
+        field_.check_scene(scene)
+        self.scene = scene
+        self.field = field_.to(scene.device)
+        self.cameras = cameras
+        self.cfg = cfg
+        self.backend = backend
+        self.oracle = oracle
+        """Ground-truth oracle, only for simulated models (evaluation)."""
+        self._labels: torch.Tensor | None = None
+        self._global: dict[tuple, RenderedViews] = {}
+        self._up = estimate_up(cameras)
+
+    # ------------------------------------------------------------------ cached pieces
+    @property
+    def labels(self) -> torch.Tensor:
+        if self._labels is None:
+            with torch.no_grad():
+                self._labels = self.field.gaussian_labels()
+        return self._labels
+
+    @torch.no_grad()
+    def render_views(self, cams: Cameras, source: list[int]) -> RenderedViews:
+        from realm.render import render
+
+        cams = _fit_max_side(cams, self.cfg.render_max_side)
+        images, ids = [], []
+        # one batched call per distinct size
+        sizes: dict[tuple[int, int], list[int]] = {}
+        for i in range(len(cams)):
+            sizes.setdefault((int(cams.width[i]), int(cams.height[i])), []).append(i)
+        images = [None] * len(cams)
+        ids = [None] * len(cams)
+        for idx in sizes.values():
+            out = render(
+                self.scene,
+                cams[idx],
+                features=self.field.features,
+                rgb=True,
+                depth="none",
+                backend=self.backend,
+            )
+            lab = self.field.classify(out.features).argmax(-1) + 1
+            lab[out.alpha[..., 0] < self.cfg.min_alpha] = 0
+            rgb = (out.colors.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
+            lab = lab.cpu().numpy().astype(np.int32)
+            for j, i in enumerate(idx):
+                images[i], ids[i] = rgb[j], lab[j]
+        return RenderedViews(cams, images, ids, source)
+
+    def candidate_views(self) -> RenderedViews:
+        """The cluster representatives (or random views), rendered; cached per configuration."""
+        cfg = self.cfg
+        key = (cfg.view_sampling, cfg.n_cluster, cfg.direction_weight, cfg.render_max_side, cfg.seed)
+        if key not in self._global:
+            if cfg.view_sampling == "kmeans":
+                idx = kmeans_representatives(
+                    self.cameras, cfg.n_cluster, seed=cfg.seed, direction_weight=cfg.direction_weight
+                )
+            else:
+                idx = random_views(len(self.cameras), cfg.n_cluster, seed=cfg.seed)
+            self._global[key] = self.render_views(self.cameras[idx], idx)
+        return self._global[key]
+
+    def _sim_views(self, rv: RenderedViews) -> list[Any]:
+        if self.oracle is None:
+            return [None] * len(rv.images)
+        from realm.sim import SimView
+
+        gt = (
+            self.oracle.id_maps_sized(rv.cameras)
+            if hasattr(self.oracle, "id_maps_sized")
+            else self.oracle.id_maps(rv.cameras)
+        )
+        return [SimView(key=n, gt_ids=g) for n, g in zip(rv.cameras.names, gt, strict=True)]
+
+    # ------------------------------------------------------------------ the query
+    def run(
+        self,
+        query: str,
+        grounder: Grounder,
+        segmenter: BoxSegmenter,
+        *,
+        cfg: QueryConfig | None = None,
+        on_stage: Callable[[str], None] | None = None,
+    ) -> QueryResult:
+        if cfg is not None and cfg != self.cfg:
+            self.cfg = cfg
+        cfg = self.cfg
+        stage = on_stage or (lambda s: None)
+        t: dict[str, float] = {}
+        t_all = time.perf_counter()
+        n = self.scene.num_gaussians
+
+        # ---------------- global stage
+        stage("global views")
+        t0 = time.perf_counter()
+        cand = self.candidate_views()
+        if cfg.use_global:
+            if cfg.topk_ids:
+                pos = top_by_distinct_ids(cand.id_maps, cfg.n_global, min_pixels=cfg.min_id_pixels)
+            else:
+                pos = list(range(min(cfg.n_global, len(cand.images))))
+        else:
+            qseed = int(hashlib.sha256(f"{cfg.seed}:{query}".encode()).hexdigest()[:8], 16)
+            pos = [int(np.random.default_rng(qseed).integers(len(cand.images)))]
+        gcams = cand.cameras[pos]
+        gimgs = [cand.images[p] for p in pos]
+        gids = [cand.id_maps[p] for p in pos]
+        sim_views = self._sim_views(RenderedViews(gcams, gimgs, gids, [cand.source[p] for p in pos]))
+        t["ours_global_views"] = time.perf_counter() - t0
+
+        stage("global grounding (MLLM)")
+        groundings, wall = ground_views(grounder, gimgs, query, views=sim_views, concurrency=cfg.concurrency)
+        t["mllm_global"] = wall
+        stage("global masks")
+        t0 = time.perf_counter()
+        answers = [
+            finish_lmseg(gcams.names[i], gimgs[i], gids[i], groundings[i], segmenter, sim_view=sim_views[i])
+            for i in range(len(gimgs))
+        ]
+        t["sam_global"] = sum(a.timings.get("sam", 0.0) for a in answers)
+        votes: Counter[int] = Counter()
+        scores: dict[int, float] = {}
+        for a in answers:
+            if a.target_id is not None:
+                votes[a.target_id] += 1
+                scores[a.target_id] = scores.get(a.target_id, 0.0) + a.score
+        t["ours_vote"] = time.perf_counter() - t0 - t["sam_global"]
+        empty = np.zeros(n, bool)
+        if not votes:
+            t["total"] = time.perf_counter() - t_all
+            self._finish_timings(t)
+            return QueryResult(
+                query,
+                False,
+                None,
+                empty,
+                empty,
+                {},
+                {},
+                answers,
+                [],
+                list(gcams.names),
+                [],
+                t,
+                asdict(cfg),
+                message="not found: no global view grounded the query",
+            )
+        target = max(votes, key=lambda k: (votes[k], scores[k], -k))
+        t0 = time.perf_counter()
+        coarse = (self.labels == target).cpu().numpy()
+        t["ours_coarse"] = time.perf_counter() - t0
+        if not cfg.use_local or coarse.sum() == 0:
+            t["total"] = time.perf_counter() - t_all
+            self._finish_timings(t)
+            return QueryResult(
+                query,
+                True,
+                target,
+                coarse.copy(),
+                coarse,
+                dict(votes),
+                scores,
+                answers,
+                [],
+                list(gcams.names),
+                [],
+                t,
+                asdict(cfg),
+            )
+
+        # ---------------- local stage
+        stage("local views")
+        t0 = time.perf_counter()
+        seen = [(int((m == target).sum()), i) for i, m in enumerate(cand.id_maps)]
+        seen = [i for c, i in sorted(seen, reverse=True) if c >= cfg.min_id_pixels][: cfg.max_local_views]
+        means = self.scene.means[torch.as_tensor(coarse, device=self.scene.device)].detach().cpu().numpy()
+        center = np.median(means, axis=0)
+        extent = float(np.percentile(np.linalg.norm(means - center, axis=1), 90)) if len(means) > 1 else 0.05
+        src_idx = [cand.source[i] for i in seen]
+        lcams_list = [self.cameras[src_idx]] if src_idx else []
+        close = closeup_cameras(
+            self.cameras,
+            src_idx,
+            center,
+            max(extent, 1e-3),
+            fill=cfg.closeup_fill,
+            n=cfg.n_closeups,
+            up=self._up,
+        )
+        if close is not None:
+            lcams_list.append(close)
+        if not lcams_list:
+            t["total"] = time.perf_counter() - t_all
+            self._finish_timings(t)
+            return QueryResult(
+                query,
+                True,
+                target,
+                coarse.copy(),
+                coarse,
+                dict(votes),
+                scores,
+                answers,
+                [],
+                list(gcams.names),
+                [],
+                t,
+                asdict(cfg),
+                message="no local view sees the target; coarse mask kept",
+            )
+        lcams = Cameras.concat(lcams_list)
+        local = self.render_views(lcams, src_idx + [-1] * (len(lcams) - len(src_idx)))
+        lsim = self._sim_views(local)
+        t["ours_local_views"] = time.perf_counter() - t0
+        stage("local grounding (MLLM)")
+        lground, wall = ground_views(grounder, local.images, query, views=lsim, concurrency=cfg.concurrency)
+        t["mllm_local"] = wall
+        stage("local masks")
+        t0 = time.perf_counter()
+        lanswers = [
+            finish_lmseg(
+                local.cameras.names[i],
+                local.images[i],
+                local.id_maps[i],
+                lground[i],
+                segmenter,
+                sim_view=lsim[i],
+            )
+            for i in range(len(local.images))
+        ]
+        t["sam_local"] = sum(a.timings.get("sam", 0.0) for a in lanswers)
+        keep = []
+        for i, a in enumerate(lanswers):
+            if a.mask is None:
+                continue
+            region = local.id_maps[i] == target
+            inter = float((a.mask & region).sum())
+            union = float((a.mask | region).sum()) or 1.0
+            if a.target_id == target or inter / union >= cfg.min_local_iou:
+                keep.append(i)
+        t["ours_local_filter"] = time.perf_counter() - t0 - t["sam_local"]
+
+        stage("refinement")
+        t0 = time.perf_counter()
+        if keep:
+            refined = self.refine(
+                coarse,
+                local.cameras[keep],
+                [lanswers[i].mask for i in keep],
+                [local.id_maps[i] == target for i in keep],
+            )
+        else:
+            refined = coarse.copy()
+        t["ours_refine"] = time.perf_counter() - t0
+        t["total"] = time.perf_counter() - t_all
+        self._finish_timings(t)
+        return QueryResult(
+            query,
+            True,
+            target,
+            refined,
+            coarse,
+            dict(votes),
+            scores,
+            answers,
+            lanswers,
+            list(gcams.names),
+            [local.cameras.names[i] for i in keep],
+            t,
+            asdict(cfg),
+        )
+
+    @staticmethod
+    def _finish_timings(t: dict[str, float]) -> None:
+        mllm = sum(v for k, v in t.items() if k.startswith("mllm_"))
+        sam = sum(v for k, v in t.items() if k.startswith("sam_"))
+        t["mllm_total"] = mllm
+        t["sam_total"] = sam
+        t["ours_total"] = t["total"] - mllm - sam
+
+    # ------------------------------------------------------------------ refinement
+    def refine(
+        self,
+        coarse: np.ndarray,
+        cams: Cameras,
+        masks: list[np.ndarray],
+        regions: list[np.ndarray],
+    ) -> np.ndarray:
+        """Optimise per-Gaussian mask values so that their rendering matches the local 2D masks (L1).
+
+        Views are cropped to a common window around the target (so that one batched render per step
+        suffices and only Gaussians that can matter are rasterised); Gaussians that project into the
+        windows take part; all others keep their coarse value.
+        """
+        from realm.render import render
+
+        cfg = self.cfg
+        dev = self.scene.device
+        # rescale to the refinement resolution
+        s = min(1.0, cfg.refine_max_side / float(max(int(cams.width.max()), int(cams.height.max()))))
+        small = cams.scaled(s) if s < 1.0 else cams
+        tm = [resize_nearest(m, int(small.width[i]), int(small.height[i])) for i, m in enumerate(masks)]
+        tr = [resize_nearest(r, int(small.width[i]), int(small.height[i])) for i, r in enumerate(regions)]
+        # common crop window around (mask | coarse region) of every view
+        boxes = []
+        for m, r in zip(tm, tr, strict=True):
+            ys, xs = np.nonzero(m | r)
+            if len(xs) == 0:
+                boxes.append(None)
+                continue
+            boxes.append((xs.min(), ys.min(), xs.max() + 1, ys.max() + 1))
+        valid = [i for i, b in enumerate(boxes) if b is not None]
+        if not valid:
+            return coarse.copy()
+        mg = cfg.candidate_margin_px
+        cw = min(int(small.width.min()), max(boxes[i][2] - boxes[i][0] for i in valid) + 2 * mg)
+        ch = min(int(small.height.min()), max(boxes[i][3] - boxes[i][1] for i in valid) + 2 * mg)
+        crops, targets = [], []
+        for i in valid:
+            x0, y0, x1, y1 = boxes[i]
+            w, h = int(small.width[i]), int(small.height[i])
+            ox = int(np.clip((x0 + x1) // 2 - cw // 2, 0, w - cw))
+            oy = int(np.clip((y0 + y1) // 2 - ch // 2, 0, h - ch))
+            c = small[i]
+            crops.append(
+                Cameras(
+                    world_to_cam=c.world_to_cam,
+                    fx=c.fx,
+                    fy=c.fy,
+                    cx=c.cx - ox,
+                    cy=c.cy - oy,
+                    width=np.array([cw]),
+                    height=np.array([ch]),
+                    names=c.names,
+                )
+            )
+            targets.append(tm[i][oy : oy + ch, ox : ox + cw])
+        crop_cams = Cameras.concat(crops)
+        target = torch.as_tensor(np.stack(targets).astype(np.float32), device=dev)  # (C, ch, cw)
+
+        # Gaussians that can matter: centre projects into a window (with margin)
+        uv, z = project_points(self.scene.means.detach(), crop_cams)
+        inside = (
+            (uv[..., 0] >= -mg)
+            & (uv[..., 0] < cw + mg)
+            & (uv[..., 1] >= -mg)
+            & (uv[..., 1] < ch + mg)
+            & (z > 0)
+        ).any(0)
+        cand = torch.nonzero(inside).squeeze(1)
+        if len(cand) == 0:
+            return coarse.copy()
+        sub = self.scene.subset(cand)
+        base = torch.as_tensor(coarse, device=dev)[cand].float()
+        logit = ((base * 2 - 1) * cfg.init_logit).clone().requires_grad_(True)
+        opt = torch.optim.Adam([logit], lr=cfg.refine_lr)
+        for _ in range(cfg.steps):
+            out = render(
+                sub,
+                crop_cams,
+                features=torch.sigmoid(logit)[:, None],
+                rgb=False,
+                depth="none",
+                backend=self.backend,
+            )
+            loss = (out.features[..., 0] - target).abs().mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        refined = coarse.copy()
+        refined[cand.cpu().numpy()] = (torch.sigmoid(logit) > cfg.threshold).detach().cpu().numpy()
+        return refined
