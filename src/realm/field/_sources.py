@@ -1,0 +1,144 @@
+"""Mask sources: per training view an instance mask set (ids arbitrary per view unless associated).
+
+Specs (``realm field build --masks``):
+
+* ``sim`` or ``sim:seed=S``: simulated SAM-like masks from a synthetic scene's ground truth
+  (``gt_ids/<view>.png``) under the documented error model of :mod:`realm.sim` (an evaluation tool);
+* ``sam:MODEL_DIR``: SAM automatic mask generation (transformers) on the training images;
+* ``DIR``: masks on disk, matched to views by file stem:
+  ``DIR/<stem>.png`` grey-level id maps (Gaussian Grouping's ``object_mask/``, already associated
+  across views unless ``DIR/masks.json`` says ``{"associated": false}``), or ``DIR/<stem>/*.png``
+  binary masks per view (never associated; later files overwrite earlier ones where they overlap).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from realm.errors import ConfigError, SceneFormatError
+from realm.models._types import InstanceMasks
+from realm.scene import Cameras
+
+
+@dataclass(frozen=True)
+class MaskSet:
+    """The masks of every training view, aligned with the cameras."""
+
+    masks: list[InstanceMasks]
+    associated: bool
+    description: str
+    """Human-readable source (e.g. 'simulated-masks(seed=0)'), recorded in the field's provenance."""
+
+
+def _read_png_ids(path: Path) -> np.ndarray:
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            a = np.asarray(im)
+    except (OSError, ValueError) as e:
+        raise SceneFormatError(path, f"unreadable mask image ({e})") from None
+    if a.ndim == 3:  # RGB(A) grey masks: take the first channel
+        a = a[..., 0]
+    return a.astype(np.int32)
+
+
+def _stem(name: str) -> str:
+    return Path(name.replace("\\", "/")).stem
+
+
+def parse_kv(spec: str) -> dict[str, str]:
+    """'a=1,b=x' -> {'a': '1', 'b': 'x'}."""
+    out = {}
+    for part in filter(None, spec.split(",")):
+        if "=" not in part:
+            raise ConfigError(f"bad option {part!r} in {spec!r}: expected key=value")
+        k, v = part.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def load_masks(
+    spec: str, root: Path, cameras: Cameras, *, progress: bool = True, device: str = "auto"
+) -> MaskSet:
+    """Open the mask source ``spec`` for ``cameras`` of the scene at ``root``."""
+    names = list(cameras.names)
+    if spec == "sim" or spec.startswith("sim:"):
+        from realm.sim import SimulatedMaskSource
+
+        opts = parse_kv(spec[4:]) if spec.startswith("sim:") else {}
+        seed = int(opts.get("seed", 0))
+        gt_dir = root / "gt_ids"
+        if not gt_dir.is_dir():
+            raise ConfigError(
+                f"--masks sim needs ground truth, and {gt_dir} does not exist (only synthetic scenes have it)"
+            )
+        maps = {}
+        for n in names:
+            p = gt_dir / f"{_stem(n)}.png"
+            if not p.is_file():
+                raise SceneFormatError(p, "ground-truth id map missing for this training view")
+            maps[n] = lambda p=p: _read_png_ids(p)
+        src = SimulatedMaskSource(maps, seed=seed)
+        return MaskSet(list(src), False, src.name)
+    if spec.startswith("sam:"):
+        from realm.models import SamAutomaticMaskGenerator, SamBoxSegmenter
+
+        model_dir = spec[4:]
+        seg = SamBoxSegmenter(model_dir, device=device)
+        amg = SamAutomaticMaskGenerator(seg)
+        from PIL import Image
+
+        masks = []
+        it = range(len(cameras))
+        if progress:
+            from rich.progress import track
+
+            it = track(it, description="SAM automatic masks")
+        for i in it:
+            p = cameras.image_paths[i]
+            if p is None or not Path(p).is_file():
+                raise SceneFormatError(p or names[i], "training image missing (SAM masks need the images)")
+            with Image.open(p) as im:
+                img = np.asarray(im.convert("RGB"))
+            masks.append(InstanceMasks(view=names[i], ids=amg.generate_id_map(img), associated=False))
+        return MaskSet(masks, False, f"sam:{Path(model_dir).name}")
+    d = Path(spec)
+    if not d.is_dir():
+        raise ConfigError(f"--masks {spec!r}: expected 'sim', 'sam:MODEL_DIR' or a folder of masks")
+    associated = True
+    meta = d / "masks.json"
+    if meta.is_file():
+        try:
+            associated = bool(json.loads(meta.read_text()).get("associated", True))
+        except json.JSONDecodeError as e:
+            raise SceneFormatError(meta, f"malformed JSON ({e.msg})") from None
+    masks = []
+    for n in names:
+        png, folder = d / f"{_stem(n)}.png", d / _stem(n)
+        if png.is_file():
+            masks.append(InstanceMasks(view=n, ids=_read_png_ids(png), associated=associated))
+        elif folder.is_dir():
+            files = sorted(folder.glob("*.png"))
+            ids = None
+            for k, f in enumerate(files, start=1):
+                m = _read_png_ids(f) > 127
+                ids = np.zeros(m.shape, np.int32) if ids is None else ids
+                if ids.shape != m.shape:
+                    raise SceneFormatError(
+                        f, f"mask size {m.shape[::-1]} differs from the view's other masks {ids.shape[::-1]}"
+                    )
+                ids[m] = k
+            if ids is None:
+                raise SceneFormatError(folder, "no PNG masks in this view's folder")
+            masks.append(InstanceMasks(view=n, ids=ids, associated=False))
+        else:
+            raise SceneFormatError(
+                d, f"no masks for view {n!r} (expected {png.name} or a folder {folder.name}/)"
+            )
+    any_unassoc = any(not m.associated for m in masks)
+    return MaskSet(masks, not any_unassoc, f"dir:{d.name}")
