@@ -1,0 +1,78 @@
+"""Writing a query's result: mask, segmented PLY, overlay pictures, result.json."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from realm._util import atomic_path, save_npy_atomic, write_json_atomic
+from realm.agent._query import QueryEngine, QueryResult
+
+OVERLAY_COLOR = np.array([255, 40, 40], np.float32)
+
+
+def overlay(image: np.ndarray, mask: np.ndarray, *, strength: float = 0.55) -> np.ndarray:
+    """Tint ``mask`` pixels of an (H, W, 3) uint8 image and draw the mask's outline."""
+    from scipy import ndimage
+
+    out = image.astype(np.float32).copy()
+    out[mask] = (1 - strength) * out[mask] + strength * OVERLAY_COLOR
+    edge = mask & ~ndimage.binary_erosion(mask, iterations=1)
+    out[edge] = (255, 255, 0)
+    return out.clip(0, 255).astype(np.uint8)
+
+
+def save_png(path: Path, image: np.ndarray) -> None:
+    from PIL import Image
+
+    with atomic_path(path, suffix=".png") as tmp:
+        Image.fromarray(image).save(tmp, format="PNG")
+
+
+@torch.no_grad()
+def result_overlays(
+    engine: QueryEngine, result: QueryResult, *, max_views: int = 4
+) -> list[tuple[str, np.ndarray]]:
+    """Overlay renders of the 3D mask from up to ``max_views`` of the global views."""
+    from realm.render import render
+
+    cand = engine.candidate_views()
+    names = [n for n in result.global_views][:max_views] or list(cand.cameras.names[:max_views])
+    idx = [list(cand.cameras.names).index(n) for n in names if n in cand.cameras.names]
+    cams = cand.cameras[idx]
+    m = torch.as_tensor(result.mask3d, dtype=torch.float32, device=engine.scene.device)[:, None]
+    out = render(engine.scene, cams, features=m, rgb=True, depth="none", backend=engine.backend)
+    pics = []
+    for j in range(len(cams)):
+        rgb = (out.colors[j].clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
+        pics.append((cams.names[j], overlay(rgb, out.features[j, ..., 0].cpu().numpy() > 0.5)))
+    return pics
+
+
+def write_query_outputs(
+    engine: QueryEngine, result: QueryResult, out: str | Path, *, extra: dict | None = None
+) -> Path:
+    """Write ``mask3d.npy``, ``object.ply``, ``overlay_*.png`` and ``result.json`` into ``out``."""
+    from realm.scene import write_ply
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_npy_atomic(out / "mask3d.npy", result.mask3d.astype(bool))
+    files = {"mask3d": "mask3d.npy"}
+    if result.found and result.mask3d.any():
+        obj = engine.scene.subset(torch.as_tensor(result.mask3d, device=engine.scene.device)).to("cpu")
+        write_ply(out / "object.ply", obj)
+        files["object_ply"] = "object.ply"
+        pics = result_overlays(engine, result)
+        if pics:
+            grid = np.concatenate([p for _, p in pics], axis=1)
+            save_png(out / "overlays.png", grid)
+            files["overlays"] = "overlays.png"
+    doc = result.to_json()
+    doc["files"] = files
+    if extra:
+        doc.update(extra)
+    write_json_atomic(out / "result.json", doc)
+    return out

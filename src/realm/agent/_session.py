@@ -1,0 +1,102 @@
+"""Opening everything a query needs from command-line specs: scene, field, models, ground truth."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from realm._util import resolve_device
+from realm.agent._config import QueryConfig
+from realm.agent._oracle import GroundTruthOracle
+from realm.agent._query import QueryEngine
+from realm.errors import ConfigError
+from realm.field import IdentityField
+from realm.field._build import split_cameras
+
+
+def is_sim_spec(spec: str) -> bool:
+    return spec == "sim" or spec.startswith("sim:")
+
+
+@dataclass
+class Session:
+    """A loaded scene + field + 2D models, ready for queries."""
+
+    engine: QueryEngine
+    grounder: Any
+    segmenter: Any
+    root: Path
+    simulated: bool
+    """True when the 2D models are simulated (evaluation tools reading ground truth)."""
+    test_cameras: Any = None
+
+
+def read_ground_truth(root: Path) -> tuple[list[dict], dict, np.ndarray]:
+    """(instances, prompts, per-Gaussian ids) of a synthetic scene; ConfigError when absent."""
+    need = [root / "instances.json", root / "prompts.json", root / "gaussian_ids.npy"]
+    missing = [p.name for p in need if not p.is_file()]
+    if missing:
+        raise ConfigError(
+            f"simulated models need a synthetic scene's ground truth, and {root} lacks {', '.join(missing)}"
+        )
+    inst = json.loads(need[0].read_text())
+    if isinstance(inst, dict):
+        inst = inst.get("instances", inst)
+    prompts = json.loads(need[1].read_text())
+    return inst, prompts, np.load(need[2])
+
+
+def open_session(
+    path: str | Path,
+    field_path: str | Path,
+    *,
+    mllm: str = "sim",
+    model: str | None = None,
+    sam: str | None = None,
+    api_key_env: str = "OPENAI_API_KEY",
+    cfg: QueryConfig = QueryConfig(),
+    device: str = "auto",
+    backend: str = "auto",
+) -> Session:
+    """Open the scene at ``path`` with the field at ``field_path`` and the 2D models named by
+    ``mllm`` ('sim[:p=..,seed=..]', an OpenAI-compatible base URL, or 'qwen:DIR') and ``sam``
+    ('sim', a SAM model folder, or None = 'sim' when the grounder is simulated)."""
+    from realm.scene import load_scene
+
+    loaded = load_scene(path)
+    if loaded.gaussians is None:
+        raise ConfigError(f"{path}: no 3DGS PLY found; queries need a trained 3DGS scene")
+    dev = resolve_device(device)
+    scene = loaded.gaussians.to(dev)
+    field = IdentityField.load(field_path, device=dev)
+    field.check_scene(scene, source=field_path)
+    root = Path(loaded.root)
+    train, test = split_cameras(loaded.cameras, root)
+    sam = sam or ("sim" if is_sim_spec(mllm) else None)
+    if sam is None:
+        raise ConfigError("a real grounder needs a segmenter: pass --sam MODEL_DIR (a SAM or SAM2 folder)")
+    simulated = is_sim_spec(mllm) or is_sim_spec(sam)
+    oracle = None
+    if simulated:
+        from realm.sim import make_simulated_grounder, make_simulated_segmenter
+
+        instances, prompts, gids = read_ground_truth(root)
+        oracle = GroundTruthOracle(scene, gids, backend=backend)
+    if is_sim_spec(mllm):
+        grounder = make_simulated_grounder(mllm, instances=instances, prompts=prompts)
+    else:
+        from realm.models import build_grounder
+
+        grounder = build_grounder(mllm, model=model, api_key_env=api_key_env)
+    if is_sim_spec(sam):
+        segmenter = make_simulated_segmenter(sam)
+    else:
+        from realm.models import SamBoxSegmenter
+
+        segmenter = SamBoxSegmenter(sam, device=str(dev))
+    engine = QueryEngine(scene, field, train, cfg=cfg, backend=backend, oracle=oracle)
+    return Session(engine, grounder, segmenter, root, simulated, test)

@@ -1,0 +1,82 @@
+"""``realm query``: a sentence -> a refined 3D mask."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from realm.agent._config import QueryConfig
+
+
+def query(
+    path: Annotated[Path, tyro.conf.Positional],
+    sentence: Annotated[str, tyro.conf.Positional],
+    /,
+    *,
+    field: Path,
+    mllm: str = "sim",
+    model: str | None = None,
+    sam: str | None = None,
+    api_key_env: str = "OPENAI_API_KEY",
+    out: Path = Path("query_out"),
+    cfg: QueryConfig = QueryConfig(),
+    device: str = "auto",
+    backend: str = "auto",
+) -> int:
+    """Ground SENTENCE in the 3DGS scene at PATH and write the 3D mask, the object PLY, overlays and result.json.
+
+    Args:
+        path: scene path.
+        sentence: the query, explicit or implicit.
+        field: identity field folder (from `realm field build`).
+        mllm: 'sim[:p=0.3,seed=0]' (simulated grounder, synthetic scenes only), an OpenAI-compatible base URL, or 'qwen:DIR'.
+        model: model name for an HTTP grounder (e.g. Qwen/Qwen2.5-VL-7B-Instruct).
+        sam: segmenter: 'sim' or a SAM/SAM2 model folder (default: 'sim' with a simulated grounder).
+        api_key_env: environment variable holding the API key (never printed).
+        out: output folder.
+    """
+    from rich.console import Console
+
+    from realm.agent._output import write_query_outputs
+    from realm.agent._session import open_session
+
+    con = Console(stderr=True)
+    with con.status("opening scene, field and models") as status:
+        s = open_session(
+            path,
+            field,
+            mllm=mllm,
+            model=model,
+            sam=sam,
+            api_key_env=api_key_env,
+            cfg=cfg,
+            device=device,
+            backend=backend,
+        )
+        if s.simulated:
+            con.print(
+                f"[yellow]using SIMULATED 2D models (evaluation tools reading ground truth): {s.grounder.name}, {s.segmenter.name}"
+            )
+        r = s.engine.run(sentence, s.grounder, s.segmenter, on_stage=lambda st: status.update(st))
+    write_query_outputs(
+        s.engine,
+        r,
+        out,
+        extra={
+            "models": {"grounder": s.grounder.name, "segmenter": s.segmenter.name, "simulated": s.simulated}
+        },
+    )
+    t = r.timings
+    if r.found:
+        print(
+            f"target id {r.target_id}: {int(r.mask3d.sum())} Gaussians (coarse {int(r.coarse_mask3d.sum())}); votes {r.votes}"
+        )
+    else:
+        print(f"not found: {r.message}")
+    print(
+        f"time: total {t['total']:.2f}s = MLLM {t['mllm_total']:.2f}s + SAM {t['sam_total']:.2f}s + ours {t['ours_total']:.2f}s"
+    )
+    print(f"wrote {out}")
+    return 0
