@@ -1,1 +1,55 @@
-"""realm.eval."""
+"""Evaluation: Gaussian Grouping's LERF-Mask metrics (mIoU, boundary mIoU) and benchmark readers."""
+
+from realm.eval._datasets import SegDataset, cameras_from_llff, read_3dovs, read_dataset, read_lerf_mask
+from realm.eval._metrics import (
+    BOTH_EMPTY_SCORE,
+    GG_DILATION_RATIO,
+    GG_THRESHOLD,
+    EvalTable,
+    MetricConfig,
+    ObjectScore,
+    ViewScore,
+    aggregate,
+    binarize,
+    boundary_iou,
+    boundary_width,
+    mask_iou,
+    mask_to_boundary,
+    read_mask,
+    resize_nearest,
+    score_view,
+    score_views,
+    write_mask,
+)
+from realm.eval._prompts import Query, QueryKind, default_prompts, parse_prompts, read_prompts
+
+__all__ = [
+    "BOTH_EMPTY_SCORE",
+    "GG_DILATION_RATIO",
+    "GG_THRESHOLD",
+    "EvalTable",
+    "MetricConfig",
+    "ObjectScore",
+    "Query",
+    "QueryKind",
+    "SegDataset",
+    "ViewScore",
+    "aggregate",
+    "binarize",
+    "boundary_iou",
+    "boundary_width",
+    "cameras_from_llff",
+    "default_prompts",
+    "mask_iou",
+    "mask_to_boundary",
+    "parse_prompts",
+    "read_3dovs",
+    "read_dataset",
+    "read_lerf_mask",
+    "read_mask",
+    "read_prompts",
+    "resize_nearest",
+    "score_view",
+    "score_views",
+    "write_mask",
+]
