@@ -223,6 +223,32 @@ def test_lerf_load_cameras_orders_scene_cameras_by_view(tmp_path, monkeypatch):
         ds.load_cameras()
 
 
+def test_lerf_load_cameras_from_a_real_colmap_model(tmp_path):
+    write_colmap = getattr(realm.scene, "write_colmap", None)
+    if write_colmap is None or not hasattr(realm.scene, "load_scene"):
+        pytest.skip("realm.scene COLMAP reader/writer not available yet")
+    root = make_lerf(tmp_path / "s", prompts=None)
+    order = [2, 0, 3, 1]  # COLMAP image order differs from the sorted views
+    w2c = np.tile(np.eye(4), (4, 1, 1))
+    w2c[:, 2, 3] = [float(i + 1) for i in order]
+    cams = Cameras(
+        world_to_cam=w2c,
+        fx=7,
+        fy=7,
+        cx=4,
+        cy=3,
+        width=W,
+        height=H,
+        names=[f"frame_{i + 1:05d}.jpg" for i in order],
+    )
+    points = realm.scene.PointCloud(xyz=np.zeros((2, 3)), rgb=np.zeros((2, 3), np.uint8))
+    write_colmap(root / "sparse" / "0", cams, points=points)
+    got = read_lerf_mask(root).load_cameras()
+    assert got.names == [f"frame_{i:05d}.jpg" for i in range(1, 5)]
+    np.testing.assert_allclose(got.world_to_cam[:, 2, 3], [1, 2, 3, 4])
+    np.testing.assert_allclose(got.fx, 7.0)
+
+
 # ------------------------------------------------------------------------------------------- 3D-OVS
 def _llff_row(down, right, back, centre, hwf, near_far) -> np.ndarray:
     m = np.stack([down, right, back, centre, hwf], axis=1).astype(np.float64)  # (3, 5)
@@ -408,3 +434,14 @@ def test_3dovs_prompt_file(tmp_path):
     assert ds.prompt_file == root / "object_dict.json"
     assert ds.prompts["banana"] == [Query("a yellow fruit for monkeys", "implicit")]
     assert ds.prompts["plate"] == [Query("plate")]
+
+
+def test_mask_folder_lists_view_object_pngs(tmp_path):
+    from realm.eval import mask_folder
+
+    root = make_lerf(tmp_path / "s", prompts=None)
+    (root / "test_mask" / "frame_00003" / "notes.txt").write_text("ignored")
+    (root / "test_mask" / ".cache").mkdir()
+    assert mask_folder(root / "test_mask") == {(v, o): root / "test_mask" / v / f"{o}.png" for v, o in MASKS}
+    with pytest.raises(SceneFormatError, match="missing mask folder"):
+        mask_folder(tmp_path / "nope")

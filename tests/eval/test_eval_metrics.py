@@ -376,3 +376,41 @@ def test_eval_table_json_and_markdown(tmp_path):
     assert lines[3] == "| mug\\|cup | 1 | 100.0 | 75.0 |"
     assert lines[4] == "| **mean** | 2 | **75.0** | **50.0** |"
     assert "| 50.00 |" in table.to_markdown(digits=2)
+
+
+def _save_grey(path, grey: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(grey).save(path)
+
+
+def test_folder_evaluation_matches_gg_script_end_to_end(tmp_path):
+    """GG's script over gt/ and pred/ folders (missing predictions skipped) == mask_folder + score_views."""
+    from realm.eval import mask_folder
+
+    g = np.random.default_rng(11)
+    views, objects = ["frame_00001", "frame_00002", "frame_00003"], ["green apple", "old camera", "mug"]
+    expected: dict[str, list[tuple[float, float]]] = {}
+    for vi, view in enumerate(views):
+        for oi, obj in enumerate(objects):
+            gt = _random_grey_mask(g, 48, 64)
+            while not (gt > 128).any():
+                gt = _random_grey_mask(g, 48, 64)
+            Image.fromarray(gt).save(
+                (tmp_path / "gt" / view).mkdir(parents=True, exist_ok=True)
+                or tmp_path / "gt" / view / f"{obj}.png"
+            )
+            if (vi, oi) == (1, 2):
+                continue  # no prediction: GG skips it
+            pred = _random_grey_mask(g, 24, 32) if oi == 1 else _random_grey_mask(g, 48, 64)
+            _save_grey(tmp_path / "pred" / view / f"{obj}.png", pred)
+            expected.setdefault(obj, []).append(_gg_reference(gt, pred))
+    table = aggregate(
+        score_views(mask_folder(tmp_path / "pred"), mask_folder(tmp_path / "gt"), missing="skip")
+    )
+    per_class = {k: (np.mean([a for a, _ in v]), np.mean([b for _, b in v])) for k, v in expected.items()}
+    assert {o.object for o in table.objects} == set(objects)
+    for o in table.objects:
+        assert (o.miou, o.mbiou) == pytest.approx(per_class[o.object], abs=1e-12)
+    assert table.object("mug").n_views == 2
+    assert table.miou == pytest.approx(np.mean([v[0] for v in per_class.values()]), abs=1e-12)
+    assert table.mbiou == pytest.approx(np.mean([v[1] for v in per_class.values()]), abs=1e-12)

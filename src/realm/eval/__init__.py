@@ -1,6 +1,13 @@
 """Evaluation: Gaussian Grouping's LERF-Mask metrics (mIoU, boundary mIoU) and benchmark readers."""
 
-from realm.eval._datasets import SegDataset, cameras_from_llff, read_3dovs, read_dataset, read_lerf_mask
+from realm.eval._datasets import (
+    SegDataset,
+    cameras_from_llff,
+    mask_folder,
+    read_3dovs,
+    read_dataset,
+    read_lerf_mask,
+)
 from realm.eval._metrics import (
     BOTH_EMPTY_SCORE,
     GG_DILATION_RATIO,
@@ -40,6 +47,7 @@ __all__ = [
     "boundary_width",
     "cameras_from_llff",
     "default_prompts",
+    "mask_folder",
     "mask_iou",
     "mask_to_boundary",
     "parse_prompts",

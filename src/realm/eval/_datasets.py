@@ -172,6 +172,23 @@ def _mask_files(folder: Path) -> dict[str, Path]:
     return {p.stem: p for p in files}
 
 
+def mask_folder(folder: str | Path) -> dict[tuple[str, str], Path]:
+    """(view, object) -> PNG of a mask folder in GG's layout ``<folder>/<view>/<object>.png``.
+
+    Used for ground truth (``test_mask/``) and for saved predictions alike, e.g.
+    ``score_views(mask_folder("result/figurines"), dataset.gt_masks)``. Every PNG is checked readable.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise SceneFormatError(folder, "missing mask folder")
+    out: dict[tuple[str, str], Path] = {}
+    for sub in sorted(
+        (p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")), key=lambda p: p.name
+    ):
+        out.update({(sub.name, obj): path for obj, path in _mask_files(sub).items()})
+    return out
+
+
 def _resolve_view(name: str, images: dict[str, Path], where: Path) -> str:
     """A view given as stem or file name -> its stem; SceneFormatError when no such image."""
     if name in images:
@@ -226,13 +243,8 @@ def read_lerf_mask(root: str | Path, *, prompts: str | Path | None = None) -> Se
         raise SceneFormatError(root / "images", "no images")
     mask_root = _require_dir(root / "test_mask", "ground-truth masks test_mask/<view>/<object>.png")
 
-    gt: dict[tuple[str, str], Path] = {}
-    masked: set[str] = set()
-    for folder in sorted((p for p in mask_root.iterdir() if p.is_dir()), key=lambda p: p.name):
-        view = _resolve_view(folder.name, images, folder)
-        masked.add(view)
-        for obj, path in _mask_files(folder).items():
-            gt[(view, obj)] = path
+    gt = {(_resolve_view(v, images, p.parent), obj): p for (v, obj), p in mask_folder(mask_root).items()}
+    masked = {v for v, _ in gt}
     if not gt:
         raise SceneFormatError(mask_root, "no mask PNGs in any view folder")
 
