@@ -116,7 +116,7 @@ class SegDataset:
         """
         if self.cameras is not None:
             return self.cameras
-        from realm.scene import load_scene  # the scene readers; imported late (optional for masks only)
+        from realm.scene import load_scene  # imported when needed: masks alone need no scene reader
 
         loaded = load_scene(self.scene_path)
         cams = loaded if isinstance(loaded, Cameras) else getattr(loaded, "cameras", None)
