@@ -5,8 +5,31 @@
 * ``"torch"``: pure-PyTorch reference (any device, CPU included), following gsplat's math.
 * ``"gsplat"``: gsplat's CUDA rasterizer (only on CUDA; imported lazily, never built on a CPU machine).
 * ``"auto"``: gsplat when the scene is on CUDA and gsplat is importable, else torch.
+
+Helpers for other modules:
+
+* :func:`project_means` -- pixel coordinates (C, N, 2) and camera depth (C, N) of the Gaussian centres.
+* :func:`project_gaussians` -- gsplat's EWA projection (means2d, conics, depths, opacities, radii).
+* :func:`eval_sh` / :func:`sh_to_rgb` -- SH evaluation in gsplat's basis, and its ``+0.5, clamp`` colour.
+* :func:`colorize_ids` / :func:`colorize_features` -- false-colour uint8 RGB for id maps / feature maps.
 """
 
-from realm.render._api import RenderOutput, available_backends, render
+from realm.render._api import RenderOutput, available_backends, common_size, project_means, render
+from realm.render._colormap import colorize_depth, colorize_features, colorize_ids
+from realm.render._projection import Projection, project_gaussians
+from realm.render._sh import eval_sh, sh_to_rgb
 
-__all__ = ["RenderOutput", "available_backends", "render"]
+__all__ = [
+    "Projection",
+    "RenderOutput",
+    "available_backends",
+    "colorize_depth",
+    "colorize_features",
+    "colorize_ids",
+    "common_size",
+    "eval_sh",
+    "project_gaussians",
+    "project_means",
+    "render",
+    "sh_to_rgb",
+]

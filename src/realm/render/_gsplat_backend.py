@@ -1,0 +1,94 @@
+"""Thin adapter over ``gsplat.rasterization`` (CUDA only; gsplat is imported lazily here)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from realm.errors import DeviceError
+from realm.render._sh import sh_to_rgb
+from realm.render._torch_backend import camera_positions, make_meta
+from realm.scene import GaussianScene
+
+
+def gsplat_importable() -> bool:
+    """True when the ``gsplat`` package can be imported (its CUDA extension is not touched)."""
+    try:
+        import gsplat  # noqa: F401
+    except Exception:  # pragma: no cover - depends on the environment
+        return False
+    return True
+
+
+def render_gsplat(
+    scene: GaussianScene,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    *,
+    features: Tensor | None,
+    rgb: bool,
+    sh_degree: int,
+    backgrounds: Tensor | None,
+    depth: str,
+    near: float,
+    far: float,
+    eps2d: float,
+    antialiased: bool,
+) -> tuple[Tensor, Tensor, dict]:
+    """Render with gsplat's CUDA rasterizer; same contract (channel layout) as ``render_torch``."""
+    if scene.device.type != "cuda":
+        raise DeviceError(f"backend 'gsplat' needs the scene on CUDA, it is on {scene.device}")
+    try:
+        from gsplat import rasterization
+    except Exception as e:  # pragma: no cover - depends on the environment
+        raise DeviceError(f"backend 'gsplat' requested but gsplat cannot be imported: {e}") from e
+
+    c = viewmats.shape[0]
+    n = scene.num_gaussians
+    with_depth = depth != "none"
+    bg = backgrounds
+    if rgb and features is None:
+        colors, sh_arg = scene.sh, sh_degree  # gsplat evaluates SH itself (fastest path)
+        mode = "RGB"
+    elif rgb:
+        dirs = scene.means[None, :, :] - camera_positions(viewmats)[:, None, :]
+        rgb_c = sh_to_rgb(sh_degree, dirs, scene.sh[None].expand(c, -1, -1, -1))  # (C, N, 3)
+        colors = torch.cat([rgb_c, features[None].expand(c, -1, -1)], dim=-1)
+        sh_arg, mode = None, "RGB"
+        if bg is not None:
+            bg = torch.cat([bg, bg.new_zeros(c, features.shape[1])], dim=-1)
+    elif features is not None:
+        colors, sh_arg, mode, bg = features, None, "RGB", None
+    else:
+        colors, sh_arg, mode, bg = scene.means.new_zeros(n, 1), None, "D", None
+    if with_depth:
+        acc = depth == "accumulated"
+        mode = ("D" if acc else "ED") if mode == "D" else ("RGB+D" if acc else "RGB+ED")
+    img, alpha, gmeta = rasterization(
+        scene.means,
+        scene.quats,
+        scene.scales,
+        scene.opacities,
+        colors,
+        viewmats,
+        Ks,
+        width,
+        height,
+        near_plane=near,
+        far_plane=far,
+        eps2d=eps2d,
+        sh_degree=sh_arg,
+        packed=False,
+        backgrounds=bg,
+        render_mode=mode,
+        rasterize_mode="antialiased" if antialiased else "classic",
+    )
+    radii = gmeta["radii"]
+    if radii.ndim == 2:  # gsplat < 1.5: one isotropic radius per Gaussian
+        radii = radii[..., None].expand(-1, -1, 2)
+    meta = make_meta(
+        "gsplat", radii, gmeta["means2d"], gmeta["depths"], gmeta["conics"], gmeta["opacities"], width, height
+    )
+    return img, alpha, meta

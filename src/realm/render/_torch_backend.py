@@ -1,0 +1,121 @@
+"""The pure-PyTorch backend: gsplat's math (EWA projection, SH colours, tiled compositing) on any device."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from realm.render._projection import project_gaussians
+from realm.render._rasterize import RasterConfig, rasterize
+from realm.render._sh import sh_to_rgb
+from realm.scene import GaussianScene
+
+
+def camera_positions(viewmats: Tensor) -> Tensor:
+    """(C, 4, 4) world-to-camera -> (C, 3) camera centres in world coordinates."""
+    rot, t = viewmats[:, :3, :3], viewmats[:, :3, 3]
+    return -torch.einsum("cji,cj->ci", rot, t)
+
+
+def make_meta(
+    backend: str,
+    radii: Tensor,
+    means2d: Tensor,
+    depths: Tensor,
+    conics: Tensor,
+    opacities: Tensor,
+    width: int,
+    height: int,
+) -> dict:
+    """The ``RenderOutput.meta`` dict every backend returns (radii (C, N, 2) int)."""
+    return {
+        "backend": backend,
+        "radii": radii.amax(dim=-1),
+        "radii_xy": radii,
+        "visible": (radii > 0).all(dim=-1),
+        "means2d": means2d,
+        "depths": depths,
+        "conics": conics,
+        "opacities": opacities,
+        "width": width,
+        "height": height,
+        "n_gaussians": int(radii.shape[1]),
+    }
+
+
+def render_torch(
+    scene: GaussianScene,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    *,
+    features: Tensor | None,
+    rgb: bool,
+    sh_degree: int,
+    backgrounds: Tensor | None,
+    depth: str,
+    near: float,
+    far: float,
+    eps2d: float,
+    antialiased: bool,
+    raster: RasterConfig | None = None,
+) -> tuple[Tensor, Tensor, dict]:
+    """Render with the reference backend; see :func:`realm.render.render` for the arguments.
+
+    Returns ``(maps, alpha, meta)``: maps (C, H, W, X) hold, in order, RGB (3, if ``rgb``), the
+    features (D, if given) and depth (1, if ``depth != "none"``; also when nothing else is asked);
+    alpha is (C, H, W, 1).
+    """
+    c = viewmats.shape[0]
+    proj = project_gaussians(
+        scene.means,
+        scene.quats,
+        scene.scales,
+        scene.opacities,
+        viewmats,
+        Ks,
+        width,
+        height,
+        eps2d=eps2d,
+        near=near,
+        far=far,
+        antialiased=antialiased,
+    )
+    parts: list[Tensor] = []
+    bg_parts: list[Tensor] = []
+    dtype = scene.means.dtype
+    if rgb:
+        dirs = scene.means[None, :, :] - camera_positions(viewmats)[:, None, :]  # (C, N, 3)
+        colors = sh_to_rgb(sh_degree, dirs, scene.sh[None].expand(c, -1, -1, -1))  # (C, N, 3)
+        parts.append(colors)
+        bg_parts.append(
+            backgrounds if backgrounds is not None else torch.zeros(c, 3, dtype=dtype, device=viewmats.device)
+        )
+    if features is not None:
+        parts.append(features[None].expand(c, -1, -1))
+        bg_parts.append(torch.zeros(c, features.shape[1], dtype=dtype, device=viewmats.device))
+    if depth != "none" or not parts:
+        parts.append(proj.depths[..., None])
+        bg_parts.append(torch.zeros(c, 1, dtype=dtype, device=viewmats.device))
+    channels = torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
+    bg = torch.cat(bg_parts, dim=-1) if (rgb and backgrounds is not None) else None
+
+    img, alpha = rasterize(
+        proj.means2d,
+        proj.conics,
+        proj.opacities,
+        channels,
+        proj.radii,
+        proj.depths,
+        width,
+        height,
+        backgrounds=bg,
+        cfg=raster or RasterConfig(),
+    )
+    if depth == "expected":
+        img = torch.cat([img[..., :-1], img[..., -1:] / alpha.clamp(min=1e-10)], dim=-1)
+    meta = make_meta(
+        "torch", proj.radii, proj.means2d, proj.depths, proj.conics, proj.opacities, width, height
+    )
+    return img, alpha, meta
