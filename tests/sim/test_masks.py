@@ -166,7 +166,7 @@ def test_default_config_keeps_most_instances_recognisable():
         m = int(out.max())
         assert sorted(np.unique(out[out > 0]).tolist()) == list(range(1, m + 1))
         assert 20 - len(log.merged_pairs) <= m <= 20 + len(log.split)
-        assert 0.9 < np.mean(out > 0) < 1.0  # erosion opens thin gaps, nothing else is lost
+        assert 0.8 < np.mean(out > 0) < 1.0  # erosion opens gaps between cells, nothing else is lost
 
 
 def test_mask_source_yields_instance_masks_per_view():

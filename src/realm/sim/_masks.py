@@ -86,9 +86,12 @@ class SimMaskLog:
     the second half is keyed by the negated GT id)."""
 
 
-def _view_rng(seed: int, view_key: str, salt: str) -> np.random.Generator:
-    """A generator that depends only on (seed, view_key, salt) -- not on call order or threads."""
-    digest = hashlib.blake2b(f"{salt}\x1f{int(seed)}\x1f{view_key}".encode(), digest_size=8).digest()
+def seeded_rng(seed: int, *parts: str) -> np.random.Generator:
+    """A generator that depends only on ``seed`` and the strings ``parts`` (never on call order or threads).
+
+    The parts are hashed (BLAKE2b, 64 bits) into the seed of :func:`realm._util.rng`.
+    """
+    digest = hashlib.blake2b("\x1f".join((str(int(seed)), *parts)).encode(), digest_size=8).digest()
     return rng(int.from_bytes(digest, "little"))
 
 
@@ -124,7 +127,8 @@ def _slices_of(seg: np.ndarray) -> dict[int, tuple[slice, slice]]:
     return {int(u): objs[i] for i, u in enumerate(uniq) if u != 0 and objs[i] is not None}
 
 
-def _disc(r: int) -> np.ndarray:
+def disc(r: int) -> np.ndarray:
+    """(2r+1, 2r+1) bool Euclidean disc structuring element of radius ``r`` pixels."""
     yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
     return (xx * xx + yy * yy) <= r * r
 
@@ -139,7 +143,7 @@ def simulate_instance_masks_with_log(
             f"view {view_key!r}: gt_ids must be a (H, W) integer array, got {gt_ids.dtype} {gt_ids.shape}"
         )
     H, W = gt_ids.shape
-    g = _view_rng(seed, view_key, "instance-masks")
+    g = seeded_rng(seed, "instance-masks", view_key)
     present = [int(i) for i in np.unique(gt_ids) if i > 0]
 
     # 1. merge adjacent pairs (one uniform per pair, in sorted order).
@@ -206,7 +210,7 @@ def simulate_instance_masks_with_log(
             continue
         y0, y1, x0, x1 = boxes[k]
         m = seg[y0:y1, x0:x1] == k
-        kept = ndimage.binary_erosion(m, structure=_disc(-r), border_value=1)
+        kept = ndimage.binary_erosion(m, structure=disc(-r), border_value=1)
         sub = out[y0:y1, x0:x1]
         sub[m & ~kept] = 0
     # Dilation: claims empty pixels and eroded rims, in a random order.
@@ -218,7 +222,7 @@ def simulate_instance_masks_with_log(
             continue
         y0, y1, x0, x1 = boxes[k]
         m = seg[y0:y1, x0:x1] == k
-        grown = ndimage.binary_dilation(m, structure=_disc(r))
+        grown = ndimage.binary_dilation(m, structure=disc(r))
         cl = claimable[y0:y1, x0:x1]
         take = grown & cl
         out[y0:y1, x0:x1][take] = k
