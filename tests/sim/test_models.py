@@ -236,6 +236,9 @@ def test_errors_without_view_or_for_unknown_query():
     with pytest.raises(ConfigError):
         SimulatedGrounder(INSTANCES, {"unicorn": {"explicit": ["a unicorn"]}})
     assert g.target_of("THE VASE")["id"] == 8 and g.target_of("nope") is None
+    one = SimulatedGrounder(INSTANCES, {"vase": {"explicit": "the vase", "implicit": ["for flowers"]}})
+    assert one.target_of("for flowers")["id"] == 8 and one.target_of("the vase")["id"] == 8
+    assert one.target_of("vase")["id"] == 8 and one.target_of("t") is None  # name alias; no characters
 
 
 def test_grounder_factory_specs():

@@ -211,7 +211,12 @@ class SimulatedGrounder:
                 raise ConfigError(
                     f"prompt table: object {obj_name!r} matches {len(ids)} instances of the table (need 1)"
                 )
-            for text in [t for group in texts.values() for t in group]:
+            if not isinstance(texts, Mapping):
+                raise ConfigError(
+                    f"prompt table: {obj_name!r} must map to {{'explicit': [...], 'implicit': [...]}}"
+                )
+            groups = [[g] if isinstance(g, str) else list(g) for g in texts.values()]
+            for text in [t for group in groups for t in group]:
                 q = normalize_query(text)
                 if not q:
                     continue
