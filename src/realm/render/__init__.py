@@ -11,11 +11,13 @@ Helpers for other modules:
 * :func:`project_means` -- pixel coordinates (C, N, 2) and camera depth (C, N) of the Gaussian centres.
 * :func:`project_gaussians` -- gsplat's EWA projection (means2d, conics, depths, opacities, radii).
 * :func:`eval_sh` / :func:`sh_to_rgb` -- SH evaluation in gsplat's basis, and its ``+0.5, clamp`` colour.
+* :func:`render_id_map` -- per-pixel winning id (C, H, W) from per-Gaussian integer ids.
 * :func:`colorize_ids` / :func:`colorize_features` -- false-colour uint8 RGB for id maps / feature maps.
 """
 
 from realm.render._api import RenderOutput, available_backends, common_size, project_means, render
 from realm.render._colormap import colorize_depth, colorize_features, colorize_ids
+from realm.render._maps import render_id_map
 from realm.render._projection import Projection, project_gaussians
 from realm.render._sh import eval_sh, sh_to_rgb
 
@@ -31,5 +33,6 @@ __all__ = [
     "project_gaussians",
     "project_means",
     "render",
+    "render_id_map",
     "sh_to_rgb",
 ]
