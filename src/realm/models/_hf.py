@@ -1,0 +1,95 @@
+"""Shared plumbing for local ``transformers`` models: find the model directory, read its config, pick a dtype.
+
+Nothing here ever downloads: a model is a local directory, or a repo id already in the user's Hugging Face
+cache (resolved with ``local_files_only=True``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import torch
+
+from realm.errors import ConfigError, ModelError
+
+_DTYPES: dict[str, torch.dtype] = {
+    "float32": torch.float32,
+    "fp32": torch.float32,
+    "float16": torch.float16,
+    "fp16": torch.float16,
+    "half": torch.float16,
+    "bfloat16": torch.bfloat16,
+    "bf16": torch.bfloat16,
+}
+
+
+def require_transformers() -> ModuleType:
+    """Import ``transformers`` or raise a :class:`ModelError` saying how to get it."""
+    try:
+        import transformers
+    except ImportError as e:  # pragma: no cover - exercised only where transformers is absent
+        raise ModelError(
+            f"transformers is not installed ({e}); install the models extra: pip install 'realm-gs[models]'"
+        ) from e
+    return transformers
+
+
+def resolve_model_dir(name_or_path: str | Path) -> Path:
+    """A local model directory, or a repo id (``org/name``) already in the Hugging Face cache.
+
+    Raises :class:`ModelError` when neither exists; never downloads.
+    """
+    path = Path(name_or_path).expanduser()
+    if path.is_dir():
+        return path
+    if path.exists():
+        raise ModelError(f"{path}: is a file, expected a model directory (with config.json)")
+    name = str(name_or_path)
+    if name.count("/") == 1 and not name.startswith((".", "/", "~")):
+        try:
+            from huggingface_hub import snapshot_download
+
+            return Path(snapshot_download(name, local_files_only=True))
+        except Exception as e:  # LocalEntryNotFoundError, HFValidationError, ImportError, ...
+            raise ModelError(
+                f"{name}: no such local directory, and not in the Hugging Face cache ({type(e).__name__}); "
+                "download the model yourself and pass its directory"
+            ) from e
+    raise ModelError(f"{path}: model directory does not exist")
+
+
+def read_model_config(model_dir: Path) -> dict[str, Any]:
+    """The parsed ``config.json`` of a model directory (ModelError if missing or malformed)."""
+    if not (model_dir / "config.json").is_file():
+        raise ModelError(f"{model_dir}: no config.json, not a transformers model directory")
+    return read_optional_json(model_dir / "config.json")
+
+
+def read_optional_json(path: Path) -> dict[str, Any]:
+    """``path`` parsed as a JSON object, or ``{}`` if it does not exist (ModelError if malformed)."""
+    if not path.is_file():
+        return {}
+    try:
+        obj = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ModelError(f"{path}: unreadable JSON ({e})") from e
+    if not isinstance(obj, dict):
+        raise ModelError(f"{path}: expected a JSON object")
+    return obj
+
+
+def resolve_dtype(dtype: str | torch.dtype, device: torch.device) -> torch.dtype:
+    """``"auto"`` -> float32 on CPU, bfloat16 on CUDA when supported else float16; names/torch dtypes pass."""
+    if isinstance(dtype, torch.dtype):
+        return dtype
+    key = str(dtype).lower().removeprefix("torch.")
+    if key == "auto":
+        if device.type == "cuda":
+            return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        return torch.float32
+    if key not in _DTYPES:
+        raise ConfigError(f"dtype {dtype!r}: expected one of auto, {', '.join(sorted(set(_DTYPES)))}")
+    return _DTYPES[key]

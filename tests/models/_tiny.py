@@ -1,0 +1,248 @@
+"""Tiny randomly initialised models of the real architectures, saved to directories with
+``save_pretrained`` so tests load them through exactly the code path users use.
+
+Nothing here downloads anything; weights are random (seeded), so outputs are garbage but shapes, dtypes,
+control flow, caching and post-processing are the real ones.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+TINY_SAM_SIDE = 256
+"""Input side of the tiny SAM / SAM 2 (real checkpoints: 1024); the code reads it from the config."""
+
+QWEN_SPECIAL_TOKENS = [
+    "<|endoftext|>",
+    "<|im_start|>",
+    "<|im_end|>",
+    "<|vision_start|>",
+    "<|vision_end|>",
+    "<|image_pad|>",
+    "<|video_pad|>",
+]
+"""Qwen2.5-VL's special tokens; in the tiny tokenizer they get ids 0..6 in this order."""
+
+# A Qwen2-VL style chat template (system turn, image placeholder, generation prompt), written for the tests.
+QWEN_CHAT_TEMPLATE = (
+    "{% for message in messages %}"
+    "{% if loop.first and message['role'] != 'system' %}<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n{% endif %}"
+    "<|im_start|>{{ message['role'] }}\n"
+    "{% if message['content'] is string %}{{ message['content'] }}"
+    "{% else %}{% for part in message['content'] %}"
+    "{% if part['type'] == 'image' %}<|vision_start|><|image_pad|><|vision_end|>"
+    "{% elif part['type'] == 'text' %}{{ part['text'] }}{% endif %}"
+    "{% endfor %}{% endif %}<|im_end|>\n"
+    "{% endfor %}"
+    "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
+)
+
+_TOKENIZER_TEXT = [
+    '{"found": true, "bbox_2d": [12, 34, 56, 78], "label": "red mug", "category": "mug"}',
+    '```json\n[{"bbox_2d": [100, 200, 300, 400], "label": "the chair"}]\n```',
+    "You are a helpful assistant. Locate the object the user describes and answer with JSON.",
+    "system user assistant explanation not found none table lamp plant sofa window",
+]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Tiny models are dominated by thread start-up: on a busy 2-core machine one thread is ~100x faster.
+
+    Import this fixture into a test module to apply it there (restored afterwards).
+    """
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+MASK_LOGIT_STD = 4.0
+"""Spread the tiny SAMs' mask logits are rescaled to (random init gives ~1e-5, which makes every
+threshold, stability score and mask trivially degenerate)."""
+IOU_STD = 0.3
+"""Spread of the tiny SAMs' IoU-head outputs (before SAM 2's sigmoid) after rescaling."""
+
+
+@torch.no_grad()
+def _calibrate_sam_heads(model, side: int, *, iou_bias: float) -> None:
+    """Rescale the last layers of the mask decoder's hypernetwork MLPs and IoU head so logits and IoUs
+    have realistic spreads (a deterministic function of the random weights)."""
+    gen = torch.Generator().manual_seed(1234)
+    pixels = torch.randn((1, 3, side, side), generator=gen)
+    points = torch.rand((1, 8, 1, 2), generator=gen) * side
+    iou_raw = []
+    hook = model.mask_decoder.iou_prediction_head.proj_out.register_forward_hook(
+        lambda _m, _i, out: iou_raw.append(out)
+    )
+    out = model(pixel_values=pixels, input_points=points, multimask_output=True)
+    hook.remove()
+    k_mask = MASK_LOGIT_STD / float(out.pred_masks.std())
+    for mlp in model.mask_decoder.output_hypernetworks_mlps:
+        mlp.proj_out.weight.mul_(k_mask)
+        mlp.proj_out.bias.mul_(k_mask)
+    head = model.mask_decoder.iou_prediction_head.proj_out
+    head.weight.mul_(IOU_STD / float(iou_raw[0].std()))
+    head.bias.fill_(iou_bias)
+
+
+def _sam_prompt_and_decoder(side: int) -> dict:
+    """Prompt encoder and mask decoder configs shared by the tiny SAM and SAM 2."""
+    return dict(
+        prompt_encoder_config=dict(hidden_size=32, image_size=side, patch_size=16, mask_input_channels=8),
+        mask_decoder_config=dict(
+            hidden_size=32, mlp_dim=64, num_hidden_layers=2, num_attention_heads=2, iou_head_hidden_dim=32
+        ),
+    )
+
+
+def save_tiny_sam(path: Path, *, seed: int = 0, side: int = TINY_SAM_SIDE) -> Path:
+    """A tiny ``SamModel`` (ViT with 2 layers, hidden 32) saved to ``path``."""
+    from transformers import SamConfig, SamModel
+
+    torch.manual_seed(seed)
+    cfg = SamConfig(
+        vision_config=dict(
+            hidden_size=32,
+            output_channels=32,
+            num_hidden_layers=2,
+            num_attention_heads=2,
+            image_size=side,
+            patch_size=16,
+            window_size=4,
+            global_attn_indexes=[1],
+            num_pos_feats=16,
+            mlp_dim=64,
+        ),
+        **_sam_prompt_and_decoder(side),
+    )
+    model = SamModel(cfg).eval()
+    _calibrate_sam_heads(model, side, iou_bias=0.6)
+    model.save_pretrained(path)
+    return path
+
+
+def save_tiny_sam2(path: Path, *, seed: int = 0, side: int = TINY_SAM_SIDE) -> Path:
+    """A tiny ``Sam2Model`` (Hiera with 5 blocks, FPN hidden 32) saved to ``path``."""
+    from transformers import Sam2Config, Sam2Model
+
+    torch.manual_seed(seed)
+    s4, s8, s16 = side // 4, side // 8, side // 16
+    cfg = Sam2Config(
+        vision_config=dict(
+            backbone_config=dict(
+                model_type="sam2_hiera_det_model",
+                hidden_size=16,
+                num_attention_heads=1,
+                image_size=[side, side],
+                blocks_per_stage=[1, 1, 2, 1],
+                embed_dim_per_stage=[16, 32, 64, 128],
+                num_attention_heads_per_stage=[1, 1, 1, 1],
+                window_size_per_stage=[4, 4, 4, 4],
+                global_attention_blocks=[3],
+                window_positional_embedding_background_size=[4, 4],
+            ),
+            backbone_channel_list=[128, 64, 32, 16],
+            backbone_feature_sizes=[[s4, s4], [s8, s8], [s16, s16]],
+            fpn_hidden_size=32,
+        ),
+        **_sam_prompt_and_decoder(side),
+    )
+    model = Sam2Model(cfg).eval()
+    _calibrate_sam_heads(model, side, iou_bias=0.0)
+    model.save_pretrained(path)
+    return path
+
+
+def save_tiny_qwen_tokenizer(path: Path, *, vocab_size: int = 400):
+    """A byte-level BPE trained here on a few sentences, with Qwen's special tokens and a chat template."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    tok = Tokenizer(models.BPE())
+    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tok.decoder = decoders.ByteLevel()
+    trainer = trainers.BpeTrainer(
+        vocab_size=vocab_size,
+        special_tokens=QWEN_SPECIAL_TOKENS,
+        initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+        show_progress=False,
+    )
+    tok.train_from_iterator(_TOKENIZER_TEXT * 4, trainer)
+    hf = PreTrainedTokenizerFast(
+        tokenizer_object=tok,
+        eos_token="<|im_end|>",
+        pad_token="<|endoftext|>",
+        additional_special_tokens=QWEN_SPECIAL_TOKENS[1:],
+    )
+    hf.chat_template = QWEN_CHAT_TEMPLATE
+    hf.save_pretrained(path)
+    return hf
+
+
+def save_tiny_qwen25vl(path: Path, *, seed: int = 0, chat_template: bool = True) -> Path:
+    """A tiny ``Qwen2_5_VLForConditionalGeneration`` (1 text layer, 1 vision block) + tokenizer + image
+    processor config, saved to ``path`` the way a real checkpoint directory looks."""
+    from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
+
+    path.mkdir(parents=True, exist_ok=True)
+    tok = save_tiny_qwen_tokenizer(path)
+    ids = {t: tok.convert_tokens_to_ids(t) for t in QWEN_SPECIAL_TOKENS}
+    torch.manual_seed(seed)
+    cfg = Qwen2_5_VLConfig(
+        text_config=dict(
+            vocab_size=len(tok),
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            num_key_value_heads=1,
+            max_position_embeddings=4096,
+            rope_parameters={"rope_type": "default", "rope_theta": 10000.0, "mrope_section": [2, 3, 3]},
+            bos_token_id=ids["<|endoftext|>"],
+            eos_token_id=ids["<|im_end|>"],
+            pad_token_id=ids["<|endoftext|>"],
+        ),
+        vision_config=dict(
+            depth=1,
+            hidden_size=16,
+            intermediate_size=32,
+            num_heads=2,
+            patch_size=14,
+            spatial_merge_size=2,
+            temporal_patch_size=2,
+            window_size=112,
+            out_hidden_size=32,
+            fullatt_block_indexes=[0],
+        ),
+        image_token_id=ids["<|image_pad|>"],
+        video_token_id=ids["<|video_pad|>"],
+        vision_start_token_id=ids["<|vision_start|>"],
+        vision_end_token_id=ids["<|vision_end|>"],
+    )
+    model = Qwen2_5_VLForConditionalGeneration(cfg).eval()
+    model.generation_config.eos_token_id = ids["<|im_end|>"]
+    model.generation_config.pad_token_id = ids["<|endoftext|>"]
+    model.save_pretrained(path)
+    # What a real checkpoint ships for the image processor (Qwen2.5-VL's values).
+    prep = {
+        "image_processor_type": "Qwen2VLImageProcessor",
+        "image_mean": [0.48145466, 0.4578275, 0.40821073],
+        "image_std": [0.26862954, 0.26130258, 0.27577711],
+        "min_pixels": 3136,
+        "max_pixels": 12845056,
+        "patch_size": 14,
+        "temporal_patch_size": 2,
+        "merge_size": 2,
+    }
+    (path / "preprocessor_config.json").write_text(json.dumps(prep, indent=2))
+    if not chat_template:
+        (path / "chat_template.jinja").unlink(missing_ok=True)
+        tc = json.loads((path / "tokenizer_config.json").read_text())
+        tc.pop("chat_template", None)
+        (path / "tokenizer_config.json").write_text(json.dumps(tc, indent=2))
+    return path
