@@ -24,8 +24,12 @@ QWEN_SPECIAL_TOKENS = [
     "<|vision_end|>",
     "<|image_pad|>",
     "<|video_pad|>",
+    "<|object_ref_start|>",
+    "<|object_ref_end|>",
+    "<|box_start|>",
+    "<|box_end|>",
 ]
-"""Qwen2.5-VL's special tokens; in the tiny tokenizer they get ids 0..6 in this order."""
+"""Qwen2.5-VL's special tokens; in the tiny tokenizer they get ids 0, 1, ... in this order."""
 
 # A Qwen2-VL style chat template (system turn, image placeholder, generation prompt), written for the tests.
 QWEN_CHAT_TEMPLATE = (

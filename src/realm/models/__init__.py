@@ -1,6 +1,9 @@
 """realm.models."""
 
 # Local transformers adapters (SAM / SAM 2 segmenter, automatic masks, Qwen2.5-VL grounder).
+from realm.models._qwen_local import QwenImagePatcher as QwenImagePatcher
+from realm.models._qwen_local import QwenLocalConfig as QwenLocalConfig
+from realm.models._qwen_local import QwenVLGrounder as QwenVLGrounder
 from realm.models._resize import ResizeLongestSide as ResizeLongestSide
 from realm.models._sam import SamBoxSegmenter as SamBoxSegmenter
 from realm.models._sam import SamImageState as SamImageState

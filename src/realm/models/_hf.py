@@ -7,6 +7,7 @@ cache (resolved with ``local_files_only=True``).
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -79,6 +80,37 @@ def read_optional_json(path: Path) -> dict[str, Any]:
     if not isinstance(obj, dict):
         raise ModelError(f"{path}: expected a JSON object")
     return obj
+
+
+def from_pretrained_kwargs(transformers_version: str, dtype: torch.dtype) -> dict[str, Any]:
+    """``from_pretrained`` keywords: never download; ``dtype=`` on transformers >= 4.56, ``torch_dtype=`` before."""
+    parts = [int(p) for p in transformers_version.split(".")[:2] if p.isdigit()]
+    new = len(parts) == 2 and (parts[0] > 4 or (parts[0] == 4 and parts[1] >= 56))
+    return {"local_files_only": True, ("dtype" if new else "torch_dtype"): dtype}
+
+
+def load_local_model(
+    name_or_path: str | Path, supported: Mapping[str, str], *, what: str, dtype: torch.dtype, **kwargs: Any
+) -> tuple[Any, Path, str]:
+    """Load a local checkpoint whose config ``model_type`` is a key of ``supported`` (value: the transformers
+    class name). Returns (model on CPU, model directory, model_type); ModelError naming the directory if the
+    directory, its config, its type or its weights are wrong. ``what`` names the expected kind in messages."""
+    tf = require_transformers()
+    model_dir = resolve_model_dir(name_or_path)
+    model_type = read_model_config(model_dir).get("model_type")
+    if model_type not in supported:
+        raise ModelError(
+            f"{model_dir}: model_type {model_type!r} is not a {what} (supported: {', '.join(supported)})"
+        )
+    cls_name = supported[model_type]
+    cls = getattr(tf, cls_name, None)
+    if cls is None:
+        raise ModelError(f"transformers {tf.__version__} has no {cls_name}; upgrade transformers")
+    try:
+        model = cls.from_pretrained(model_dir, **from_pretrained_kwargs(tf.__version__, dtype), **kwargs)
+    except Exception as e:
+        raise ModelError(f"{model_dir}: could not load {cls_name} ({type(e).__name__}: {e})") from e
+    return model, model_dir, model_type
 
 
 def resolve_dtype(dtype: str | torch.dtype, device: torch.device) -> torch.dtype:

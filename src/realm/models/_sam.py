@@ -19,13 +19,7 @@ import torch
 
 from realm._util import resolve_device
 from realm.errors import ConfigError, ModelError
-from realm.models._hf import (
-    read_model_config,
-    read_optional_json,
-    require_transformers,
-    resolve_dtype,
-    resolve_model_dir,
-)
+from realm.models._hf import load_local_model, read_optional_json, resolve_dtype
 from realm.models._resize import IMAGENET_MEAN, IMAGENET_STD, ResizeLongestSide, check_rgb_image
 from realm.models._types import BoxMask, BoxXYXY
 
@@ -68,13 +62,6 @@ class SamImageState:
     """SAM: (1, C, h, w) image embedding; SAM 2: the feature pyramid, coarsest level last."""
 
 
-def _from_pretrained_kwargs(transformers_version: str, dtype: torch.dtype) -> dict:
-    """``dtype=`` on transformers >= 4.56 (and 5.x), ``torch_dtype=`` before; never download."""
-    parts = [int(p) for p in transformers_version.split(".")[:2] if p.isdigit()]
-    new = len(parts) == 2 and (parts[0] > 4 or (parts[0] == 4 and parts[1] >= 56))
-    return {"local_files_only": True, ("dtype" if new else "torch_dtype"): dtype}
-
-
 class SamBoxSegmenter:
     """:class:`~realm.models.BoxSegmenter` backed by transformers ``SamModel`` or ``Sam2Model``.
 
@@ -94,25 +81,11 @@ class SamBoxSegmenter:
     ):
         if cache_size < 1:
             raise ConfigError(f"cache_size {cache_size}: must be >= 1")
-        tf = require_transformers()
-        self.model_dir = resolve_model_dir(model_dir)
-        cfg = read_model_config(self.model_dir)
-        model_type = cfg.get("model_type")
-        if model_type not in SAM_MODEL_CLASSES:
-            raise ModelError(
-                f"{self.model_dir}: model_type {model_type!r} is not a SAM model "
-                f"(supported: {', '.join(SAM_MODEL_CLASSES)})"
-            )
-        cls_name = SAM_MODEL_CLASSES[model_type]
-        cls = getattr(tf, cls_name, None)
-        if cls is None:
-            raise ModelError(f"transformers {tf.__version__} has no {cls_name}; upgrade transformers")
         self.device = resolve_device(device)
         self.dtype = resolve_dtype(dtype, self.device)
-        try:
-            model = cls.from_pretrained(self.model_dir, **_from_pretrained_kwargs(tf.__version__, self.dtype))
-        except Exception as e:
-            raise ModelError(f"{self.model_dir}: could not load {cls_name} ({type(e).__name__}: {e})") from e
+        model, self.model_dir, model_type = load_local_model(
+            model_dir, SAM_MODEL_CLASSES, what="SAM model", dtype=self.dtype
+        )
         self.model = model.to(device=self.device, dtype=self.dtype).eval()
         self.model_type: str = model_type
         self.multimask = bool(multimask)
