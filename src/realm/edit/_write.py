@@ -1,0 +1,106 @@
+"""Writing an edit: the edited 3DGS PLY, before/after pictures and an ``edit.json`` record."""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from realm._util import write_bytes_atomic, write_json_atomic
+from realm.edit._optimize import pick_views
+from realm.edit._result import EditResult
+from realm.scene import Cameras, GaussianScene
+
+EDITED_PLY = "edited.ply"
+BEFORE_AFTER_PNG = "before_after.png"
+EDIT_JSON = "edit.json"
+
+
+@dataclass(frozen=True)
+class EditOutputs:
+    """Paths written by :func:`write_edit`."""
+
+    ply: Path
+    """The edited scene, a 3DGS PLY."""
+    before_after: Path | None
+    """PNG grid: one row per view, columns before | after; None when no camera was given."""
+    record: Path
+    """``edit.json``: the edit record plus the output file names."""
+
+
+def render_rows(scene: GaussianScene, cameras: Cameras, **render_kw: Any) -> np.ndarray:
+    """(C, H, W, 3) uint8 renders of ``scene`` (no gradients)."""
+    from realm.render import render
+
+    with torch.no_grad():
+        colors = render(scene, cameras, depth="none", **render_kw).colors
+    return (colors.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+
+
+def before_after_grid(
+    original: GaussianScene, edited: GaussianScene, cameras: Cameras, *, gap: int = 4, **render_kw: Any
+) -> np.ndarray:
+    """(C*H + gaps, 2*W + gap, 3) uint8: per view a row ``before | after`` separated by white gaps."""
+    before = render_rows(original, cameras, **render_kw)
+    after = render_rows(edited, cameras, **render_kw)
+    c, h, w, _ = before.shape
+    grid = np.full((c * h + (c - 1) * gap, 2 * w + gap, 3), 255, np.uint8)
+    for i in range(c):
+        y = i * (h + gap)
+        grid[y : y + h, :w] = before[i]
+        grid[y : y + h, w + gap :] = after[i]
+    return grid
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="PNG", optimize=True)
+    return buf.getvalue()
+
+
+def write_edit(
+    result: EditResult,
+    out_dir: str | Path,
+    *,
+    original: GaussianScene,
+    cameras: Cameras | None,
+    views: int = 3,
+    resolution: int = 256,
+    extra_record: dict[str, Any] | None = None,
+    render_kw: dict[str, Any] | None = None,
+) -> EditOutputs:
+    """Write ``edited.ply`` (readable by ``realm.scene.read_ply``), ``before_after.png`` (``views``
+    evenly spaced cameras, longest side ``resolution`` px) and ``edit.json`` into ``out_dir``.
+
+    Every file is written atomically; ``edit.json`` is written last, so its presence means the output
+    is complete.
+    """
+    from realm.scene import write_ply
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    ply = out / EDITED_PLY
+    write_ply(ply, result.scene.to("cpu"))
+    t_ply = time.perf_counter()
+    png: Path | None = None
+    if cameras is not None and len(cameras) > 0:
+        cams = pick_views(cameras, views, resolution)
+        grid = before_after_grid(original, result.scene, cams, **(render_kw or {}))
+        png = out / BEFORE_AFTER_PNG
+        write_bytes_atomic(png, png_bytes(grid))
+    t_png = time.perf_counter()
+    record = dict(result.record)
+    record.update(extra_record or {})
+    record["outputs"] = {"ply": ply.name, "before_after": png.name if png else None}
+    record["timings_s"] = {**record.get("timings_s", {}), "write_ply": t_ply - t0, "pictures": t_png - t_ply}
+    rec = out / EDIT_JSON
+    write_json_atomic(rec, record)
+    return EditOutputs(ply=ply, before_after=png, record=rec)
