@@ -76,3 +76,16 @@ def write_query_outputs(
         doc.update(extra)
     write_json_atomic(out / "result.json", doc)
     return out
+
+
+def draw_box(image: np.ndarray, box_xyxy, text: str = "") -> np.ndarray:
+    """Draw an XYXY pixel box (and a caption) on an (H, W, 3) uint8 image."""
+    from PIL import Image, ImageDraw
+
+    im = Image.fromarray(image)
+    d = ImageDraw.Draw(im)
+    x0, y0, x1, y1 = (float(v) for v in box_xyxy)
+    d.rectangle([x0, y0, x1 - 1, y1 - 1], outline=(0, 255, 0), width=2)
+    if text:
+        d.text((x0 + 2, max(0.0, y0 - 12)), text, fill=(0, 255, 0))
+    return np.asarray(im)

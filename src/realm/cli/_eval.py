@@ -1,0 +1,81 @@
+"""``realm eval``: run and score every query of a dataset (LERF-Mask protocol)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from realm.agent._config import QueryConfig
+
+
+def eval_cmd(
+    path: Annotated[Path, tyro.conf.Positional],
+    /,
+    *,
+    field: Path,
+    mllm: str = "sim",
+    model: str | None = None,
+    sam: str | None = None,
+    api_key_env: str = "OPENAI_API_KEY",
+    prompts: Path | None = None,
+    kind: Literal["all", "explicit", "implicit"] = "all",
+    out: Path = Path("eval_out"),
+    cfg: QueryConfig = QueryConfig(),
+    device: str = "auto",
+    backend: str = "auto",
+) -> int:
+    """Run every query of the dataset at PATH (LERF-Mask or 3D-OVS layout, or a realm synthetic scene),
+    score the rendered 3D masks on its test views (mIoU, mBIoU) and write eval.md + eval.json.
+
+    Args:
+        path: dataset scene folder (with the 3DGS PLY, cameras, test masks).
+        field: identity field folder.
+        mllm: 'sim[:p=..]' (simulated, synthetic scenes only), an OpenAI-compatible base URL, or 'qwen:DIR'.
+        model: model name for an HTTP grounder.
+        sam: 'sim' or a SAM/SAM2 folder.
+        api_key_env: environment variable holding the API key (never printed).
+        prompts: prompt file (object -> queries); default: the dataset's prompts.json / object_dict.json.
+        kind: which queries to run.
+        out: output folder.
+    """
+    from rich.console import Console
+
+    from realm.agent._session import open_session
+    from realm.eval._datasets import read_dataset
+    from realm.eval._runner import evaluate, write_eval
+
+    con = Console(stderr=True)
+    ds = read_dataset(path, prompts=prompts)
+    s = open_session(
+        path,
+        field,
+        mllm=mllm,
+        model=model,
+        sam=sam,
+        api_key_env=api_key_env,
+        cfg=cfg,
+        device=device,
+        backend=backend,
+    )
+    if s.simulated:
+        con.print(
+            f"[yellow]using SIMULATED 2D models (evaluation tools reading ground truth): {s.grounder.name}, {s.segmenter.name}"
+        )
+    kinds = ("explicit", "implicit") if kind == "all" else (kind,)
+    with con.status("evaluating") as st:
+        run = evaluate(s, ds, kinds=kinds, on_query=lambda k, n, q: st.update(f"query {k + 1}/{n}: {q}"))
+    write_eval(
+        run,
+        out,
+        title=f"realm eval: {Path(path).name}",
+        extra={
+            "models": {"grounder": s.grounder.name, "segmenter": s.segmenter.name, "simulated": s.simulated}
+        },
+    )
+    print(
+        f"mIoU {100 * run.table.miou:.2f}  mBIoU {100 * run.table.mbiou:.2f}  ({len(run.queries)} queries, {len(ds.objects)} objects)"
+    )
+    print(f"wrote {out}/eval.md and eval.json")
+    return 0
