@@ -10,9 +10,41 @@ Conventions (one inside, converted at the edges):
 * Quaternions are (w, x, y, z), not necessarily normalised; scales are stored as natural logs;
   opacities as logits; SH coefficients as (N, K, 3) with K = (degree + 1)^2 in gsplat's real basis,
   ``sh[:, 0]`` being the DC term (colour = 0.5 + C0 * sh0).
+
+I/O: :func:`load_scene` for a scene path; :func:`read_ply` / :func:`write_ply` (3DGS PLY),
+:func:`read_colmap` / :func:`write_colmap` (COLMAP sparse models), :func:`read_transforms` /
+:func:`write_transforms` (instant-ngp / nerfstudio), :func:`read_inria_cameras` /
+:func:`write_inria_cameras` (INRIA ``cameras.json``).
 """
 
 from realm.scene._cameras import Cameras
+from realm.scene._colmap import ColmapCamera, ColmapImage, ColmapModel, read_colmap, write_colmap
 from realm.scene._gaussians import GaussianScene, sh_degree_from_k
+from realm.scene._inria import read_inria_cameras, write_inria_cameras
+from realm.scene._load import LoadedScene, load_scene, match_image_sizes, missing_images
+from realm.scene._ply import read_ply, read_ply_points, write_ply
+from realm.scene._points import PointCloud
+from realm.scene._transforms import read_transforms, write_transforms
 
-__all__ = ["Cameras", "GaussianScene", "sh_degree_from_k"]
+__all__ = [
+    "Cameras",
+    "ColmapCamera",
+    "ColmapImage",
+    "ColmapModel",
+    "GaussianScene",
+    "LoadedScene",
+    "PointCloud",
+    "load_scene",
+    "match_image_sizes",
+    "missing_images",
+    "read_colmap",
+    "read_inria_cameras",
+    "read_ply",
+    "read_ply_points",
+    "read_transforms",
+    "sh_degree_from_k",
+    "write_colmap",
+    "write_inria_cameras",
+    "write_ply",
+    "write_transforms",
+]
