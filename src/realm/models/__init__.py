@@ -1,5 +1,19 @@
 """realm.models."""
 
+# MLLM grounding: box frames, prompt, tolerant reply parser, OpenAI-compatible HTTP backend, spec factory.
+from realm.models._factory import build_grounder as build_grounder
+from realm.models._frames import BoxFrame as BoxFrame
+from realm.models._frames import frame_for_model as frame_for_model
+from realm.models._frames import from_model_frame as from_model_frame
+from realm.models._frames import model_input_size as model_input_size
+from realm.models._frames import smart_resize as smart_resize
+from realm.models._frames import to_model_frame as to_model_frame
+from realm.models._openai import OpenAIGrounder as OpenAIGrounder
+from realm.models._openai import OpenAIGrounderConfig as OpenAIGrounderConfig
+from realm.models._parse import parse_grounding as parse_grounding
+from realm.models._prompt import grounding_response_format as grounding_response_format
+from realm.models._prompt import grounding_system_prompt as grounding_system_prompt
+
 # Local transformers adapters (SAM / SAM 2 segmenter, automatic masks, Qwen2.5-VL grounder).
 from realm.models._qwen_local import QwenImagePatcher as QwenImagePatcher
 from realm.models._qwen_local import QwenLocalConfig as QwenLocalConfig
@@ -15,3 +29,12 @@ from realm.models._sam_amg import box_nms as box_nms
 from realm.models._sam_amg import masks_to_instance_ids as masks_to_instance_ids
 from realm.models._sam_amg import remove_small_regions as remove_small_regions
 from realm.models._sam_amg import sam_instance_masks as sam_instance_masks
+
+# Shared types of every 2D model adapter.
+from realm.models._types import BoxMask as BoxMask
+from realm.models._types import BoxSegmenter as BoxSegmenter
+from realm.models._types import Grounder as Grounder
+from realm.models._types import Grounding as Grounding
+from realm.models._types import InstanceMasks as InstanceMasks
+from realm.models._types import aground_many as aground_many
+from realm.models._types import ground_many as ground_many

@@ -1,0 +1,49 @@
+"""build_grounder: spec strings -> backends (no network needed here; discovery is in test_openai)."""
+
+from __future__ import annotations
+
+import pytest
+
+from realm.errors import ConfigError, RealmError
+from realm.models._factory import build_grounder
+from realm.models._frames import BoxFrame
+from realm.models._openai import OpenAIGrounder
+
+
+def test_url_specs_build_openai_grounders():
+    g = build_grounder("http://127.0.0.1:8000/v1#Qwen/Qwen2.5-VL-7B-Instruct", request_timeout_s=3.0)
+    assert isinstance(g, OpenAIGrounder)
+    assert g.model == "Qwen/Qwen2.5-VL-7B-Instruct" and g.frame is BoxFrame.QWEN25
+    assert str(g.url) == "http://127.0.0.1:8000/v1/chat/completions" and g.config.request_timeout_s == 3.0
+    g = build_grounder("https://api.example.com/v1", model="gpt-4o", api_key_env="MY_KEY", frame="norm1000")
+    assert g.model == "gpt-4o" and g.frame is BoxFrame.NORM1000 and g.config.api_key_env == "MY_KEY"
+    with pytest.raises(ConfigError, match="unexpected keyword argument 'bogus'"):
+        build_grounder("http://127.0.0.1:8000/v1#m", bogus=1)
+
+
+def test_qwen_spec_goes_to_the_local_backend(tmp_path):
+    with pytest.raises(ConfigError, match="needs a model directory"):
+        build_grounder("qwen:")
+    with pytest.raises(ConfigError, match="qwen2.5 frame"):
+        build_grounder(f"qwen:{tmp_path}", frame="gemini")
+    with pytest.raises(RealmError, match=str(tmp_path / "nope")):
+        build_grounder(f"qwen:{tmp_path / 'nope'}", device="cpu")
+
+
+def test_sim_specs_go_to_the_simulation_factory():
+    sim = pytest.importorskip("realm.sim")
+    instances = [{"id": 1, "name": "red mug", "category": "mug", "kind": "object"}]
+    prompts = {"red mug": {"explicit": ["the red mug"], "implicit": ["something to drink coffee from"]}}
+    g = build_grounder("sim:p=0.25,seed=3", instances=instances, prompts=prompts)
+    assert isinstance(g, sim.SimulatedGrounder) and g.p == 0.25 and g.seed == 3
+    assert isinstance(build_grounder("sim", instances=instances, prompts=prompts), sim.SimulatedGrounder)
+    with pytest.raises(ConfigError, match="needs instances= and prompts="):
+        build_grounder("sim:p=0.3")
+    with pytest.raises(ConfigError, match="bogus"):
+        build_grounder("sim:bogus=1", instances=instances, prompts=prompts)
+
+
+@pytest.mark.parametrize("spec", ["", "gpt-4o", "ftp://host/v1", "qwen", "simulated", "openai:gpt-4o"])
+def test_unknown_specs_name_the_spec(spec):
+    with pytest.raises(ConfigError, match=f"unknown grounder spec {spec!r}"):
+        build_grounder(spec)
