@@ -236,6 +236,12 @@ def test_errors_without_view_or_for_unknown_query():
     with pytest.raises(ConfigError):
         SimulatedGrounder(INSTANCES, {"unicorn": {"explicit": ["a unicorn"]}})
     assert g.target_of("THE VASE")["id"] == 8 and g.target_of("nope") is None
+    rec = dataclasses.make_dataclass("Rec", ["id", "name", "category", "kind"])
+    recs = SimulatedGrounder([rec(**r) for r in INSTANCES], PROMPTS, p=0.3, seed=0)
+    v = SimView("rec", GT)
+    assert strip_latency(recs.ground(None, "the red mug", view=v)) == strip_latency(
+        g.ground(None, "the red mug", view=v)
+    )
     one = SimulatedGrounder(INSTANCES, {"vase": {"explicit": "the vase", "implicit": ["for flowers"]}})
     assert one.target_of("for flowers")["id"] == 8 and one.target_of("the vase")["id"] == 8
     assert one.target_of("vase")["id"] == 8 and one.target_of("t") is None  # name alias; no characters

@@ -120,6 +120,15 @@ class SimGrounderConfig:
             raise ConfigError(f"SimGrounderConfig.min_visible_px={self.min_visible_px!r}: must be >= 1")
 
 
+def _as_row(item: Any) -> dict[str, Any]:
+    """An instance-table row as a dict, from a mapping or a dataclass record (``realm.sim._gt.Instance``)."""
+    if isinstance(item, Mapping):
+        return dict(item)
+    if dataclasses.is_dataclass(item) and not isinstance(item, type):
+        return dataclasses.asdict(item)
+    raise ConfigError(f"instance table row {item!r}: expected a dict or a dataclass record")
+
+
 def _fmt_p(p: float) -> str:
     return f"{float(p):g}"
 
@@ -171,7 +180,8 @@ def _malform(text: str, *, kind_u: float, cut_u: float) -> tuple[str, str]:
 class SimulatedGrounder:
     """A SIMULATED grounder: answers from the view's ground truth with seeded, documented errors.
 
-    instances: the scene's instance table, dicts with at least ``id``, ``name``, ``category``, ``kind``.
+    instances: the scene's instance table: dicts (or dataclass records such as ``realm.sim._gt.Instance``)
+    with at least ``id``, ``name``, ``category``, ``kind``.
     prompts: object name -> {"explicit": [texts], "implicit": [texts]}; a query is resolved to its
     object by exact, case/space-insensitive match of any of these texts (instance names of objects with
     prompts are accepted too when unambiguous).
@@ -180,7 +190,7 @@ class SimulatedGrounder:
 
     def __init__(
         self,
-        instances: Sequence[Mapping[str, Any]],
+        instances: Sequence[Mapping[str, Any] | Any],
         prompts: Mapping[str, Mapping[str, Sequence[str]]],
         *,
         p: float = 0.3,
@@ -193,14 +203,15 @@ class SimulatedGrounder:
         self.cfg = cfg
         self.name = f"simulated-grounder(p={_fmt_p(self.p)},seed={self.seed})"
         self._inst: dict[int, dict[str, Any]] = {}
-        for row in instances:
+        for item in instances:
+            row = _as_row(item)
             try:
                 iid = int(row["id"])
             except (KeyError, TypeError, ValueError) as e:
-                raise ConfigError(f"instance table row {dict(row)!r}: needs an integer 'id'") from e
+                raise ConfigError(f"instance table row {row!r}: needs an integer 'id'") from e
             if iid <= 0 or iid in self._inst:
                 raise ConfigError(f"instance table: id {iid} is not positive or appears twice")
-            self._inst[iid] = dict(row)
+            self._inst[iid] = row
         by_name: dict[str, list[int]] = {}
         for iid, row in self._inst.items():
             by_name.setdefault(str(row.get("name", "")), []).append(iid)
