@@ -4,6 +4,7 @@ from realm.agent._config import QueryConfig
 from realm.agent._lmseg import LMSegResult, ground_views, id_under_mask, lmseg
 from realm.agent._oracle import GroundTruthOracle
 from realm.agent._query import QueryEngine, QueryResult
+from realm.agent._session import Session, open_session, run_query
 
 __all__ = [
     "GroundTruthOracle",
@@ -14,4 +15,7 @@ __all__ = [
     "ground_views",
     "id_under_mask",
     "lmseg",
+    "open_session",
+    "run_query",
+    "Session",
 ]

@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from realm._util import resolve_device
 from realm.agent._config import QueryConfig
@@ -35,19 +32,21 @@ class Session:
     test_cameras: Any = None
 
 
-def read_ground_truth(root: Path) -> tuple[list[dict], dict, np.ndarray]:
+def read_ground_truth(root: Path):
     """(instances, prompts, per-Gaussian ids) of a synthetic scene; ConfigError when absent."""
-    need = [root / "instances.json", root / "prompts.json", root / "gaussian_ids.npy"]
-    missing = [p.name for p in need if not p.is_file()]
+    from realm.sim import load_ground_truth
+
+    missing = [
+        n
+        for n in ("instances.json", "prompts.json", "gaussian_ids.npy", "split.json")
+        if not (root / n).is_file()
+    ]
     if missing:
         raise ConfigError(
             f"simulated models need a synthetic scene's ground truth, and {root} lacks {', '.join(missing)}"
         )
-    inst = json.loads(need[0].read_text())
-    if isinstance(inst, dict):
-        inst = inst.get("instances", inst)
-    prompts = json.loads(need[1].read_text())
-    return inst, prompts, np.load(need[2])
+    gt = load_ground_truth(root)
+    return gt.instances, gt.prompts, gt.gaussian_ids
 
 
 def open_session(
@@ -100,3 +99,31 @@ def open_session(
         segmenter = SamBoxSegmenter(sam, device=str(dev))
     engine = QueryEngine(scene, field, train, cfg=cfg, backend=backend, oracle=oracle)
     return Session(engine, grounder, segmenter, root, simulated, test)
+
+
+def run_query(
+    scene_path: str | Path,
+    query: str,
+    *,
+    field: str | Path,
+    mllm: str = "sim",
+    model: str | None = None,
+    sam: str | None = None,
+    api_key_env: str = "OPENAI_API_KEY",
+    cfg: QueryConfig = QueryConfig(),
+    device: str = "auto",
+    backend: str = "auto",
+):
+    """One-shot: open the scene, field and models, run ``query``, return the :class:`QueryResult`."""
+    s = open_session(
+        scene_path,
+        field,
+        mllm=mllm,
+        model=model,
+        sam=sam,
+        api_key_env=api_key_env,
+        cfg=cfg,
+        device=device,
+        backend=backend,
+    )
+    return s.engine.run(query, s.grounder, s.segmenter)
