@@ -314,6 +314,22 @@ def test_segmenter_default_noise_keeps_masks_close_and_scores_them():
     assert np.mean(np.array(ious) == 1.0) > 0.1  # radius 0 (or leak-free dilation into nothing) happens
 
 
+def test_segmenter_boundary_radius_is_capped_for_small_masks():
+    seg = SimulatedSegmenter(seed=0, cfg=SimSegmenterConfig(leak_rate=0.0))  # max 2 px, frac 0.1
+    cup = tuple(bbox(GT, 7))  # 4x4: round(0.1 * 4) = 0 px
+    mug = tuple(bbox(GT, 3))  # 20x20: round(0.1 * 20) = 2 px
+    cup_ious = {
+        iou(seg.segment(None, cup, image_key=f"c{k}", view=SimView("v", GT)).mask, GT == 7) for k in range(50)
+    }
+    mug_ious = {
+        round(iou(seg.segment(None, mug, image_key=f"m{k}", view=SimView("v", GT)).mask, GT == 3), 4)
+        for k in range(200)
+    }
+    assert cup_ious == {1.0}
+    # radius -2, -1, 0 inside a tight box (dilation is clipped by it): 16x16, 18x18 and 20x20 of 20x20
+    assert mug_ious == {0.64, 0.81, 1.0}
+
+
 def _box_mask(b) -> np.ndarray:
     m = np.zeros((H, W), bool)
     x0, y0, x1, y1 = (int(v) for v in (np.floor(b[0]), np.floor(b[1]), np.ceil(b[2]), np.ceil(b[3])))

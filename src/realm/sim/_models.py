@@ -392,7 +392,10 @@ class SimSegmenterConfig:
     IoU with the box rectangle (robust for thin objects on large backgrounds); "majority" = the instance
     with the most pixels inside the box."""
     max_boundary_px: int = 2
-    """The mask is eroded/dilated by a uniform random integer radius in [-max, max] pixels per call."""
+    """The mask is eroded/dilated by a uniform random integer radius in [-r, r] pixels per call, with
+    r = min(max_boundary_px, round(max_boundary_frac * sqrt(clean mask area)))."""
+    max_boundary_frac: float = 0.1
+    """Caps the radius for small masks (a 10x10 px object gets at most 1 px, 20x20 and larger 2 px)."""
     leak_rate: float = 0.05
     """Probability that the mask leaks into a touching instance (adds its pixels inside the box)."""
 
@@ -402,6 +405,10 @@ class SimSegmenterConfig:
             raise ConfigError(f"SimSegmenterConfig.pick={self.pick!r}: must be 'iou' or 'majority'")
         if self.max_boundary_px < 0:
             raise ConfigError(f"SimSegmenterConfig.max_boundary_px={self.max_boundary_px!r}: must be >= 0")
+        if self.max_boundary_frac < 0:
+            raise ConfigError(
+                f"SimSegmenterConfig.max_boundary_frac={self.max_boundary_frac!r}: must be >= 0"
+            )
 
 
 class SimulatedSegmenter:
@@ -439,8 +446,7 @@ class SimulatedSegmenter:
         if len(box) != 4:
             raise ConfigError(f"box {box_xyxy!r}: expected 4 numbers (x0, y0, x1, y1)")
         g = seeded_rng(self.seed, "segmenter", key, ",".join(f"{v:.3f}" for v in box))
-        u_leak, u_pick = g.random(2)
-        radius = int(g.integers(-cfg.max_boundary_px, cfg.max_boundary_px + 1))
+        u_leak, u_pick, u_radius = g.random(3)
 
         x0, x1 = (
             int(np.clip(np.floor(min(box[0], box[2])), 0, W)),
@@ -470,6 +476,10 @@ class SimulatedSegmenter:
             chosen = int(np.argmax(iou))
         clean = crop == chosen
         m = clean.copy()
+        r_max = min(cfg.max_boundary_px, int(np.floor(cfg.max_boundary_frac * np.sqrt(clean.sum()) + 0.5)))
+        radius = (
+            min(int(np.floor(u_radius * (2 * r_max + 1))), 2 * r_max) - r_max
+        )  # uniform in [-r_max, r_max]
         if u_leak < cfg.leak_rate:
             ring = ndimage.binary_dilation(clean, structure=disc(1)) & ~clean
             touching = np.bincount(crop[ring], minlength=n)
