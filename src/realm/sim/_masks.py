@@ -118,15 +118,6 @@ def _find(parent: dict[int, int], x: int) -> int:
     return x
 
 
-def _slices_of(seg: np.ndarray) -> dict[int, tuple[slice, slice]]:
-    """Bounding slices of every non-zero value (keys may be negative) of a (H, W) integer map."""
-    uniq, inv = np.unique(seg, return_inverse=True)
-    lab = inv.reshape(seg.shape) + 1
-    lab[seg == 0] = 0
-    objs = ndimage.find_objects(lab)
-    return {int(u): objs[i] for i, u in enumerate(uniq) if u != 0 and objs[i] is not None}
-
-
 def disc(r: int) -> np.ndarray:
     """(2r+1, 2r+1) bool Euclidean disc structuring element of radius ``r`` pixels."""
     yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
@@ -144,12 +135,22 @@ def simulate_instance_masks_with_log(
         )
     H, W = gt_ids.shape
     g = seeded_rng(seed, "instance-masks", view_key)
-    present = [int(i) for i in np.unique(gt_ids) if i > 0]
+    gt = np.where(gt_ids > 0, gt_ids, 0).astype(np.int64)
+    K = int(gt.max(initial=0))
+    present = np.flatnonzero(np.bincount(gt.ravel(), minlength=K + 1)[1:]) + 1
+    # Segments are keyed by a signed key: k = smallest GT id of the segment, -k = second half of a split
+    # segment k. In label maps a key is stored non-negative: k, and K + k for -k.
+
+    def enc(key: int) -> int:
+        return key if key > 0 else K - key
+
+    def dec(label: int) -> int:
+        return label if label <= K else K - label
 
     # 1. merge adjacent pairs (one uniform per pair, in sorted order).
-    pairs = adjacent_pairs(gt_ids)
+    pairs = adjacent_pairs(gt)
     u_merge = g.random(len(pairs))
-    parent = {i: i for i in present}
+    parent = {int(i): int(i) for i in present}
     merged = []
     for (a, b), u in zip(pairs, u_merge, strict=True):
         if u < cfg.merge_rate:
@@ -157,16 +158,14 @@ def simulate_instance_masks_with_log(
             ra, rb = _find(parent, a), _find(parent, b)
             if ra != rb:
                 parent[max(ra, rb)] = min(ra, rb)
-    root = {i: _find(parent, i) for i in present}
-    lut = np.zeros(int(gt_ids.max(initial=0)) + 1, np.int64)
-    for i, r in root.items():
-        lut[i] = r
-    seg = lut[np.clip(gt_ids, 0, None)]  # (H, W) segment key = smallest GT id of the merged group
-    seg[gt_ids <= 0] = 0
+    lut = np.zeros(K + 1, np.int64)
+    for i in parent:
+        lut[i] = _find(parent, i)
+    seg = lut[gt]  # (H, W) segment label = smallest GT id of the merged group, 0 = empty
 
     # 2. split large segments along a random line through the centroid.
-    keys = sorted(set(root.values()))
-    areas = np.bincount(seg.ravel(), minlength=max(keys, default=0) + 1)
+    keys = sorted({int(v) for v in lut[present]})
+    areas = np.bincount(seg.ravel(), minlength=K + 1)
     u_split = g.random(len(keys))
     angles = g.uniform(0.0, np.pi, len(keys))
     candidates, split = [], []
@@ -184,24 +183,27 @@ def simulate_instance_masks_with_log(
         side = (xs + 0.5 - (xs + 0.5).mean()) * np.cos(th) + (ys + 0.5 - (ys + 0.5).mean()) * np.sin(th) > 0
         if side.all() or not side.any():
             continue
-        seg[ys[side], xs[side]] = -k  # second half keyed by -k
+        seg[ys[side], xs[side]] = enc(-k)
         split.append(k)
 
     # 3. boundary: erode/dilate every segment.
-    seg_keys = sorted(int(k) for k in np.unique(seg) if k != 0)
+    labels = np.flatnonzero(np.bincount(seg.ravel(), minlength=2 * K + 1)[1:]) + 1
+    seg_keys = sorted(dec(int(e)) for e in labels)
     r_mag = g.integers(cfg.boundary_px_min, cfg.boundary_px_max + 1, len(seg_keys))
     r_sign = np.where(g.random(len(seg_keys)) < 0.5, -1, 1)
     claim_order = g.permutation(len(seg_keys))
     radii = {k: int(m * s) for k, m, s in zip(seg_keys, r_mag, r_sign, strict=True)}
     out = seg.copy()
     pad = cfg.boundary_px_max + 1
+    objs = ndimage.find_objects(seg)
     boxes = {}
-    for k, sl in _slices_of(seg).items():
+    for k in seg_keys:
+        sl = objs[enc(k) - 1]
         boxes[k] = (
-            max(sl[0].start - pad, 0),
-            min(sl[0].stop + pad, H),
-            max(sl[1].start - pad, 0),
-            min(sl[1].stop + pad, W),
+            max(sl[0].start - 2 * pad, 0),
+            min(sl[0].stop + 2 * pad, H),
+            max(sl[1].start - 2 * pad, 0),
+            min(sl[1].stop + 2 * pad, W),
         )
     # Erosion first: a segment loses its rim (the image border does not erode).
     for k in seg_keys:
@@ -209,7 +211,7 @@ def simulate_instance_masks_with_log(
         if r >= 0:
             continue
         y0, y1, x0, x1 = boxes[k]
-        m = seg[y0:y1, x0:x1] == k
+        m = seg[y0:y1, x0:x1] == enc(k)
         kept = ndimage.binary_erosion(m, structure=disc(-r), border_value=1)
         sub = out[y0:y1, x0:x1]
         sub[m & ~kept] = 0
@@ -221,22 +223,20 @@ def simulate_instance_masks_with_log(
         if r <= 0:
             continue
         y0, y1, x0, x1 = boxes[k]
-        m = seg[y0:y1, x0:x1] == k
+        m = seg[y0:y1, x0:x1] == enc(k)
         grown = ndimage.binary_dilation(m, structure=disc(r))
         cl = claimable[y0:y1, x0:x1]
         take = grown & cl
-        out[y0:y1, x0:x1][take] = k
+        out[y0:y1, x0:x1][take] = enc(k)
         cl[take] = False
 
     # 4. drop tiny 4-connected regions.
     dropped = 0
     if cfg.min_region_px > 0:
         for k in seg_keys:
-            y0, y1, x0, x1 = boxes[k]
-            y0, y1 = max(y0 - pad, 0), min(y1 + pad, H)
-            x0, x1 = max(x0 - pad, 0), min(x1 + pad, W)
+            y0, y1, x0, x1 = boxes[k]  # padded by twice the largest radius: holds the grown segment
             sub = out[y0:y1, x0:x1]
-            m = sub == k
+            m = sub == enc(k)
             if not m.any():
                 continue
             lab, n = ndimage.label(m)
@@ -249,12 +249,14 @@ def simulate_instance_masks_with_log(
                 sub[kill] = 0
 
     # 5. shuffle ids: surviving segments -> random permutation of 1..M.
-    alive = sorted(int(k) for k in np.unique(out) if k != 0)
+    alive_labels = np.flatnonzero(np.bincount(out.ravel(), minlength=2 * K + 1)[1:]) + 1
+    alive = sorted(dec(int(e)) for e in alive_labels)
     perm = g.permutation(len(alive)) + 1
     id_of = {k: int(p) for k, p in zip(alive, perm, strict=True)}
-    lut_keys = np.array(sorted([0, *alive]), np.int64)
-    lut_vals = np.array([id_of.get(int(k), 0) for k in lut_keys], np.int32)
-    final = lut_vals[np.searchsorted(lut_keys, out)]
+    final_lut = np.zeros(2 * K + 1, np.int32)
+    for k, p in id_of.items():
+        final_lut[enc(k)] = p
+    final = final_lut[out]
     log = SimMaskLog(
         adjacent_pairs=tuple(pairs),
         merged_pairs=tuple(merged),
