@@ -321,6 +321,13 @@ def test_sam_instance_masks_yields_one_per_view(seg, image):
         present = np.unique(o.ids)
         assert present[0] >= 0 and list(present[present > 0]) == list(range(1, present.max() + 1))
     np.testing.assert_array_equal(out[0].ids, amg.generate_id_map(image))
+    # with the progress bar (inside another live display, as the CLI might be)
+    from rich.progress import Progress
+
+    with Progress() as outer:
+        outer.add_task("outer", total=1)
+        shown = list(sam_instance_masks(views[:1], generator=amg, progress=True))
+    np.testing.assert_array_equal(shown[0].ids, out[0].ids)
 
 
 def test_generator_from_a_model_dir_and_option_errors(tmp_path):

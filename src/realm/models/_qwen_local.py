@@ -228,7 +228,7 @@ class QwenVLGrounder:
         user = grounding_user_prompt(query)
         if self.chat_template is not None:
             messages = [
-                {"role": "system", "content": [{"type": "text", "text": system}]},
+                {"role": "system", "content": system},  # a plain string: every Qwen template accepts it
                 {"role": "user", "content": [{"type": "image"}, {"type": "text", "text": user}]},
             ]
             text = self.tokenizer.apply_chat_template(

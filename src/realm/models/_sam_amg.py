@@ -373,14 +373,23 @@ def sam_instance_masks(
 ) -> Iterator[InstanceMasks]:
     """Mask source: for each ``(view name, (H, W, 3) uint8 image)`` its :class:`InstanceMasks`
     (ids arbitrary per view, ``associated=False``), lazily, with a rich progress bar."""
+    from rich.errors import LiveError
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     if total is None and hasattr(images, "__len__"):
         total = len(images)  # type: ignore[arg-type]
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    with Progress(*columns, disable=not progress, transient=False) as bar:
+    bar = Progress(*columns, disable=not progress)
+    try:
+        bar.start()
+    except LiveError:  # the caller already shows a live display: run without our bar
+        bar = Progress(*columns, disable=True)
+        bar.start()
+    try:
         task = bar.add_task("SAM automatic masks", total=total)
         for name, image in images:
             ids = generator.generate_id_map(image, order=order, min_visible_area=min_visible_area)
             yield InstanceMasks(view=name, ids=ids, associated=False)
             bar.advance(task)
+    finally:
+        bar.stop()
