@@ -197,6 +197,14 @@ def test_clear_model_errors(tmp_path, sam_dir):
         SamBoxSegmenter("no-such-org/no-such-sam-model", device="cpu")
 
 
+def test_missing_transformers_is_a_model_error(sam_dir, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "transformers", None)  # makes `import transformers` fail
+    with pytest.raises(ModelError, match="transformers is not installed"):
+        SamBoxSegmenter(sam_dir, device="cpu")
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_segment_matches_cpu(sam_dir):

@@ -31,7 +31,7 @@ def require_transformers() -> ModuleType:
     """Import ``transformers`` or raise a :class:`ModelError` saying how to get it."""
     try:
         import transformers
-    except ImportError as e:  # pragma: no cover - exercised only where transformers is absent
+    except ImportError as e:
         raise ModelError(
             f"transformers is not installed ({e}); install the models extra: pip install 'realm-gs[models]'"
         ) from e
