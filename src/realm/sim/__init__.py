@@ -1,5 +1,8 @@
 """realm.sim."""
 
+from realm.sim._gt import GroundTruth as GroundTruth
+from realm.sim._gt import Instance as Instance
+from realm.sim._gt import load_ground_truth as load_ground_truth
 from realm.sim._masks import SimMaskConfig as SimMaskConfig
 from realm.sim._masks import SimulatedMaskSource as SimulatedMaskSource
 from realm.sim._masks import simulate_instance_masks as simulate_instance_masks
@@ -10,3 +13,9 @@ from realm.sim._models import SimulatedSegmenter as SimulatedSegmenter
 from realm.sim._models import SimView as SimView
 from realm.sim._models import make_simulated_grounder as make_simulated_grounder
 from realm.sim._models import make_simulated_segmenter as make_simulated_segmenter
+from realm.sim._preview import write_contact_sheet as write_contact_sheet
+from realm.sim._scene_gen import PRESETS as PRESETS
+from realm.sim._scene_gen import SynthConfig as SynthConfig
+from realm.sim._scene_gen import SynthScene as SynthScene
+from realm.sim._scene_gen import generate_scene as generate_scene
+from realm.sim._scene_gen import write_scene as write_scene
