@@ -69,3 +69,30 @@ def test_instance_mask(scene):
         instance_mask(scene, 99)
     with pytest.raises(ConfigError):
         instance_mask(scene, 1, attribute="nope")
+
+
+def test_resolve_target_query_mode_calls_the_agent(scene, monkeypatch):
+    import realm.agent
+
+    calls = {}
+    n = len(scene)
+
+    class Result:
+        mask3d = np.arange(n) < 7
+
+    def fake_run_query(scene_path, query, *, field, **kw):
+        calls.update(scene_path=scene_path, query=query, field=field, **kw)
+        return Result()
+
+    monkeypatch.setattr(realm.agent, "run_query", fake_run_query)
+    t = resolve_target("scene_dir", query="the red box", field="f.npz", mllm="sim", scene=scene)
+    assert t.count == 7 and t.source == {
+        "kind": "query",
+        "query": "the red box",
+        "field": "f.npz",
+        "mllm": "sim",
+    }
+    assert calls == {"scene_path": "scene_dir", "query": "the red box", "field": "f.npz", "mllm": "sim"}
+    monkeypatch.setattr(realm.agent, "run_query", lambda *a, **k: {"mask3d": np.zeros(n, bool)})
+    with pytest.raises(ConfigError, match="not found"):
+        resolve_target("scene_dir", query="the unicorn", field="f.npz", scene=scene)

@@ -17,10 +17,12 @@ from realm.edit._appearance import (
     BuiltinRecolourParser,
     ColorTransferConfig,
     MLLMRecolourParser,
+    OpenAIChatAsk,
     RecolourConfig,
     RecolourParser,
     RecolourSpec,
     color_transfer,
+    make_recolour_parser,
     recolour,
 )
 from realm.edit._color import lab_to_srgb, srgb_to_lab
@@ -48,6 +50,7 @@ __all__ = [
     "EditResult",
     "ImageEditor",
     "MLLMRecolourParser",
+    "OpenAIChatAsk",
     "OrientedBox",
     "RecolourConfig",
     "RecolourParser",
@@ -61,6 +64,7 @@ __all__ = [
     "lab_to_srgb",
     "load_asset",
     "load_mask",
+    "make_recolour_parser",
     "optimize_style",
     "oriented_box",
     "recolour",

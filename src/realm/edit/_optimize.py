@@ -126,8 +126,8 @@ class StyleOptConfig:
 
     steps: int = 200
     """Optimisation steps."""
-    lr: float = 0.02
-    """Adam learning rate on the SH coefficients."""
+    lr: float = 0.05
+    """Adam learning rate on the SH coefficients (a DC step of 0.05 moves the colour by ~0.014)."""
     num_views: int = 4
     """How many of the given cameras (evenly spaced) are used."""
     views_per_step: int = 2
@@ -231,7 +231,7 @@ def optimize_style(
             loss = loss_of(views)
             loss.backward()
             opt.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
             bar.update(task, advance=1, description=f"restyling (loss {losses[-1]:.4f})")
     with torch.no_grad():
         final = float(loss_of(np.arange(n_views)))

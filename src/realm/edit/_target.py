@@ -107,6 +107,7 @@ def resolve_target(
     """Exactly one of ``mask`` (a ``mask3d.npy`` path or an array) or ``query`` (a sentence).
 
     Query mode calls ``realm.agent.run_query(scene_path, query, field=field, mllm=mllm, **query_options)``
+    (``mllm`` left to its default when None)
     (imported only here) and takes its ``mask3d`` (the return value itself when it is an array, else its
     ``mask3d`` attribute/key). ``scene`` (already loaded) gives N; otherwise the scene is loaded.
     """
@@ -134,13 +135,18 @@ def resolve_target(
         raise ConfigError(
             "query mode needs realm.agent.run_query, which this installation does not have; pass --mask"
         ) from None
-    out = run_query(scene_path, query, field=field, mllm=mllm, **(query_options or {}))
+    opts = dict(query_options or {})
+    if mllm is not None:
+        opts["mllm"] = mllm
+    out = run_query(scene_path, query, field=field, **opts)
     raw = out
     if not isinstance(out, np.ndarray | Tensor):
         raw = out.get("mask3d") if isinstance(out, dict) else getattr(out, "mask3d", None)
     if raw is None:
         raise ConfigError(f"realm.agent.run_query returned {type(out).__name__} without a mask3d")
     m = validate_mask(raw, n)
+    if not bool(m.any()):
+        raise ConfigError(f"the query {query!r} selected no Gaussian (the object was not found)")
     return Target(m, {"kind": "query", "query": query, "field": str(field), "mllm": _describe(mllm)})
 
 

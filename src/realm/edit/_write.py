@@ -98,7 +98,12 @@ def write_edit(
         write_bytes_atomic(png, png_bytes(grid))
     t_png = time.perf_counter()
     record = dict(result.record)
-    record.update(extra_record or {})
+    for key, value in (extra_record or {}).items():  # dicts (e.g. "inputs") are merged one level deep
+        record[key] = (
+            {**record[key], **value}
+            if isinstance(record.get(key), dict) and isinstance(value, dict)
+            else value
+        )
     record["outputs"] = {"ply": ply.name, "before_after": png.name if png else None}
     record["timings_s"] = {**record.get("timings_s", {}), "write_ply": t_ply - t0, "pictures": t_png - t_ply}
     rec = out / EDIT_JSON
