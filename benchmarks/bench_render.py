@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import sys
 import time
@@ -108,14 +109,16 @@ def bench_scene(n: int) -> tuple[GaussianScene, Cameras, str]:
     return (*got, "garden")
 
 
-def _time_cpu(fn, repeats: int) -> float:
+def _time_cpu(fn, repeats: int) -> tuple[float, float]:
+    """Median wall time and median process CPU time (all threads) of ``fn``."""
     fn()  # warm-up
-    ts = []
+    ts, cs = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+        cs.append(time.process_time() - c0)
+    return statistics.median(ts), statistics.median(cs)
 
 
 def _time_cuda(fn, repeats: int, warmup: int = 5) -> float:
@@ -138,17 +141,26 @@ def _row(rows: list[tuple[str, str, str]], name: str, seconds: float, note: str 
     print(f"  {name:<58} {seconds * 1000:10.1f} ms  {note}", flush=True)
 
 
+def _cpu_row(rows: list[tuple[str, str, str]], name: str, times: tuple[float, float]) -> None:
+    wall, cpu = times
+    _row(rows, name, wall, f"CPU time {cpu * 1000:.0f} ms (all threads)")
+
+
 def cpu_bench(repeats: int) -> list[tuple[str, str, str]]:
     rows: list[tuple[str, str, str]] = []
     scene, cams, src = bench_scene(50_000)
     cams = cams[0].resized_to(320, 240)
-    print(f"CPU ({torch.get_num_threads()} threads), {src} scene, 50k Gaussians, 320x240, SH degree 3")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(
+        f"CPU ({torch.get_num_threads()} torch threads, {os.cpu_count()} cores, load average {load:.1f}), "
+        f"{src} scene, 50k Gaussians, 320x240, SH degree 3"
+    )
 
     def fwd() -> None:
         with torch.no_grad():
             render(scene, cams, backend="torch")
 
-    _row(rows, "torch backend forward (RGB + expected depth)", _time_cpu(fwd, repeats))
+    _cpu_row(rows, "torch backend forward (RGB + expected depth)", _time_cpu(fwd, repeats))
 
     leaves = [scene.means, scene.quats, scene.log_scales, scene.opacity_logits, scene.sh]
     grad_scene = scene.replace(
@@ -167,7 +179,7 @@ def cpu_bench(repeats: int) -> list[tuple[str, str, str]]:
         out = render(grad_scene, cams, features=feats, backend="torch")
         (out.colors.sum() + out.features.sum() + out.depth.sum()).backward()
 
-    _row(rows, "torch backend forward+backward (RGB + depth)", _time_cpu(fwd_bwd, repeats))
+    _cpu_row(rows, "torch backend forward+backward (RGB + depth)", _time_cpu(fwd_bwd, repeats))
     _row(
         rows,
         "torch backend forward+backward (RGB + 16-ch features + depth)",

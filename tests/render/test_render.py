@@ -194,3 +194,29 @@ def test_float64_matches_float32(small) -> None:
     assert b.colors.dtype == torch.float64
     assert_close(a.colors.double(), b.colors, atol=2e-4, rtol=1e-3)
     assert np.isfinite(b.depth.numpy()).all()
+
+
+def test_cpu_thread_scope_restores_setting_and_keeps_results(small) -> None:
+    from realm.render import RasterConfig
+
+    scene, cams = small
+    old = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        means = scene.means.clone().requires_grad_()
+        out = render(scene.replace(means=means), cams, backend="torch", raster=RasterConfig(cpu_threads=1))
+        assert torch.get_num_threads() == 2
+        out.colors.sum().backward()
+        assert torch.get_num_threads() == 2
+        means2 = scene.means.clone().requires_grad_()
+        ref = render(
+            scene.replace(means=means2),
+            cams,
+            backend="torch",
+            raster=RasterConfig(cpu_threads=None, segment=5),
+        )
+        ref.colors.sum().backward()
+        assert_close(out.colors, ref.colors, atol=1e-6, rtol=1e-5)
+        assert_close(means.grad, means2.grad, atol=1e-4, rtol=1e-4)
+    finally:
+        torch.set_num_threads(old)

@@ -18,11 +18,13 @@ Helpers for other modules:
 from realm.render._api import RenderOutput, available_backends, common_size, project_means, render
 from realm.render._colormap import colorize_depth, colorize_features, colorize_ids
 from realm.render._maps import render_id_map
-from realm.render._projection import Projection, project_gaussians
+from realm.render._projection import Projection, project_gaussians, quat_to_rotmat
+from realm.render._rasterize import RasterConfig
 from realm.render._sh import eval_sh, sh_to_rgb
 
 __all__ = [
     "Projection",
+    "RasterConfig",
     "RenderOutput",
     "available_backends",
     "colorize_depth",
@@ -32,6 +34,7 @@ __all__ = [
     "eval_sh",
     "project_gaussians",
     "project_means",
+    "quat_to_rotmat",
     "render",
     "render_id_map",
     "sh_to_rgb",

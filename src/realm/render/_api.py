@@ -17,6 +17,7 @@ from torch import Tensor
 
 from realm.errors import ConfigError, DeviceError
 from realm.render._projection import project_points
+from realm.render._rasterize import RasterConfig
 from realm.scene import Cameras, GaussianScene
 
 DepthMode = Literal["expected", "accumulated", "none"]
@@ -118,6 +119,7 @@ def render(
     backend: str = "auto",
     eps2d: float = 0.3,
     antialiased: bool = False,
+    raster: RasterConfig | None = None,
 ) -> RenderOutput:
     """Render ``scene`` from ``cameras`` (all of one size), differentiably w.r.t. every Gaussian
     parameter and ``features`` (N, D).
@@ -136,6 +138,8 @@ def render(
         backend: "auto", "torch" or "gsplat" (see :func:`available_backends`).
         eps2d: low-pass variance in pixels^2 added to every 2D covariance (gsplat's 0.3).
         antialiased: gsplat's ``rasterize_mode="antialiased"`` opacity compensation.
+        raster: speed/memory knobs of the torch backend (tile size, segment, CPU threads); results
+            do not depend on them. Ignored by gsplat.
     """
     width, height = common_size(cameras)
     device = scene.device
@@ -177,7 +181,7 @@ def render(
     else:
         from realm.render._torch_backend import render_torch
 
-        maps, alpha, meta = render_torch(scene, viewmats, Ks, width, height, **kwargs)
+        maps, alpha, meta = render_torch(scene, viewmats, Ks, width, height, raster=raster, **kwargs)
     # channel layout shared by the backends: [RGB (3)] [features (D)] [depth (1)]
     i = 0
     colors = feats = dep = None

@@ -22,10 +22,13 @@ bounded by one segment whatever the scene size.
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from realm.render._projection import ALPHA_THRESHOLD
@@ -36,6 +39,9 @@ MAX_ALPHA = 0.999
 T_TERMINATE = 1e-4
 """A pixel stops compositing before the Gaussian that would bring its transmittance to <= this."""
 
+LOG_FLOOR = -30.0
+"""log(opacity * exp(-sigma)) is floored here before exp (far below log(1/255); avoids denormals)."""
+
 
 @dataclass(frozen=True)
 class RasterConfig:
@@ -43,10 +49,15 @@ class RasterConfig:
 
     tile_size: int = 16
     """Tile side in pixels (gsplat's default)."""
-    segment: int = 32
+    segment: int = 16
     """Gaussians per tile processed in one vectorised step (smaller: finer early termination)."""
     chunk_elements: int = 1 << 21
     """Upper bound on tiles x segment x pixels per step (bounds the working memory)."""
+    cpu_threads: int | None = 1
+    """torch intra-op threads while compositing on the CPU (None: leave torch's setting). The work is
+    many medium-sized operations; on a busy machine (load above the core count, e.g. tests run in
+    parallel) several threads make it 5-10x *slower*, because every operation waits for a
+    descheduled thread. Raise it on an idle many-core machine."""
 
 
 @dataclass(frozen=True)
@@ -58,14 +69,12 @@ class TileBins:
             sorted front to back.
         tile_starts: (C * TH * TW,) int64 offset of each tile's group in ``flat_ids``.
         tile_counts: (C * TH * TW,) int64 group sizes.
-        order: (K,) int64 non-empty tiles sorted by decreasing count.
         tiles_w, tiles_h: tiles per row / column.
     """
 
     flat_ids: Tensor
     tile_starts: Tensor
     tile_counts: Tensor
-    order: Tensor
     tiles_w: int
     tiles_h: int
 
@@ -108,121 +117,144 @@ def bin_gaussians(
     flat_ids = ids[gi[perm]]
     tile_counts = torch.bincount(tile_sorted, minlength=c * th * tw)
     tile_starts = torch.cumsum(tile_counts, 0) - tile_counts
-    nonempty = torch.nonzero(tile_counts).squeeze(1)
-    order = nonempty[torch.sort(tile_counts[nonempty], descending=True, stable=True).indices]
-    return TileBins(flat_ids, tile_starts, tile_counts, order, tw, th)
+    return TileBins(flat_ids, tile_starts, tile_counts, tw, th)
 
 
-@dataclass(frozen=True)
-class _Chunk:
-    tiles: Tensor  # (B,) global tile ids
-    ids: Tensor  # (B, L) flat Gaussian ids (0 where padded)
-    valid: Tensor  # (B, L) bool
-    seg: int
+class _Walker:
+    """Walks every tile's list front to back, S Gaussians at a time, in batches of tiles.
+
+    Step k processes list positions [k S, (k + 1) S) of every tile that still has Gaussians there and
+    a pixel not yet done; finished tiles drop out, so work follows the real per-tile lengths.
+    """
+
+    def __init__(self, bins: TileBins, cfg: RasterConfig, dtype: torch.dtype):
+        self.bins, self.cfg = bins, cfg
+        ts = cfg.tile_size
+        self.pix = ts * ts
+        self.seg = cfg.segment
+        self.batch = max(1, cfg.chunk_elements // (self.seg * self.pix))
+        dev = bins.flat_ids.device
+        ar = torch.arange(ts, device=dev, dtype=dtype) + 0.5
+        oy, ox = torch.meshgrid(ar, ar, indexing="ij")
+        self.off_x, self.off_y = ox.reshape(-1), oy.reshape(-1)  # pixel centres inside a tile (P,)
+        self.ar_pix = ar  # (ts,) pixel-centre offsets of a tile's columns / rows
+        self.ar_seg = torch.arange(self.seg, device=dev)
+        self.dtype = dtype
+
+    def batches(self, active: Tensor, s0: int) -> list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]:
+        """(tiles, ids (B, S), valid (B, S), x (B, ts), y (B, ts)) for each batch of ``active`` tiles;
+        x / y are the pixel-centre coordinates of the tile's columns / rows."""
+        b, ts = self.bins, self.cfg.tile_size
+        out = []
+        for tiles in active.split(self.batch):
+            pos = s0 + self.ar_seg
+            valid = pos[None, :] < b.tile_counts[tiles][:, None]
+            idx = torch.where(valid, b.tile_starts[tiles][:, None] + pos[None, :], 0)
+            ids = b.flat_ids[idx] if b.flat_ids.numel() else idx
+            local = tiles % (b.tiles_w * b.tiles_h)
+            x0 = (local % b.tiles_w).to(self.dtype) * ts
+            y0 = torch.div(local, b.tiles_w, rounding_mode="floor").to(self.dtype) * ts
+            out.append((tiles, ids, valid, x0[:, None] + self.ar_pix, y0[:, None] + self.ar_pix))
+        return out
+
+    def next_active(self, active: Tensor, s0: int, t_run: Tensor) -> Tensor:
+        """Tiles with list entries beyond ``s0 + S`` and at least one pixel still compositing."""
+        more = self.bins.tile_counts[active] > s0 + self.seg
+        live = (t_run[active] > T_TERMINATE).any(dim=1)
+        return active[more & live]
 
 
-def _chunks(bins: TileBins, cfg: RasterConfig) -> list[_Chunk]:
-    pix = cfg.tile_size * cfg.tile_size
-    order = bins.order
-    counts = bins.tile_counts[order].tolist()
-    out: list[_Chunk] = []
-    i = 0
-    device = bins.flat_ids.device
-    while i < len(counts):
-        length = counts[i]
-        seg = min(cfg.segment, length)
-        b = max(1, cfg.chunk_elements // (seg * pix))
-        tiles = order[i : i + b]
-        lens = bins.tile_counts[tiles]
-        ar = torch.arange(length, device=device)
-        valid = ar[None, :] < lens[:, None]
-        idx = (bins.tile_starts[tiles][:, None] + ar[None, :]).clamp_max(bins.flat_ids.numel() - 1)
-        ids = torch.where(valid, bins.flat_ids[idx], torch.zeros_like(idx))
-        out.append(_Chunk(tiles, ids, valid, seg))
-        i += b
-    return out
-
-
-def _pixel_grid(bins: TileBins, tiles: Tensor, tile_size: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
-    """Pixel centres (B, P) x and y of the given global tile ids."""
-    local = tiles % (bins.tiles_w * bins.tiles_h)
-    ty, tx = local // bins.tiles_w, local % bins.tiles_w
-    ar = torch.arange(tile_size, device=tiles.device, dtype=dtype) + 0.5
-    py, px = torch.meshgrid(ar, ar, indexing="ij")  # (ts, ts)
-    x = tx.to(dtype)[:, None] * tile_size + px.reshape(1, -1)
-    y = ty.to(dtype)[:, None] * tile_size + py.reshape(1, -1)
-    return x, y
-
-
-def _segment_alpha(
+def _segment(
     means2d: Tensor,
     conics: Tensor,
     opacities: Tensor,
     ids: Tensor,
     valid: Tensor,
-    px: Tensor,
-    py: Tensor,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Alphas of one segment. ids/valid (B, S); px/py (B, P). Returns (dx, dy, vis, raw, alpha)
-    each (B, S, P); ``alpha`` is clamped and zeroed where skipped."""
+    xs: Tensor,
+    ys: Tensor,
+    t_run: Tensor,
+) -> dict[str, Tensor]:
+    """One segment of B tiles x S Gaussians x P pixels, in (B, S, P) layout.
+
+    ``xs`` / ``ys`` (B, ts) are the pixel-centre coordinates of each tile's columns / rows; P = ts^2
+    pixels in row-major order. The quadratic form is separable over the tile grid:
+    -sigma = -(a/2) dx^2 - (c/2) dy^2 - b dy dx with dx depending on the column only and dy on the
+    row only, so it costs two full-size operations.
+
+    Contributions with sigma < 0 are not tested for: conics are positive definite (the 2D covariance
+    includes the eps2d blur and Gaussians with det <= 0 are culled), so sigma >= 0 up to rounding.
+
+    Returns ``alpha`` (clamped; 0 where skipped), ``one_minus`` (1 - alpha), ``t_in``
+    (transmittance in front of each Gaussian, counting every earlier non-skipped one), ``next_t``
+    (after it), ``alive`` (float 1/0: the pixel is still compositing), ``w`` (blend weight; 0 where
+    skipped or the pixel is done), plus the gathered means ``m``, opacities ``o`` and conics ``con``."""
     m = means2d[ids]  # (B, S, 2)
     con = conics[ids]  # (B, S, 3)
-    o = opacities[ids]  # (B, S)
-    dx = m[..., 0, None] - px[:, None, :]
-    dy = m[..., 1, None] - py[:, None, :]
+    o = opacities[ids] * valid  # (B, S); padded slots get opacity 0 and are skipped
+    dx = m[..., 0, None] - xs[:, None, :]  # (B, S, ts) over columns
+    dy = m[..., 1, None] - ys[:, None, :]  # (B, S, ts) over rows
     a, b, c = con[..., 0, None], con[..., 1, None], con[..., 2, None]
-    sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy
-    vis = torch.exp(-sigma)
-    raw = o[..., None] * vis
-    alpha = torch.clamp_max(raw, MAX_ALPHA)
-    keep = (sigma >= 0) & (alpha >= ALPHA_THRESHOLD) & valid[..., None]
-    alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
-    return dx, dy, vis, raw, alpha
+    col_term = (-0.5 * a) * dx * dx  # (B, S, ts)
+    row_term = (-0.5 * c) * dy * dy + torch.log(o)[..., None]  # log opacity folded in (-inf if padded)
+    bsz, seg, ts = dx.shape
+    log_raw = (row_term[..., :, None] + col_term[..., None, :]).addcmul_(
+        (-b * dy)[..., :, None], dx[..., None, :]
+    )
+    # floor the exponent: anything below is skipped anyway (alpha < 1/255), and exp() of very negative
+    # numbers returns denormals, which are ~10x slower to compute with on CPUs
+    raw = torch.exp(log_raw.clamp_min_(LOG_FLOOR).reshape(bsz, seg, ts * ts))  # opacity * exp(-sigma)
+    alpha = F.threshold(raw, _below(ALPHA_THRESHOLD, raw.dtype), 0.0).clamp_max_(MAX_ALPHA)
+    one_minus = torch.sub(1.0, alpha)
+    # transmittance, exclusive and inclusive, in one buffer; a Python loop over the S slices is ~3x
+    # faster on CPU than torch.cumprod along a middle dimension
+    prod = torch.empty(bsz, seg + 1, ts * ts, dtype=alpha.dtype, device=alpha.device)
+    prod[:, 0] = t_run
+    for i in range(seg):
+        torch.mul(prod[:, i], one_minus[:, i], out=prod[:, i + 1])
+    t_in, next_t = prod[:, :-1], prod[:, 1:]
+    # early termination, exactly: the running product is monotone, so a pixel is still compositing
+    # at a Gaussian iff the product *including* that Gaussian stays above the threshold (skipped
+    # Gaussians have alpha 0, hence weight 0, whatever ``alive`` says)
+    alive = torch.gt(next_t, T_TERMINATE, out=torch.empty_like(next_t))
+    w = (alpha * t_in).mul_(alive)
+    return dict(
+        alpha=alpha, one_minus=one_minus, t_in=t_in, next_t=next_t, alive=alive, w=w, o=o, con=con, m=m
+    )
 
 
-def _transmittance(alpha: Tensor, t_run: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """alpha (B, S, P), running product t_run (B, P) -> (T before each (B, S, P), next_T, alive)."""
-    one_minus = 1.0 - alpha
-    next_t = t_run[:, None, :] * torch.cumprod(one_minus, dim=1)
-    t_in = torch.cat([t_run[:, None, :], next_t[:, :-1]], dim=1)
-    alive = next_t > T_TERMINATE
-    return t_in, next_t, alive
+def _flush(t: Tensor) -> Tensor:
+    """Running transmittance of finished pixels (<= T_TERMINATE) set to 0: they stay finished and
+    their products never reach slow denormal numbers."""
+    return F.threshold(t, T_TERMINATE, 0.0)
+
+
+def _below(x: float, dtype: torch.dtype) -> float:
+    """The largest ``dtype`` number below ``x`` (so that ``v > _below(x)`` means ``v >= x``)."""
+    t = torch.tensor(x, dtype=dtype)
+    return float(torch.nextafter(t, torch.tensor(-math.inf, dtype=dtype)))
 
 
 def rasterize_forward(
-    means2d: Tensor,
-    conics: Tensor,
-    opacities: Tensor,
-    colors: Tensor,
-    bins: TileBins,
-    chunks: list[_Chunk],
-    cfg: RasterConfig,
+    means2d: Tensor, conics: Tensor, opacities: Tensor, colors: Tensor, bins: TileBins, cfg: RasterConfig
 ) -> tuple[Tensor, Tensor]:
     """Accumulated colours (C*TH*TW, P, D) without background, and final transmittance (.., P)."""
     n_tiles = bins.tile_counts.numel()
-    pix = cfg.tile_size * cfg.tile_size
+    walker = _Walker(bins, cfg, colors.dtype)
     d = colors.shape[-1]
-    dtype = colors.dtype
-    acc = torch.zeros(n_tiles, pix, d, dtype=dtype, device=colors.device)
-    t_final = torch.ones(n_tiles, pix, dtype=dtype, device=colors.device)
-    for ch in chunks:
-        px, py = _pixel_grid(bins, ch.tiles, cfg.tile_size, dtype)
-        t_run = torch.ones_like(px)  # product over every non-skipped (1 - alpha), terminators included
-        t_alive = torch.ones_like(px)  # transmittance after the contributions actually added
-        out = torch.zeros(px.shape[0], pix, d, dtype=dtype, device=colors.device)
-        for s0 in range(0, ch.ids.shape[1], ch.seg):
-            ids, valid = ch.ids[:, s0 : s0 + ch.seg], ch.valid[:, s0 : s0 + ch.seg]
-            _, _, _, _, alpha = _segment_alpha(means2d, conics, opacities, ids, valid, px, py)
-            t_in, next_t, alive = _transmittance(alpha, t_run)
-            w = torch.where(alive, alpha * t_in, torch.zeros_like(alpha))  # (B, S, P)
-            out += torch.bmm(w.transpose(1, 2), colors[ids])
-            t_alive = torch.minimum(t_alive, torch.where(alive, next_t, torch.ones_like(next_t)).amin(dim=1))
-            t_run = next_t[:, -1]
-            if not bool((t_run > T_TERMINATE).any()):
-                break
-        acc[ch.tiles] = out
-        t_final[ch.tiles] = t_alive
-    return acc, t_final
+    # an extra column of ones accumulates the sum of weights = 1 - final transmittance
+    ext = torch.cat([colors, torch.ones_like(colors[:, :1])], dim=1)
+    acc = torch.zeros(n_tiles, walker.pix, d + 1, dtype=colors.dtype, device=colors.device)
+    t_run = torch.ones(n_tiles, walker.pix, dtype=colors.dtype, device=colors.device)
+    active = torch.nonzero(bins.tile_counts).squeeze(1)
+    s0 = 0
+    while active.numel():
+        for tiles, ids, valid, xs, ys in walker.batches(active, s0):
+            r = _segment(means2d, conics, opacities, ids, valid, xs, ys, t_run[tiles])
+            acc[tiles] += torch.bmm(r["w"].transpose(1, 2), ext[ids])
+            t_run[tiles] = _flush(r["next_t"][:, -1])
+        active = walker.next_active(active, s0, t_run)
+        s0 += walker.seg
+    return acc[..., :d], (1.0 - acc[..., d]).clamp_min(0.0)
 
 
 def rasterize_backward(
@@ -231,103 +263,156 @@ def rasterize_backward(
     opacities: Tensor,
     colors: Tensor,
     bins: TileBins,
-    chunks: list[_Chunk],
     cfg: RasterConfig,
     acc: Tensor,
     t_final: Tensor,
-    bg_tiles: Tensor | None,
     g_acc: Tensor,
     g_t: Tensor,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Gradients w.r.t. means2d, conics, opacities, colors (flattened over C * N) given
+    """Gradients w.r.t. means2d, conics, opacities, colors (flattened over C * N) given the
     gradients of ``acc`` (tiles, P, D) and of the final transmittance (tiles, P).
 
-    ``bg_tiles`` (tiles, D) is the background of each tile's image (its effect on the output
-    is folded into ``g_t`` by the caller, so it is unused here and kept for clarity).
+    For a pixel with weights w_i = alpha_i T_i (front to back, only contributions actually added):
+    d acc / d alpha_i = T_i c_i - (sum_{k>i} w_k c_k) / (1 - alpha_i) and
+    d T_final / d alpha_i = -T_final / (1 - alpha_i); the suffix sums are ``total - prefix``.
     """
-    del bg_tiles
-    dtype = colors.dtype
+    walker = _Walker(bins, cfg, colors.dtype)
     v_means = torch.zeros_like(means2d)
     v_conics = torch.zeros_like(conics)
     v_opac = torch.zeros_like(opacities)
     v_colors = torch.zeros_like(colors)
-    ts = cfg.tile_size
-    # pixel offsets from the tile centre; moments basis [1, x, y, x^2, xy, y^2] (P, 6)
-    ar = torch.arange(ts, device=colors.device, dtype=dtype) + 0.5 - 0.5 * ts
-    ly, lx = torch.meshgrid(ar, ar, indexing="ij")
-    lx, ly = lx.reshape(-1), ly.reshape(-1)
+    total = (g_acc * acc).sum(-1)  # (tiles, P): sum_i w_i (g . c_i)
+    tail = g_t * t_final  # dL/dT_final * T_final
+    # moments basis [1, x, y, x^2, xy, y^2] of the pixel offsets from the tile centre (P, 6)
+    half = 0.5 * cfg.tile_size
+    lx, ly = walker.off_x - half, walker.off_y - half
     phi = torch.stack([torch.ones_like(lx), lx, ly, lx * lx, lx * ly, ly * ly], dim=-1)
-    for ch in chunks:
-        g = g_acc[ch.tiles]  # (B, P, D)
-        gt = g_t[ch.tiles]  # (B, P)
-        tf = t_final[ch.tiles]
-        total = (g * acc[ch.tiles]).sum(-1)  # (B, P) = sum_i w_i (g . c_i)
-        tail = gt * tf  # d L / d T_final * T_final
-        if not bool(g.any()) and not bool(gt.any()):
-            continue
-        px, py = _pixel_grid(bins, ch.tiles, ts, dtype)
-        cxt, cyt = px[:, :1] - lx[:1] + 0.0, py[:, :1] - ly[:1] + 0.0  # tile centres (B, 1)
-        t_run = torch.ones_like(px)
-        prefix = torch.zeros_like(px)
-        for s0 in range(0, ch.ids.shape[1], ch.seg):
-            ids, valid = ch.ids[:, s0 : s0 + ch.seg], ch.valid[:, s0 : s0 + ch.seg]
-            _, _, vis, raw, alpha = _segment_alpha(means2d, conics, opacities, ids, valid, px, py)
-            t_in, next_t, alive = _transmittance(alpha, t_run)
-            w = torch.where(alive, alpha * t_in, torch.zeros_like(alpha))  # (B, S, P)
-            col = colors[ids]  # (B, S, D)
-            gc = torch.bmm(col, g.transpose(1, 2))  # (B, S, P): g . c_i
-            pre = prefix[:, None, :] + torch.cumsum(w * gc, dim=1)  # inclusive prefix
-            after = total[:, None, :] - pre  # sum over k > i of w_k (g . c_k)
-            # d out / d alpha_i = T_i c_i - (sum_{k>i} w_k c_k + T_final * dL/dT_final) / (1 - alpha_i)
-            v_alpha = t_in * gc - (after + tail[:, None, :]) / (1.0 - alpha)
-            v_alpha = torch.where(alive & (alpha > 0) & (raw < MAX_ALPHA), v_alpha, torch.zeros_like(v_alpha))
-            v_col = torch.bmm(w, g)  # (B, S, D)
-            v_o = (v_alpha * vis).sum(-1)  # (B, S)
-            v_sigma = -v_alpha * raw  # (B, S, P)
-            mom = torch.matmul(v_sigma, phi)  # (B, S, 6)
-            m = means2d[ids]
-            con = conics[ids]
-            mx, my = m[..., 0] - cxt, m[..., 1] - cyt  # means relative to the tile centre
-            s0_, sx, sy, sxx, sxy, syy = mom.unbind(-1)
-            sdx = mx * s0_ - sx  # sum v_sigma dx
-            sdy = my * s0_ - sy
-            sdxx = mx * mx * s0_ - 2 * mx * sx + sxx
-            sdyy = my * my * s0_ - 2 * my * sy + syy
-            sdxy = mx * my * s0_ - mx * sy - my * sx + sxy
-            a, b, c = con.unbind(-1)
-            v_m = torch.stack([a * sdx + b * sdy, b * sdx + c * sdy], dim=-1)
-            v_c = torch.stack([0.5 * sdxx, sdxy, 0.5 * sdyy], dim=-1)
+    t_run = torch.ones_like(total)
+    prefix = torch.zeros_like(total)
+    has_grad = (g_acc != 0).any(-1).any(-1) | (g_t != 0).any(-1)
+    active = torch.nonzero((bins.tile_counts > 0) & has_grad).squeeze(1)
+    s0 = 0
+    while active.numel():
+        for tiles, ids, valid, xs, ys in walker.batches(active, s0):
+            r = _segment(means2d, conics, opacities, ids, valid, xs, ys, t_run[tiles])
+            g = g_acc[tiles]  # (B, P, D)
+            w, t_in, alpha = r["w"], r["t_in"], r["alpha"]
+            gc = torch.bmm(colors[ids], g.transpose(1, 2))  # (B, S, P): g . c_i
+            pre = w * gc
+            pre[:, 0] += prefix[tiles]
+            for i in range(1, pre.shape[1]):  # inclusive prefix sums (faster than cumsum on CPU)
+                pre[:, i] += pre[:, i - 1]
+            after = total[tiles][:, None, :] - pre  # sum_{k>i} w_k (g . c_k)
+            v_alpha = t_in * gc - (after + tail[tiles][:, None, :]) / r["one_minus"]
+            # d alpha / d opacity = exp(-sigma) = alpha / opacity where the contribution is added and
+            # alpha is not clamped (0 < alpha < MAX_ALPHA)
+            unclamped = F.threshold(alpha.neg(), -MAX_ALPHA, 0.0).neg_()  # alpha, or 0 where clamped
+            o = r["o"]
+            inv_o = torch.where(o > 0, 1.0 / o.clamp_min(1e-30), 0.0)[..., None]
+            u = (v_alpha * unclamped).mul_(r["alive"]).mul_(inv_o)
+            mom = torch.matmul(u, phi)  # (B, S, 6); column 0 is dL/d opacity
+            v_o = mom[..., 0]
+            # d sigma: v_sigma = -opacity * u; moments of v_sigma about the tile centre
+            ms = -o[..., None] * mom
+            s_0, s_x, s_y, s_xx, s_xy, s_yy = ms.unbind(-1)
+            cx = xs[:, :1] + (half - 0.5)  # tile centres (B, 1)
+            cy = ys[:, :1] + (half - 0.5)
+            mx, my = r["m"][..., 0] - cx, r["m"][..., 1] - cy  # means relative to the tile centre
+            sdx = mx * s_0 - s_x  # sum_p v_sigma dx, dx = mean - pixel
+            sdy = my * s_0 - s_y
+            sdxx = mx * mx * s_0 - 2.0 * mx * s_x + s_xx
+            sdyy = my * my * s_0 - 2.0 * my * s_y + s_yy
+            sdxy = mx * my * s_0 - mx * s_y - my * s_x + s_xy
+            a, b, c = r["con"].unbind(-1)
             flat = ids.reshape(-1)
-            v_means.index_add_(0, flat, v_m.reshape(-1, 2))
-            v_conics.index_add_(0, flat, v_c.reshape(-1, 3))
-            v_opac.index_add_(0, flat, v_o.reshape(-1))
-            v_colors.index_add_(0, flat, v_col.reshape(-1, v_col.shape[-1]))
-            prefix = pre[:, -1]
-            t_run = next_t[:, -1]
-            if not bool((t_run > T_TERMINATE).any()):
-                break
+            v_means.index_add_(
+                0, flat, torch.stack([a * sdx + b * sdy, b * sdx + c * sdy], -1).reshape(-1, 2)
+            )
+            v_conics.index_add_(0, flat, torch.stack([0.5 * sdxx, sdxy, 0.5 * sdyy], -1).reshape(-1, 3))
+            v_opac.index_add_(0, flat, (v_o * valid).reshape(-1))
+            v_colors.index_add_(0, flat, torch.bmm(w, g).reshape(-1, colors.shape[1]))
+            prefix[tiles] = pre[:, -1]
+            t_run[tiles] = _flush(r["next_t"][:, -1])
+        active = walker.next_active(active, s0, t_run)
+        s0 += walker.seg
     return v_means, v_conics, v_opac, v_colors
+
+
+@contextlib.contextmanager
+def cpu_threads(cfg: RasterConfig, device: torch.device) -> Iterator[None]:
+    """Temporarily use ``cfg.cpu_threads`` torch threads when working on the CPU."""
+    n = cfg.cpu_threads
+    old = torch.get_num_threads()
+    if device.type != "cpu" or n is None or n == old:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+class _ThreadGate(torch.autograd.Function):
+    """Identity on tensors whose *backward* sets torch's thread count: a gate on a subgraph's outputs
+    switches to ``n`` threads when the backward pass enters the subgraph, and a gate on its inputs
+    switches back when the backward pass leaves it (see :func:`thread_scoped`)."""
+
+    @staticmethod
+    def forward(ctx, n: int, *xs: Tensor):  # type: ignore[override]
+        ctx.n = n
+        return tuple(x.view_as(x) for x in xs)
+
+    @staticmethod
+    def backward(ctx, *gs):  # type: ignore[override]
+        torch.set_num_threads(ctx.n)
+        return (None, *gs)
+
+
+def thread_scoped(cfg: RasterConfig, device: torch.device, inputs: list[Tensor], fn):
+    """Run ``fn(*inputs) -> tuple of tensors`` with ``cfg.cpu_threads`` threads on the CPU, forward
+    *and* backward: the backward pass switches to that many threads on entering the subgraph and
+    back to the caller's setting on leaving it."""
+    n, old = cfg.cpu_threads, torch.get_num_threads()
+    if device.type != "cpu" or n is None or n == old:
+        return fn(*inputs)
+    diff = [i for i, x in enumerate(inputs) if x is not None and x.requires_grad]
+    if diff and torch.is_grad_enabled():
+        gated = _ThreadGate.apply(old, *[inputs[i] for i in diff])
+        inputs = list(inputs)
+        for i, x in zip(diff, gated, strict=True):
+            inputs[i] = x
+    with cpu_threads(cfg, device):
+        outs = fn(*inputs)
+    if diff and torch.is_grad_enabled():
+        idx = [i for i, o in enumerate(outs) if isinstance(o, Tensor) and o.requires_grad]
+        gated = _ThreadGate.apply(n, *[outs[i] for i in idx])
+        outs = list(outs)
+        for i, o in zip(idx, gated, strict=True):
+            outs[i] = o
+        outs = tuple(outs)
+    return outs
 
 
 class _RasterizeFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means2d, conics, opacities, colors, bins, chunks, cfg):  # type: ignore[override]
-        acc, t_final = rasterize_forward(means2d, conics, opacities, colors, bins, chunks, cfg)
+    def forward(ctx, means2d, conics, opacities, colors, bins, cfg):  # type: ignore[override]
+        with cpu_threads(cfg, colors.device):
+            acc, t_final = rasterize_forward(means2d, conics, opacities, colors, bins, cfg)
         ctx.save_for_backward(means2d, conics, opacities, colors, acc, t_final)
-        ctx.bins, ctx.chunks, ctx.cfg = bins, chunks, cfg
+        ctx.bins, ctx.cfg = bins, cfg
         return acc, t_final
 
     @staticmethod
     def backward(ctx, g_acc, g_t):  # type: ignore[override]
         means2d, conics, opacities, colors, acc, t_final = ctx.saved_tensors
-        if g_acc is None:
-            g_acc = torch.zeros_like(acc)
-        if g_t is None:
-            g_t = torch.zeros_like(t_final)
-        v = rasterize_backward(
-            means2d, conics, opacities, colors, ctx.bins, ctx.chunks, ctx.cfg, acc, t_final, None, g_acc, g_t
-        )
-        return (*v, None, None, None)
+        g_acc = torch.zeros_like(acc) if g_acc is None else g_acc.contiguous()
+        g_t = torch.zeros_like(t_final) if g_t is None else g_t.contiguous()
+        with cpu_threads(ctx.cfg, colors.device):
+            v = rasterize_backward(
+                means2d, conics, opacities, colors, ctx.bins, ctx.cfg, acc, t_final, g_acc, g_t
+            )
+        return (*v, None, None)
 
 
 def rasterize(
@@ -359,14 +444,12 @@ def rasterize(
     assert opacities.shape == (c, n) and radii.shape == (c, n, 2), (opacities.shape, radii.shape)
     ts = cfg.tile_size
     bins = bin_gaussians(means2d, radii, depths, width, height, ts)
-    chunks = _chunks(bins, cfg)
     acc, t_final = _RasterizeFn.apply(
         means2d.reshape(c * n, 2),
         conics.reshape(c * n, 3),
         opacities.reshape(c * n),
         colors.reshape(c * n, d),
         bins,
-        chunks,
         cfg,
     )
     th, tw = bins.tiles_h, bins.tiles_w

@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from realm.render._projection import project_gaussians
-from realm.render._rasterize import RasterConfig, rasterize
+from realm.render._rasterize import RasterConfig, rasterize, thread_scoped
 from realm.render._sh import sh_to_rgb
 from realm.scene import GaussianScene
 
@@ -67,6 +67,54 @@ def render_torch(
     features (D, if given) and depth (1, if ``depth != "none"``; also when nothing else is asked);
     alpha is (C, H, W, 1).
     """
+    cfg = raster or RasterConfig()
+    names = ("means", "quats", "log_scales", "opacity_logits", "sh")
+
+    def run(means, quats, log_scales, opacity_logits, sh, feats, bg):
+        s = scene.replace(
+            means=means, quats=quats, log_scales=log_scales, opacity_logits=opacity_logits, sh=sh
+        )
+        return _render(
+            s,
+            viewmats,
+            Ks,
+            width,
+            height,
+            features=feats,
+            rgb=rgb,
+            sh_degree=sh_degree,
+            backgrounds=bg,
+            depth=depth,
+            near=near,
+            far=far,
+            eps2d=eps2d,
+            antialiased=antialiased,
+            cfg=cfg,
+        )
+
+    inputs = [getattr(scene, k) for k in names] + [features, backgrounds]
+    img, alpha, meta = thread_scoped(cfg, scene.device, inputs, run)
+    return img, alpha, meta
+
+
+def _render(
+    scene: GaussianScene,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    *,
+    features: Tensor | None,
+    rgb: bool,
+    sh_degree: int,
+    backgrounds: Tensor | None,
+    depth: str,
+    near: float,
+    far: float,
+    eps2d: float,
+    antialiased: bool,
+    cfg: RasterConfig,
+) -> tuple[Tensor, Tensor, dict]:
     c = viewmats.shape[0]
     proj = project_gaussians(
         scene.means,
@@ -111,7 +159,7 @@ def render_torch(
         width,
         height,
         backgrounds=bg,
-        cfg=raster or RasterConfig(),
+        cfg=cfg,
     )
     if depth == "expected":
         img = torch.cat([img[..., :-1], img[..., -1:] / alpha.clamp(min=1e-10)], dim=-1)
