@@ -29,11 +29,28 @@ SH_C0 = 0.28209479177387814
 
 
 def _nn_log_scales(points: np.ndarray, k: int = 3) -> np.ndarray:
-    """log of the mean distance to the k nearest neighbours (the 3DGS initialisation)."""
-    from scipy.spatial import cKDTree
+    """log of the mean distance to the k nearest neighbours (the 3DGS initialisation).
 
+    Without scipy: distances to a random subset of the points, rescaled by the density ratio."""
+    try:
+        from scipy.spatial import cKDTree
+    except ImportError:
+        return _nn_log_scales_torch(points, k)
     dist, _ = cKDTree(points).query(points, k=k + 1)
     return np.log(np.clip(dist[:, 1:].mean(1), 1e-4, None))
+
+
+def _nn_log_scales_torch(points: np.ndarray, k: int, subset: int = 20_000, seed: int = 0) -> np.ndarray:
+    dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    pts = torch.tensor(points, dtype=torch.float32, device=dev)
+    m = min(subset, len(pts))
+    ref = pts[torch.randperm(len(pts), generator=torch.Generator().manual_seed(seed))[:m].to(dev)]
+    out = []
+    for chunk in pts.split(8192):
+        d = torch.cdist(chunk, ref).topk(k + 1, largest=False).values[:, 1:]
+        out.append(d.mean(1))
+    dist = torch.cat(out) * (m / len(pts)) ** (1.0 / 3.0)
+    return np.log(np.clip(dist.cpu().numpy().astype(np.float64), 1e-4, None))
 
 
 def garden_scene(n: int, *, seed: int = 0, sh_degree: int = 3) -> tuple[GaussianScene, Cameras] | None:
@@ -180,7 +197,7 @@ def cpu_bench(repeats: int) -> list[tuple[str, str, str]]:
         (out.colors.sum() + out.features.sum() + out.depth.sum()).backward()
 
     _cpu_row(rows, "torch backend forward+backward (RGB + depth)", _time_cpu(fwd_bwd, repeats))
-    _row(
+    _cpu_row(
         rows,
         "torch backend forward+backward (RGB + 16-ch features + depth)",
         _time_cpu(fwd_bwd_feat, repeats),

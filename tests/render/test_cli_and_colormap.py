@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from _reference import random_cameras
+from _render_ref import random_cameras
 from PIL import Image
 
 from realm.cli import main

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from _reference import random_cameras, random_scene
+from _render_ref import random_cameras, random_scene
 
 from realm.render import available_backends, render
 

@@ -1,5 +1,5 @@
 """CPU parity of the reference backend with gsplat's own pure-PyTorch helpers and with a literal
-per-pixel transcription of gsplat's CUDA compositing kernel (tests/render/_reference.py)."""
+per-pixel transcription of gsplat's CUDA compositing kernel (tests/render/_render_ref.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 
 import pytest
 import torch
-from _reference import random_cameras, random_scene, reference_rasterize
+from _render_ref import random_cameras, random_scene, reference_rasterize
 from torch.testing import assert_close
 
 from realm.render import eval_sh, project_gaussians

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from _reference import random_cameras, random_scene, reference_rasterize
+from _render_ref import random_cameras, random_scene, reference_rasterize
 from torch.testing import assert_close
 
 from realm.errors import ConfigError, DeviceError

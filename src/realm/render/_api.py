@@ -94,6 +94,14 @@ def project_means(scene: GaussianScene, cameras: Cameras) -> tuple[Tensor, Tenso
     )
 
 
+def _camera_tensors(cameras: Cameras, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """(C, 4, 4) world-to-camera and (C, 3, 3) intrinsics on ``device``, in one host-to-device copy."""
+    c = len(cameras)
+    host = np.concatenate([cameras.world_to_cam.reshape(c, 16), cameras.K().reshape(c, 9)], axis=1)
+    both = torch.from_numpy(host.astype(np.float32 if dtype == torch.float32 else np.float64)).to(device)
+    return both[:, :16].reshape(c, 4, 4).contiguous(), both[:, 16:].reshape(c, 3, 3).contiguous()
+
+
 def _check_backgrounds(backgrounds: Tensor | None, c: int, like: Tensor) -> Tensor | None:
     if backgrounds is None:
         return None
@@ -161,8 +169,7 @@ def render(
             )
         features = features.to(device=device, dtype=dtype)
     bg = _check_backgrounds(backgrounds, c, scene.means) if rgb else None
-    viewmats = cameras.viewmats(device).to(dtype)
-    Ks = cameras.Ks(device).to(dtype)
+    viewmats, Ks = _camera_tensors(cameras, device, dtype)
     kwargs = dict(
         features=features,
         rgb=rgb,
