@@ -24,7 +24,12 @@ import torch
 from realm.render import render
 from realm.scene import Cameras, GaussianScene
 
-GARDEN = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "garden_sfm" / "test_garden.npz"
+_REPO = Path(__file__).resolve().parents[1]
+_GARDEN_REL = Path("shared") / "data" / "garden_sfm" / "test_garden.npz"
+# the data lives in the repo's sibling shared/ (or in a shared/ inside the checkout, e.g. on a device copy)
+GARDEN = next(
+    (p for p in (_REPO.parent / _GARDEN_REL, _REPO / _GARDEN_REL) if p.exists()), _REPO.parent / _GARDEN_REL
+)
 SH_C0 = 0.28209479177387814
 
 

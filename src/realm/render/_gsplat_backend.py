@@ -20,6 +20,17 @@ def gsplat_importable() -> bool:
     return True
 
 
+def _rasterization(device: torch.device):
+    """``gsplat.rasterization``, imported only for a CUDA device."""
+    if device.type != "cuda":
+        raise DeviceError(f"backend 'gsplat' needs the scene on CUDA, it is on {device}")
+    try:
+        from gsplat import rasterization
+    except Exception as e:  # pragma: no cover - depends on the environment
+        raise DeviceError(f"backend 'gsplat' requested but gsplat cannot be imported: {e}") from e
+    return rasterization
+
+
 def render_gsplat(
     scene: GaussianScene,
     viewmats: Tensor,
@@ -38,12 +49,7 @@ def render_gsplat(
     antialiased: bool,
 ) -> tuple[Tensor, Tensor, dict]:
     """Render with gsplat's CUDA rasterizer; same contract (channel layout) as ``render_torch``."""
-    if scene.device.type != "cuda":
-        raise DeviceError(f"backend 'gsplat' needs the scene on CUDA, it is on {scene.device}")
-    try:
-        from gsplat import rasterization
-    except Exception as e:  # pragma: no cover - depends on the environment
-        raise DeviceError(f"backend 'gsplat' requested but gsplat cannot be imported: {e}") from e
+    rasterization = _rasterization(scene.device)
 
     c = viewmats.shape[0]
     n = scene.num_gaussians
