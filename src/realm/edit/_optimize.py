@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -129,13 +129,19 @@ class StyleOptConfig:
     lr: float = 0.05
     """Adam learning rate on the SH coefficients (a DC step of 0.05 moves the colour by ~0.014)."""
     num_views: int = 4
-    """How many of the given cameras (evenly spaced) are used."""
+    """How many of the given cameras are used."""
+    view_selection: Literal["coverage", "even"] = "coverage"
+    """'coverage': the cameras where the target covers the most pixels; 'even': evenly spaced cameras."""
+    probe_resolution: int = 48
+    """Longest side (pixels) of the low-resolution renders that measure coverage."""
     views_per_step: int = 2
     """Views rendered per step (cycled deterministically)."""
     resolution: int = 128
     """Longest image side (pixels) the views are rendered at."""
     footprint_threshold: float = 0.3
     """A pixel is in the target's footprint when the target's blend weight there exceeds this."""
+    min_footprint_pixels: int = 16
+    """Views where the target's footprint has fewer pixels are dropped."""
     optimize_rest: bool = True
     """Also fit view-dependent SH (degree >= 1); False fits only the DC colour."""
     progress: bool = True
@@ -153,6 +159,29 @@ def pick_views(cameras: Cameras, num_views: int, resolution: int) -> Cameras:
     w0, h0 = int(cams.width[0]), int(cams.height[0])
     s = resolution / max(w0, h0)
     return cams.resized_to(max(1, round(w0 * s)), max(1, round(h0 * s)))
+
+
+def views_covering(
+    scene: GaussianScene,
+    mask: Tensor,
+    cameras: Cameras,
+    k: int,
+    *,
+    probe_resolution: int,
+    batch: int = 8,
+    **render_kw: Any,
+) -> Cameras:
+    """The ``k`` cameras (in their original order) where the target's blend weight sums highest, measured
+    on renders whose longest side is ``probe_resolution`` pixels."""
+    probe = pick_views(cameras, len(cameras), probe_resolution)
+    cover = torch.cat(
+        [
+            target_weight(scene, mask, probe[i : i + batch], **render_kw).sum((1, 2)).cpu()
+            for i in range(0, len(probe), batch)
+        ]
+    )
+    idx = np.sort(torch.argsort(cover, descending=True)[: max(1, k)].numpy())
+    return cameras[idx]
 
 
 def target_weight(scene: GaussianScene, mask: Tensor, cameras: Cameras, **render_kw: Any) -> Tensor:
@@ -182,7 +211,6 @@ def optimize_style(
     t0 = time.perf_counter()
     mask = check_mask(scene, mask)
     kw = dict(render_kw or {})
-    cams = pick_views(cameras, cfg.num_views, cfg.resolution)
     frozen = scene.replace(
         means=scene.means.detach(),
         quats=scene.quats.detach(),
@@ -190,12 +218,22 @@ def optimize_style(
         opacity_logits=scene.opacity_logits.detach(),
         sh=scene.sh.detach(),
     )
+    if cfg.view_selection == "coverage" and len(cameras) > cfg.num_views:
+        cameras = views_covering(
+            frozen, mask, cameras, cfg.num_views, probe_resolution=cfg.probe_resolution, **kw
+        )
+    cams = pick_views(cameras, cfg.num_views, cfg.resolution)
     with torch.no_grad():
         before = render(frozen, cams, depth="none", **kw).colors.clamp(0, 1)  # (C, H, W, 3)
     weight = target_weight(frozen, mask, cams, **kw)
     foot = weight > cfg.footprint_threshold  # (C, H, W)
-    if not bool(foot.any()):
-        raise ConfigError("the target covers no pixel in the chosen views; pick other cameras")
+    seen = (foot.sum((1, 2)) >= cfg.min_footprint_pixels).cpu().numpy()
+    if not seen.any():
+        raise ConfigError(
+            f"the target covers fewer than {cfg.min_footprint_pixels} pixels in every chosen view; pick other cameras"
+        )
+    keep = torch.from_numpy(seen).to(before.device)
+    cams, before, foot = cams[np.flatnonzero(seen)], before[keep], foot[keep]
     goals = []
     for c in range(len(cams)):
         edited = editor.edit(before[c].cpu().numpy(), foot[c].cpu().numpy())
