@@ -71,6 +71,17 @@ def reference_rasterize(
     tile_size: int = 16,
 ) -> tuple[Tensor, Tensor]:
     """(C, H, W, D) images and (C, H, W, 1) alphas, gsplat's kernel semantics, pixel-parallel."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)  # thousands of tiny ops: threads only add waiting on a busy machine
+    try:
+        return _reference(
+            means2d, conics, opacities, colors, radii, depths, width, height, backgrounds, tile_size
+        )
+    finally:
+        torch.set_num_threads(old)
+
+
+def _reference(means2d, conics, opacities, colors, radii, depths, width, height, backgrounds, tile_size):
     c, n, d = colors.shape
     ys, xs = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
     px = xs.reshape(-1).to(colors.dtype) + 0.5

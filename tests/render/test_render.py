@@ -199,7 +199,7 @@ def test_float64_matches_float32(small) -> None:
 def test_cpu_thread_scope_restores_setting_and_keeps_results(small) -> None:
     from realm.render import RasterConfig
 
-    scene, cams = small
+    scene, cams = small[0], small[1][0]
     old = torch.get_num_threads()
     torch.set_num_threads(2)
     try:

@@ -9,15 +9,21 @@ Semantics are those of gsplat's ``rasterize_to_pixels_3dgs_fwd_kernel`` (gsplat 
   *before* adding that Gaussian; ``colour = sum alpha_i T_i c_i + T_final * background``,
   ``alpha_out = 1 - T_final``.
 
-How it is vectorised: Gaussians are binned to 16x16 tiles by their bounding box and depth-sorted per
-tile. Tiles are sorted by list length and processed in chunks (tiles of similar length together,
-padded to a common length); inside a chunk the lists are walked in segments of S Gaussians, each
-segment fully vectorised over (tiles, S, pixels). Transmittance inside a segment is an exclusive
-cumulative product; early termination is emulated exactly by masking: the running product of all
-(1 - alpha) is monotone, so "not yet done" is ``running product > 1e-4``. A chunk stops as soon as
-every pixel in it is done. The backward pass recomputes each segment front to back, using
-``suffix sums = total - prefix sums`` (the total is known from the forward output), so memory stays
-bounded by one segment whatever the scene size.
+How it is vectorised: Gaussians are binned to 16x16 tiles by their bounding box (gsplat's rule) and
+depth-sorted per tile. All tiles' lists are then walked together, front to back, S Gaussians at a
+time ("wavefront"); each step is vectorised over (tiles, S, pixels), in batches bounded by
+``RasterConfig.chunk_elements``. Tiles whose list is exhausted or whose pixels are all done drop out,
+so the work follows the real per-tile lengths and early termination. Within a step the quadratic
+form is separable over the tile's rows and columns, and transmittance is an exclusive running
+product. Early termination is emulated exactly by masking: the running product of every
+non-skipped (1 - alpha) is monotone, so a pixel still composites a Gaussian iff that product,
+including the Gaussian, stays above 1e-4. The backward pass re-walks the lists front to back and
+uses ``suffix sums = total - prefix sums`` (the total is known from the forward output), so memory
+stays bounded by one step whatever the scene size.
+
+Differences from gsplat, all at rounding level: ``alpha_out`` is computed as the sum of the weights
+(equal to 1 - T_final up to float rounding), the quadratic form is evaluated in another order, and
+``sigma < 0`` is not tested (conics are positive definite, so it only arises from rounding).
 """
 
 from __future__ import annotations
