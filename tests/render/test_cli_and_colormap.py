@@ -8,13 +8,14 @@ import numpy as np
 import pytest
 import torch
 from _render_ref import random_cameras
-from PIL import Image
 
 from realm.cli import main
 from realm.errors import ConfigError
 from realm.render import colorize_depth, colorize_features, colorize_ids, render, render_id_map
 from realm.render._colormap import id_palette
 from realm.scene import GaussianScene, write_ply, write_transforms
+
+Image = pytest.importorskip("PIL.Image")
 
 
 def _two_blobs() -> tuple[GaussianScene, torch.Tensor]:
