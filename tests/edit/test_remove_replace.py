@@ -150,7 +150,32 @@ def test_replace_with_another_instance_of_the_scene(scene, target_mask):
     n_keep = int((~target_mask).sum())
     # the original occluder is still there, unchanged, and a stretched copy stands at the target
     assert int((res.scene.attributes["instance_id"][:n_keep] == OCCLUDER).sum()) == int(occ.sum())
+    assert bool((res.scene.attributes["instance_id"][n_keep:] == TARGET).all())  # it takes the target's id
     new_centre = res.scene.means[n_keep:].mean(0)
     assert torch.linalg.norm(new_centre - scene.means[target_mask].mean(0)) < 0.05
     with pytest.raises(ConfigError):
         replace(scene, target_mask, asset_from_mask(scene, occ), no_such_option=1)
+
+
+def test_replace_with_a_ply_asset_rotates_its_normals(scene, target_mask, tmp_path):
+    from realm.edit import load_asset
+    from realm.scene import write_ply
+
+    asset = _asset()
+    normals = torch.nn.functional.normalize(torch.randn(len(asset), 3), dim=1)
+    normals[:5] = 0
+    asset.attributes["normals"] = normals
+    write_ply(tmp_path / "asset.ply", asset)
+    loaded = load_asset(tmp_path / "asset.ply")
+    assert torch.equal(loaded.means, asset.means) and torch.equal(loaded.sh, asset.sh)
+    res = replace(scene, target_mask, loaded)
+    assert_untouched(scene, res)
+    moved = replace(
+        scene.replace(attributes={**scene.attributes, "normals": torch.zeros(len(scene), 3)}),
+        target_mask,
+        loaded,
+    )
+    n_keep = int((~target_mask).sum())
+    rot = torch.tensor(moved.record["fit"]["rotation"], dtype=torch.float32)
+    got = moved.scene.attributes["normals"][n_keep:]
+    assert torch.allclose(got[5:], normals[5:] @ rot.T, atol=1e-5) and bool((got[:5] == 0).all())

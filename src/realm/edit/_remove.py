@@ -17,7 +17,7 @@ from realm.scene import GaussianScene
 class CleanupConfig:
     """Which stray Gaussians around a removed object go with it.
 
-    A stray must lie inside the target's (dilated) convex hull. With per-Gaussian ``labels`` it must
+    A stray must lie inside the convex hull of the target's Gaussian centres (dilated). With per-Gaussian ``labels`` it must
     also belong to no other instance (label equal to the target's main label or ``unlabelled``);
     without labels it must be a floater (faint or tiny).
     """
@@ -40,7 +40,7 @@ def stray_mask(
     scene: GaussianScene, mask: Tensor, *, cfg: CleanupConfig = CleanupConfig(), labels: Tensor | None = None
 ) -> Tensor:
     """(N,) bool: non-target Gaussians that the clean-up would remove (see :class:`CleanupConfig`)."""
-    from scipy.spatial import Delaunay, QhullError
+    from scipy.spatial import ConvexHull, QhullError
 
     mask = check_mask(scene, mask)
     pts = scene.means[mask].detach().cpu().double().numpy()  # (M, 3)
@@ -55,7 +55,7 @@ def stray_mask(
     centroid = core.mean(0)
     hull_pts = centroid + (core - centroid) * (1.0 + cfg.hull_dilation)
     try:
-        tri = Delaunay(hull_pts, qhull_options="QJ")
+        planes = ConvexHull(hull_pts, qhull_options="QJ").equations  # (F, 4): n . x + d <= 0 inside
     except (QhullError, ValueError):
         return out.to(scene.device)
     lo, hi = hull_pts.min(0), hull_pts.max(0)
@@ -63,7 +63,7 @@ def stray_mask(
     cand = np.flatnonzero(~mask.cpu().numpy() & np.all((means >= lo) & (means <= hi), axis=1))
     if len(cand) == 0:
         return out.to(scene.device)
-    inside = cand[tri.find_simplex(means[cand]) >= 0]
+    inside = cand[_inside_hull(means[cand], planes)]
     if labels is not None:
         lab = torch.as_tensor(labels).reshape(len(scene), -1)[:, 0].cpu()
         target_label = int(torch.mode(lab[mask.cpu()]).values)
@@ -76,6 +76,15 @@ def stray_mask(
         inside = inside[(op < cfg.floater_max_opacity) | (smax < cfg.floater_max_scale_frac * diag)]
     out[torch.from_numpy(inside)] = True
     return out.to(scene.device)
+
+
+def _inside_hull(points: np.ndarray, planes: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
+    """(M,) bool: points (M, 3) on the inner side of every hull plane (F, 4)."""
+    out = np.empty(len(points), bool)
+    for i in range(0, len(points), chunk):
+        p = points[i : i + chunk]
+        out[i : i + chunk] = (p @ planes[:, :3].T + planes[:, 3] <= 1e-12).all(1)
+    return out
 
 
 def remove(

@@ -47,6 +47,9 @@ class ReplaceConfig:
     """Extra rotation of the fitted asset about the up axis through its bottom centre (degrees)."""
     sh_mode: Literal["rotate", "dc_only"] = "rotate"
     """'rotate' rotates every SH band with the asset; 'dc_only' drops view-dependent colour to zero."""
+    inherit_attributes: tuple[str, ...] = ("instance_id",)
+    """Per-Gaussian attributes the asset takes from the target (its typical value) instead of keeping its
+    own: the new object takes the target's place, so it keeps the target's instance id."""
 
 
 def _box(scene: GaussianScene, up: np.ndarray, cfg: ReplaceConfig) -> OrientedBox:
@@ -60,14 +63,17 @@ def _box_json(b: OrientedBox) -> dict[str, Any]:
     return {"center": b.center.tolist(), "axes": b.axes.tolist(), "extents": b.extents.tolist()}
 
 
-def _fit_attributes(asset: GaussianScene, scene: GaussianScene, mask: Tensor) -> dict[str, Tensor]:
-    """Give the asset exactly the scene's attribute names: kept where the asset has a same-shaped one,
-    else the target's typical value (mode for integer/bool attributes, mean for floats)."""
+def _fit_attributes(
+    asset: GaussianScene, scene: GaussianScene, mask: Tensor, inherit: tuple[str, ...]
+) -> dict[str, Tensor]:
+    """Give the asset exactly the scene's attribute names: kept where the asset has a same-shaped one
+    (unless named in ``inherit``), else the target's typical value (mode for integer/bool attributes,
+    mean for floats)."""
     out: dict[str, Tensor] = {}
     m = len(asset)
     for name, value in scene.attributes.items():
         a = asset.attributes.get(name)
-        if a is not None and a.shape[1:] == value.shape[1:]:
+        if a is not None and a.shape[1:] == value.shape[1:] and name not in inherit:
             out[name] = a.to(device=value.device, dtype=value.dtype)
             continue
         rows = value[mask]
@@ -123,8 +129,23 @@ def fit_asset(
         sh = torch.zeros_like(asset.sh, dtype=dt)
         sh[:, 0] = asset.sh[:, 0]
     f = asset.means.dtype
+    attributes = dict(asset.attributes)
+    normals = attributes.get("normals")
+    if normals is not None and normals.shape == (len(asset), 3) and normals.dtype.is_floating_point:
+        lin = (
+            torch.tensor(rot, dtype=dt)
+            if cfg.keep_proportions
+            else torch.linalg.inv(torch.tensor(lin, dtype=dt)).T
+        )
+        turned = normals.to(dt) @ lin.T  # normals transform by the inverse transpose of the linear part
+        attributes["normals"] = (turned / turned.norm(dim=1, keepdim=True).clamp_min(1e-12)).to(normals.dtype)
+        attributes["normals"][normals.norm(dim=1) == 0] = 0  # all-zero "no normal" rows stay zero
     moved = asset.replace(
-        means=means.to(f), quats=quats.to(f), log_scales=log_scales.to(f), sh=sh.to(asset.sh.dtype)
+        means=means.to(f),
+        quats=quats.to(f),
+        log_scales=log_scales.to(f),
+        sh=sh.to(asset.sh.dtype),
+        attributes=attributes,
     )
     info = {"rotation": rot.tolist(), "scale": scale, "asset_box": _box_json(asset_box)}
     return moved, info
@@ -144,7 +165,7 @@ def replace(
 
     Non-target Gaussians stay bit-identical and in order; the asset's Gaussians are appended. The asset's
     SH is truncated/zero-padded to the scene's degree (so the scene's own rows keep their shape), and it
-    is given the scene's attribute names (see ``_fit_attributes``).
+    is given the scene's attribute names (see ``_fit_attributes``; ``instance_id`` comes from the target).
     """
     t0 = time.perf_counter()
     try:
@@ -170,7 +191,7 @@ def replace(
         log_scales=moved.log_scales.to(scene.log_scales.dtype),
         opacity_logits=moved.opacity_logits.to(scene.opacity_logits.dtype),
         sh=sh.to(scene.sh.dtype),
-        attributes=_fit_attributes(moved, scene, mask),
+        attributes=_fit_attributes(moved, scene, mask, cfg.inherit_attributes),
         meta=dict(scene.meta),
     )
     keep_idx = torch.nonzero(~mask).squeeze(1)
