@@ -314,7 +314,7 @@ def rasterize_backward(
             # alpha is not clamped (0 < alpha < MAX_ALPHA)
             unclamped = F.threshold(alpha.neg(), -MAX_ALPHA, 0.0).neg_()  # alpha, or 0 where clamped
             o = r["o"]
-            inv_o = torch.where(o > 0, 1.0 / o.clamp_min(1e-30), 0.0)[..., None]
+            inv_o = torch.where(o > 0, 1.0 / torch.where(o > 0, o, 1.0), 0.0)[..., None]  # 0 for padding
             u = (v_alpha * unclamped).mul_(r["alive"]).mul_(inv_o)
             mom = torch.matmul(u, phi)  # (B, S, 6); column 0 is dL/d opacity
             v_o = mom[..., 0]

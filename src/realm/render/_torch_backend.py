@@ -10,6 +10,9 @@ from realm.render._rasterize import RasterConfig, rasterize, thread_scoped
 from realm.render._sh import sh_to_rgb
 from realm.scene import GaussianScene
 
+EXPECTED_DEPTH_MIN_ALPHA = 1e-10
+"""Expected depth = accumulated depth / max(alpha, this) (gsplat's clamp)."""
+
 
 def camera_positions(viewmats: Tensor) -> Tensor:
     """(C, 4, 4) world-to-camera -> (C, 3) camera centres in world coordinates."""
@@ -162,7 +165,7 @@ def _render(
         cfg=cfg,
     )
     if depth == "expected":
-        img = torch.cat([img[..., :-1], img[..., -1:] / alpha.clamp(min=1e-10)], dim=-1)
+        img = torch.cat([img[..., :-1], img[..., -1:] / alpha.clamp(min=EXPECTED_DEPTH_MIN_ALPHA)], dim=-1)
     meta = make_meta(
         "torch", proj.radii, proj.means2d, proj.depths, proj.conics, proj.opacities, width, height
     )
