@@ -221,11 +221,19 @@ def _segment(
     # early termination, exactly: the running product is monotone, so a pixel is still compositing
     # at a Gaussian iff the product *including* that Gaussian stays above the threshold (skipped
     # Gaussians have alpha 0, hence weight 0, whatever ``alive`` says)
-    alive = torch.gt(next_t, T_TERMINATE, out=torch.empty_like(next_t))
+    alive = _indicator(next_t, T_TERMINATE)
     w = (alpha * t_in).mul_(alive)
     return dict(
         alpha=alpha, one_minus=one_minus, t_in=t_in, next_t=next_t, alive=alive, w=w, o=o, con=con, m=m
     )
+
+
+def _indicator(x: Tensor, threshold: float) -> Tensor:
+    """Float 1/0 of ``x > threshold`` (on the CPU written straight into a float tensor: a bool mask
+    and a conversion cost ~3x more)."""
+    if x.device.type == "cpu":
+        return torch.gt(x, threshold, out=torch.empty_like(x))
+    return (x > threshold).to(x.dtype)
 
 
 def _flush(t: Tensor) -> Tensor:
