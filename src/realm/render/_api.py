@@ -98,7 +98,11 @@ def _camera_tensors(cameras: Cameras, device: torch.device, dtype: torch.dtype) 
     """(C, 4, 4) world-to-camera and (C, 3, 3) intrinsics on ``device``, in one host-to-device copy."""
     c = len(cameras)
     host = np.concatenate([cameras.world_to_cam.reshape(c, 16), cameras.K().reshape(c, 9)], axis=1)
-    both = torch.from_numpy(host.astype(np.float32 if dtype == torch.float32 else np.float64)).to(device)
+    both = torch.from_numpy(host.astype(np.float32 if dtype == torch.float32 else np.float64))
+    if device.type == "cuda":  # pinned + asynchronous: no host/device synchronisation per render call
+        both = both.pin_memory().to(device, non_blocking=True)
+    else:
+        both = both.to(device)
     return both[:, :16].reshape(c, 4, 4).contiguous(), both[:, 16:].reshape(c, 3, 3).contiguous()
 
 
