@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import assert_untouched
+from _edit_scene import assert_untouched
 
 from realm.edit import ClassicalImageEditor, StyleOptConfig, optimize_style, remove
 from realm.render import render

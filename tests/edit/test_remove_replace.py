@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import OCCLUDER, TARGET, assert_untouched, make_scene
+from _edit_scene import OCCLUDER, TARGET, assert_untouched, make_scene
 
 from realm.edit import CleanupConfig, asset_from_mask, oriented_box, remove, replace, stray_mask
 from realm.edit._geometry import quat_to_matrix

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import OCCLUDER, TARGET, TARGET_RGB, WALL_RGB, assert_untouched, make_scene
+from _edit_scene import OCCLUDER, TARGET, TARGET_RGB, WALL_RGB, assert_untouched, make_scene
 
 from realm.edit import load_mask, recolour, remove, replace, write_edit
 from realm.render import render

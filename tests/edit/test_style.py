@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import assert_untouched
+from _edit_scene import assert_untouched
 
 from realm.edit import (
     BuiltinRecolourParser,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import assert_untouched
+from _edit_scene import assert_untouched
 
 from realm.edit import asset_from_mask, instance_mask, oriented_box, remove, replace
 
