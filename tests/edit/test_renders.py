@@ -197,3 +197,17 @@ def test_cli_edit_end_to_end(scene, cameras, target_mask, tmp_path):
     assert not (tmp_path / "x" / "edit.json").exists()
     assert main(["edit", "remove", str(root), "--out", str(tmp_path / "x")]) == 1  # no target given
     assert load_mask(tmp_path / "mask3d.npy", len(scene)).sum() == target_mask.sum()
+
+
+def test_views_covering_prefers_cameras_that_see_the_target(scene, cameras, target_mask):
+    from realm.edit._optimize import views_covering
+    from realm.scene import Cameras
+    from realm.scene._cameras import look_at
+
+    away = Cameras(
+        world_to_cam=np.stack([look_at(np.array([0.0, -3.0, 0.5]), np.array([0.0, -6.0, 0.5]))] * 2),
+        fx=70.0, fy=70.0, cx=32.0, cy=24.0, width=64, height=48, names=["away_0", "away_1"],
+    )  # fmt: skip
+    mixed = Cameras.concat([away, cameras[[0]], away, cameras[[2]]])
+    got = views_covering(scene, target_mask, mixed, 2, probe_resolution=32)
+    assert list(got.names) == [cameras.names[0], cameras.names[2]]

@@ -12,8 +12,9 @@ import numpy as np
 import torch
 
 from realm._util import write_bytes_atomic, write_json_atomic
-from realm.edit._optimize import pick_views
+from realm.edit._optimize import pick_views, views_covering
 from realm.edit._result import EditResult
+from realm.errors import ConfigError
 from realm.scene import Cameras, GaussianScene
 
 EDITED_PLY = "edited.ply"
@@ -73,11 +74,17 @@ def write_edit(
     cameras: Cameras | None,
     views: int = 3,
     resolution: int = 256,
+    view_selection: str = "coverage",
+    probe_cameras: int = 32,
     extra_record: dict[str, Any] | None = None,
     render_kw: dict[str, Any] | None = None,
 ) -> EditOutputs:
-    """Write ``edited.ply`` (readable by ``realm.scene.read_ply``), ``before_after.png`` (``views``
-    evenly spaced cameras, longest side ``resolution`` px) and ``edit.json`` into ``out_dir``.
+    """Write ``edited.ply`` (readable by ``realm.scene.read_ply``), ``before_after.png`` and ``edit.json``
+    into ``out_dir``.
+
+    The picture shows ``views`` cameras at ``resolution`` px (longest side): with ``view_selection=
+    "coverage"`` those of ``probe_cameras`` evenly spaced candidates where the edited Gaussians (the
+    original rows that are not untouched) cover the most pixels, with ``"even"`` evenly spaced ones.
 
     Every file is written atomically; ``edit.json`` is written last, so its presence means the output
     is complete.
@@ -92,7 +99,23 @@ def write_edit(
     t_ply = time.perf_counter()
     png: Path | None = None
     if cameras is not None and len(cameras) > 0:
-        cams = pick_views(cameras, views, resolution)
+        cands = cameras
+        if view_selection == "coverage" and len(cameras) > views:
+            affected = torch.ones(len(original), dtype=torch.bool)
+            affected[result.source_index[result.untouched]] = False
+            if bool(affected.any()):
+                cands = pick_views(cameras, probe_cameras, max(int(cameras.width[0]), int(cameras.height[0])))
+                cands = views_covering(
+                    original,
+                    affected.to(original.device),
+                    cands,
+                    views,
+                    probe_resolution=48,
+                    **(render_kw or {}),
+                )
+        elif view_selection not in ("coverage", "even"):
+            raise ConfigError(f"view_selection {view_selection!r} is not 'coverage' or 'even'")
+        cams = pick_views(cands, views, resolution)
         grid = before_after_grid(original, result.scene, cams, **(render_kw or {}))
         png = out / BEFORE_AFTER_PNG
         write_bytes_atomic(png, png_bytes(grid))
