@@ -188,6 +188,29 @@ def test_cli_edit_end_to_end(scene, cameras, target_mask, tmp_path):
         == 0
     )
     assert len(read_ply(tmp_path / "d" / "edited.ply")) == int((~target_mask).sum())
+    from PIL import Image
+
+    Image.fromarray(np.full((8, 8, 3), (30, 60, 200), np.uint8)).save(tmp_path / "ref.png")
+    style = ["edit", "style", str(root), *common, "--reference", str(tmp_path / "ref.png")]
+    assert (
+        main(
+            [
+                *style,
+                "--optimize",
+                "--opt-cfg.steps",
+                "3",
+                "--opt-cfg.resolution",
+                "24",
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
+        == 0
+    )
+    rec = json.loads((tmp_path / "o" / "edit.json").read_text())
+    assert rec["parameters"]["mode"] == "optimize" and rec["parameters"]["cfg"]["steps"] == 3
+    assert main([*style, "--out", str(tmp_path / "t")]) == 0
+    assert json.loads((tmp_path / "t" / "edit.json").read_text())["parameters"]["mode"] == "color_transfer"
     # bad masks are one-line errors, not tracebacks
     np.save(tmp_path / "bad.npy", np.zeros(5, bool))
     assert (
