@@ -507,7 +507,7 @@ _FACE_VALUE = {"+z": 1, "-z": 6, "+x": 2, "-x": 5, "+y": 3, "-y": 4}
 
 
 def _draw_die(rng: np.random.Generator, color: str) -> dict[str, Any]:
-    return {"side": rng.uniform(0.016, 0.022), "tint": _tint(color, rng)}
+    return {"side": rng.uniform(0.022, 0.03), "tint": _tint(color, rng)}
 
 
 def _build_die(spec: ObjectSpec, spacing: float, rng: np.random.Generator) -> list[Part]:
@@ -575,8 +575,8 @@ def _build_candle(spec: ObjectSpec, spacing: float, rng: np.random.Generator) ->
 # --------------------------------------------------------------------------- battery
 def _draw_battery(rng: np.random.Generator, color: str) -> dict[str, Any]:
     return {
-        "radius": rng.uniform(0.0068, 0.0075),
-        "length": rng.uniform(0.048, 0.051),
+        "radius": rng.uniform(0.0125, 0.0135),
+        "length": rng.uniform(0.05, 0.06),
         "tint": _tint(color, rng),
     }
 

@@ -77,17 +77,15 @@ def build_room(
     pieces: list[Piece] = []
 
     table = Table(
-        half_x=rng.uniform(0.55, 0.68), half_y=rng.uniform(0.38, 0.46), top_z=rng.uniform(0.72, 0.78)
+        half_x=rng.uniform(0.45, 0.58), half_y=rng.uniform(0.32, 0.4), top_z=rng.uniform(0.72, 0.78)
     )
     rug = Rug(
-        half_x=table.half_x + rng.uniform(0.35, 0.6), half_y=table.half_y + rng.uniform(0.35, 0.6), z=0.008
+        half_x=table.half_x + rng.uniform(0.35, 0.6), half_y=table.half_y + rng.uniform(0.35, 0.6), z=0.012
     )
 
     floor = rect(np.zeros(3), ex, ey, size, size, floor_spacing, rng)
     # the floor under the rug is never seen: leave it out (no depth-sorting fights with the rug)
-    hidden = (np.abs(floor.points[:, 0]) < rug.half_x - floor_spacing) & (
-        np.abs(floor.points[:, 1]) < rug.half_y - floor_spacing
-    )
+    hidden = (np.abs(floor.points[:, 0]) < rug.half_x) & (np.abs(floor.points[:, 1]) < rug.half_y)
     floor = floor.select(~hidden)
     wood = _pick(rng, FLOOR_WOODS)
     board_w = rng.uniform(0.12, 0.2)
@@ -230,8 +228,6 @@ class Support:
     half_y: float
     inner: tuple[float, float] | None = None
     """for the floor ring: half extents of the rectangle that is off limits (around the table)"""
-    outer_radius: float | None = None
-    """for the floor ring: distance from the origin beyond which it is off limits"""
 
     def contains(self, xy: np.ndarray, margin: float) -> bool:
         """Whether every point (P, 2) lies inside the allowed region, at least ``margin`` from its edges."""
@@ -239,16 +235,10 @@ class Support:
         ok = bool(np.all((ax <= self.half_x - margin) & (ay <= self.half_y - margin)))
         if ok and self.inner is not None:
             ok = not np.any((ax < self.inner[0] + margin) & (ay < self.inner[1] + margin))
-        if ok and self.outer_radius is not None:
-            ok = bool(np.all(np.hypot(xy[:, 0], xy[:, 1]) <= self.outer_radius))
         return ok
 
     def sample(self, rng: np.random.Generator) -> np.ndarray:
-        if self.outer_radius is None:
-            return rng.uniform([-self.half_x, -self.half_y], [self.half_x, self.half_y])
-        a = rng.uniform(0, 2 * math.pi)
-        r = rng.uniform(0.0, self.outer_radius)
-        return np.array([r * math.cos(a), r * math.sin(a)])
+        return rng.uniform([-self.half_x, -self.half_y], [self.half_x, self.half_y])
 
 
 def footprint(parts: list[Part], cell: float) -> np.ndarray:
@@ -357,6 +347,15 @@ def _roll(w2c: np.ndarray, angle: float) -> np.ndarray:
     return r @ w2c
 
 
+def _clear_of_table(eye: np.ndarray, point: np.ndarray, table: Table) -> bool:
+    """Whether the segment from ``eye`` (above the table top) to ``point`` (below it) misses the top."""
+    if point[2] >= table.top_z or eye[2] <= table.top_z:
+        return True
+    t = (eye[2] - table.top_z) / (eye[2] - point[2])
+    x, y = eye[:2] + t * (point[:2] - eye[:2])
+    return not (abs(x) < table.half_x + 0.02 and abs(y) < table.half_y + 0.02)
+
+
 def orbit_cameras(
     rng: np.random.Generator,
     count: int,
@@ -373,6 +372,9 @@ def orbit_cameras(
     hfov_deg: float,
     handheld: bool,
     names: list[str],
+    side_targets: list[np.ndarray] = (),
+    side_look_probability: float = 0.0,
+    min_side_views: int = 0,
 ) -> Cameras:
     """``count`` cameras around the table looking at about ``target`` (OpenCV, world up +z).
 
@@ -380,6 +382,11 @@ def orbit_cameras(
     centre at that angle. ``handheld``: a continuous walk once around the target whose distance and height wander smoothly
     through their ranges (the training capture); otherwise independent positions spread evenly in angle
     and drawn uniformly in distance and height (held-out views on the same band).
+
+    ``side_targets`` (points off the table, e.g. objects on the floor): a camera that sees one past the
+    table top (the straight line to it does not cross the top) looks at it instead, with probability
+    ``side_look_probability``, and at least ``min(min_side_views, max(1, count // 8))`` cameras (the
+    closest) look at each.
     """
     phase0 = rng.uniform(0, 2 * math.pi)
     k = np.arange(count)
@@ -407,10 +414,25 @@ def orbit_cameras(
     edge = np.minimum(table.half_x / np.maximum(np.abs(c), 1e-9), table.half_y / np.maximum(np.abs(s), 1e-9))
     r = edge + d
     z = height[0] + np.clip(u_h, 0, 1) * (height[1] - height[0])
+    eyes = np.stack([r * c, r * s, z], 1)
+    aims = np.tile(target, (count, 1))
+    taken = np.zeros(count, bool)
+    for p in side_targets:
+        clear = np.array([_clear_of_table(e, p, table) for e in eyes]) & ~taken
+        dist = np.linalg.norm(eyes[:, :2] - p[:2], axis=1)
+        pick = clear & (rng.random(count) < side_look_probability)
+        need = min(min_side_views, max(1, count // 8))
+        for i in np.argsort(dist, kind="stable"):
+            if pick.sum() >= need:
+                break
+            pick[i] |= clear[i]
+        lerp = rng.uniform(0.6, 0.85, count)[:, None]  # aim between the table and the floor object
+        aims[pick] = (target + lerp * (p - target))[pick]
+        taken |= pick
     w2c = []
     for i in range(count):
-        eye = np.array([r[i] * c[i], r[i] * s[i], z[i]])
-        look = target + np.array([*rng.uniform(-look_jitter, look_jitter, 2), rng.uniform(*target_lift)])
+        eye, aim = eyes[i], aims[i]
+        look = aim + np.array([*rng.uniform(-look_jitter, look_jitter, 2), rng.uniform(*target_lift)])
         w2c.append(_roll(look_at(eye, look), math.radians(rng.uniform(-roll_deg, roll_deg))))
     fx, fy, cx, cy = intrinsics(width, height_px, hfov_deg)
     return Cameras(
@@ -426,17 +448,16 @@ def orbit_cameras(
     )
 
 
-def support_surfaces(table: Table, rug: Rug, *, floor_radius: float) -> list[Support]:
-    """[table top, floor ring around the table (on the rug)]."""
+def support_surfaces(table: Table, rug: Rug, *, floor_band: float) -> list[Support]:
+    """[table top, the floor (on the rug) in a band ``floor_band`` wide around the table]."""
     return [
         Support("table", table.top_z, table.half_x, table.half_y),
         Support(
             "floor",
             rug.z,
-            rug.half_x,
-            rug.half_y,
+            min(rug.half_x, table.half_x + floor_band),
+            min(rug.half_y, table.half_y + floor_band),
             inner=(table.half_x + 0.05, table.half_y + 0.05),
-            outer_radius=floor_radius,
         ),
     ]
 

@@ -39,6 +39,8 @@ LIGHT_DIRS = np.array([[0.35, -0.45, 1.0], [-0.6, 0.5, 0.45]])
 """Directions towards the baked key and fill lights (world frame)."""
 PROBE_SPACING = 0.006
 """Sample spacing (metres) of the coarse build that measures an object's area."""
+FOOTPRINT_CELL = 0.002
+"""Footprints keep one sample per cell of this size (metres): collision checks are exact to within it."""
 FORMAT_VERSION = 1
 """Version of the scene folder layout written by :func:`write_scene`."""
 
@@ -113,20 +115,24 @@ class SynthConfig:
     """chance that an object is placed right next to another (so that they occlude each other)"""
     cluster_gap: float = 0.03
     """largest footprint distance of a clustered object to its neighbour"""
-    floor_radius: float = 1.05
-    """floor objects stand within this distance of the table centre"""
+    floor_band: float = 0.4
+    """floor objects stand within this distance of the table's edge"""
     hfov_deg: float = 60.0
     """horizontal field of view of every camera"""
-    camera_distance: tuple[float, float] = (0.35, 0.95)
+    camera_distance: tuple[float, float] = (0.25, 0.75)
     """horizontal distance range of the cameras beyond the edge of the table"""
-    camera_height: tuple[float, float] = (1.05, 1.6)
+    camera_height: tuple[float, float] = (1.0, 1.5)
     """height range of the cameras above the floor"""
-    target_lift: tuple[float, float] = (0.0, 0.12)
+    target_lift: tuple[float, float] = (0.0, 0.08)
     """cameras look at a point this far above the table top"""
     look_jitter: float = 0.1
     """horizontal jitter of the look-at point"""
     roll_deg: float = 4.0
     """largest camera roll"""
+    floor_look_probability: float = 0.1
+    """chance that a camera with a clear view of a floor object looks at it rather than at the table"""
+    min_floor_views: tuple[int, int] = (3, 1)
+    """at least this many (train, test) cameras look at each floor object"""
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """RGB behind everything (only seen through gaps)"""
     gt_alpha_threshold: float = 0.5
@@ -169,11 +175,12 @@ PRESETS: dict[str, SynthConfig] = {
         height=120,
         num_train_views=48,
         num_test_views=6,
-        gaussians_per_object=700,
+        gaussians_per_object=1000,
         floor_spacing=0.075,
         wall_spacing=0.11,
         furniture_spacing=0.032,
         num_points3d=2000,
+        min_mask_pixels=6,
         render_batch=6,
     ),
 }
@@ -185,7 +192,8 @@ class SynthScene:
 
     config: SynthConfig
     gaussians: GaussianScene
-    """all Gaussians; ``attributes["instance_id"]`` (N,) int32 in 1..len(instances)"""
+    """all Gaussians; ``attributes["instance_id"]`` (N,) int32 in 1..len(instances) and
+    ``attributes["normals"]`` (N, 3) float32 outward surface normals"""
     train_cameras: Cameras
     test_cameras: Cameras
     instances: list[Instance]
@@ -310,9 +318,9 @@ def generate_scene(config: SynthConfig) -> SynthScene:
 
     floor_candidates = [i for i, (cat, _, grp) in enumerate(choice) if CATEGORIES[cat].floor and grp < 0]
     on_floor = set(floor_candidates[: cfg.num_floor_objects])
-    supports = lay.support_surfaces(table, rug, floor_radius=cfg.floor_radius)
+    supports = lay.support_surfaces(table, rug, floor_band=cfg.floor_band)
     on = [1 if i in on_floor else 0 for i in range(len(specs))]
-    footprints = [lay.footprint(p, 0.004) for p in parts]
+    footprints = [lay.footprint(p, FOOTPRINT_CELL) for p in parts]
     placements = lay.place_objects(
         footprints,
         supports,
@@ -396,7 +404,10 @@ def generate_scene(config: SynthConfig) -> SynthScene:
             (len(m_all),), math.log(cfg.opacity / (1 - cfg.opacity)), dtype=torch.float32
         ),
         sh=torch.from_numpy(sh.astype(np.float32)),
-        attributes={"instance_id": torch.from_numpy(id_all)},
+        attributes={
+            "instance_id": torch.from_numpy(id_all),
+            "normals": torch.from_numpy(n_all.astype(np.float32)),
+        },
         meta={"source": "realm.sim", "seed": cfg.seed},
     )
 
@@ -422,6 +433,7 @@ def generate_scene(config: SynthConfig) -> SynthScene:
 
     on_table = [np.array(i.center[:2]) for i in instances if i.support == "table"]
     target = np.array([*(np.mean(on_table, 0) if on_table else np.zeros(2)), table.top_z])
+    on_floor_centres = [np.array([*i.center[:2], rug.z]) for i in instances if i.support == "floor"]
     n_train, n_test = cfg.num_train_views, cfg.num_test_views
     common = dict(
         target=target,
@@ -434,14 +446,22 @@ def generate_scene(config: SynthConfig) -> SynthScene:
         width=cfg.width,
         height_px=cfg.height,
         hfov_deg=cfg.hfov_deg,
+        side_targets=on_floor_centres,
+        side_look_probability=cfg.floor_look_probability,
     )
     train = lay.orbit_cameras(
-        g_train, n_train, handheld=True, names=[f"frame_{i:05d}.png" for i in range(n_train)], **common
+        g_train,
+        n_train,
+        handheld=True,
+        min_side_views=cfg.min_floor_views[0],
+        names=[f"frame_{i:05d}.png" for i in range(n_train)],
+        **common,
     )
     test = lay.orbit_cameras(
         g_test,
         n_test,
         handheld=False,
+        min_side_views=cfg.min_floor_views[1],
         names=[f"frame_{n_train + i:05d}.png" for i in range(n_test)],
         **common,
     )
