@@ -1,11 +1,9 @@
 """Association of per-view instance masks into global objects through the 3D Gaussians.
 
-In the spirit of Gaga's 3D-aware memory bank: each mask is represented by the Gaussians that form
-the visible surface under it (a Gaussian whose projected centre falls inside the mask and whose camera
-depth agrees with the rendered depth there). A bank keeps, per global object, votes over Gaussians.
-Each mask joins the object that owns most of its already-labelled Gaussians, or opens a new object.
-Objects that keep appearing inside one mask, and are rarely seen apart, are merged. A second pass
-re-assigns every mask against the grown bank, so early views are not disadvantaged.
+In the spirit of Gaga's 3D-aware memory bank, masks are linked through the Gaussians they cover
+rather than through 2D tracking: every Gaussian on a view's visible surface records the mask it lies
+in; neighbouring Gaussians that keep lying in the same mask across views belong to one object. The
+result is a globally consistent id map per view plus the id -> Gaussian-set bank. See :func:`associate`.
 """
 
 from __future__ import annotations
@@ -96,6 +94,31 @@ def surface_samples(
     return SurfaceSample(gaussians=idx.cpu().numpy(), labels=labels.cpu().numpy().astype(np.int32))
 
 
+def surface_from_weights(
+    weights, mask_ids: np.ndarray, *, cfg: AssociationConfig = AssociationConfig()
+) -> SurfaceSample:
+    """The Gaussians of one view that put most of their blend weight into one mask.
+
+    ``weights``: the view's :class:`realm.render._weights.BlendWeights` (same size as ``mask_ids``).
+    A Gaussian gets the mask that holds at least ``weight_share`` of its weight in the view, provided
+    that is at least ``min_weight_mass`` (pixel units); other Gaussians are not on the visible surface.
+    """
+    h, w = mask_ids.shape
+    assert (weights.width, weights.height) == (w, h), (weights.width, weights.height, mask_ids.shape)
+    m = torch.as_tensor(mask_ids.reshape(-1).astype(np.int64), device=weights.rows.device)
+    lab = m[weights.rows]
+    n = weights.num_gaussians
+    total = torch.zeros(n, device=lab.device).index_add_(0, weights.cols, weights.vals)
+    sel = lab > 0
+    lmax = int(m.max()) + 1 if m.numel() else 1
+    key = weights.cols[sel] * lmax + lab[sel]
+    uk, inv = torch.unique(key, return_inverse=True)
+    mass = torch.zeros(len(uk), device=lab.device).index_add_(0, inv, weights.vals[sel])
+    g = uk // lmax
+    ok = (mass >= cfg.min_weight_mass) & (mass >= cfg.weight_share * total[g])
+    return SurfaceSample(gaussians=g[ok].cpu().numpy(), labels=(uk[ok] % lmax).cpu().numpy().astype(np.int32))
+
+
 def view_order(cameras: Cameras) -> list[int]:
     """Greedy nearest-neighbour chain over camera centres (consecutive views overlap)."""
     c = cameras.centers
@@ -112,56 +135,85 @@ def view_order(cameras: Cameras) -> list[int]:
     return order
 
 
-class _Bank:
-    """Votes (N, G) of Gaussians for global objects, grown on demand."""
-
-    def __init__(self, n: int):
-        self.votes = np.zeros((n, 16), np.float32)
-        self.count = 0
-
-    def new_object(self) -> int:
-        if self.count == self.votes.shape[1]:
-            self.votes = np.concatenate([self.votes, np.zeros_like(self.votes)], axis=1)
-        self.count += 1
-        return self.count - 1
-
-    def owners(self, gaussians: np.ndarray) -> np.ndarray:
-        """Current owner of each Gaussian (-1 when unlabelled)."""
-        v = self.votes[gaussians, : self.count]
-        if self.count == 0:
-            return np.full(len(gaussians), -1)
-        own = v.argmax(1)
-        own[v.max(1) <= 0] = -1
-        return own
+def _links(labels: np.ndarray, pairs: np.ndarray, cfg: AssociationConfig, chunk: int = 1 << 18) -> np.ndarray:
+    """Boolean per pair (i, j): the two Gaussians lie in the same mask in most of their common views."""
+    keep = np.zeros(len(pairs), bool)
+    for s0 in range(0, len(pairs), chunk):
+        p = pairs[s0 : s0 + chunk]
+        li, lj = labels[p[:, 0]], labels[p[:, 1]]  # (P, V)
+        both = (li > 0) & (lj > 0)
+        common = both.sum(1)
+        agree = ((li == lj) & both).sum(1)
+        keep[s0 : s0 + chunk] = (common >= cfg.min_common_views) & (
+            agree >= cfg.min_agreement * np.maximum(common, 1)
+        )
+    return keep
 
 
-def _match(bank: _Bank, gaussians: np.ndarray, cfg: AssociationConfig) -> tuple[int, list[int]]:
-    """Best object for a mask's Gaussians (-1 = none) and the objects that co-occur in it."""
-    own = bank.owners(gaussians)
-    lab = own[own >= 0]
-    if len(lab) < cfg.min_labelled_share * len(gaussians) or len(lab) == 0:
-        return -1, []
-    counts = np.bincount(lab, minlength=bank.count)
-    best = int(counts.argmax())
-    shares = counts / len(lab)
-    co = [int(g) for g in np.nonzero(shares >= cfg.merge_share)[0]]
-    return best, co
-
-
-def _merge_roots(co: np.ndarray, sep: np.ndarray, count: int, cfg: AssociationConfig) -> list[int]:
-    """Union-find over object pairs that co-occur in masks much more often than they are seen apart."""
-    parent = list(range(count))
+def _merge_pieces(comp_of: np.ndarray, labels: np.ndarray, cfg: AssociationConfig) -> np.ndarray:
+    """Merge graph components whose majority masks coincide in most views that see both."""
+    valid = comp_of >= 0
+    if not valid.any():
+        return comp_of
+    sizes = np.bincount(comp_of[valid])
+    pieces = np.nonzero(sizes >= cfg.min_piece_gaussians)[0]
+    if len(pieces) < 2:
+        return comp_of
+    # small pieces are compared but never bridge two others: only pieces of at least
+    # ``min_object_gaussians`` can be merged with each other; a small one joins its best large match
+    large = sizes[pieces] >= cfg.min_object_gaussians
+    pos = np.full(len(sizes), -1)
+    pos[pieces] = np.arange(len(pieces))
+    v_count = labels.shape[1]
+    modal = np.zeros((len(pieces), v_count), np.int64)  # majority mask of each piece per view (0 = unseen)
+    sel = np.nonzero(valid & (pos[np.maximum(comp_of, 0)] >= 0))[0]
+    pc = pos[comp_of[sel]]
+    for v in range(v_count):
+        lab = labels[sel, v]
+        ok = lab > 0
+        if not ok.any():
+            continue
+        key = pc[ok] * (int(lab.max()) + 1) + lab[ok]
+        uk, cnt = np.unique(key, return_counts=True)
+        piece, lb = uk // (int(lab.max()) + 1), uk % (int(lab.max()) + 1)
+        best = np.zeros(len(pieces), np.int64)
+        best_cnt = np.zeros(len(pieces), np.int64)
+        for p_, l_, c_ in zip(piece, lb, cnt, strict=True):
+            if c_ > best_cnt[p_]:
+                best_cnt[p_], best[p_] = c_, l_
+        modal[:, v] = best
+    seen = modal > 0
+    common = seen.astype(np.int32) @ seen.T.astype(np.int32)  # (P, P) views seeing both
+    same = np.zeros_like(common)
+    for v in range(v_count):
+        m = modal[:, v]
+        idx = np.nonzero(m > 0)[0]
+        if len(idx) > 1:
+            eq = m[idx][:, None] == m[idx][None, :]
+            same[np.ix_(idx, idx)] += eq
+    parent = np.arange(len(pieces))
 
     def find(x: int) -> int:
         while parent[x] != x:
             parent[x] = parent[parent[x]]
             x = parent[x]
-        return x
+        return int(x)
 
-    for a, b in zip(*np.nonzero(co), strict=True):
-        if co[a, b] >= cfg.merge_min_cooccur and co[a, b] > cfg.merge_ratio * sep[a, b]:
-            parent[find(int(b))] = find(int(a))
-    return [find(g) for g in range(count)]
+    rate = same / np.maximum(common, 1)
+    ok = (common >= cfg.merge_min_views) & (rate >= cfg.merge_agreement)
+    np.fill_diagonal(ok, False)
+    a_idx, b_idx = np.nonzero(np.triu(ok & large[:, None] & large[None, :], 1))
+    for a, b in zip(a_idx, b_idx, strict=True):
+        parent[find(int(b))] = find(int(a))
+    for a in np.nonzero(~large)[0]:  # a small piece joins the large piece it agrees with best
+        cand = np.nonzero(ok[a] & large)[0]
+        if len(cand):
+            parent[find(int(a))] = find(int(cand[np.argmax(rate[a, cand])]))
+    root = np.array([find(i) for i in range(len(pieces))])
+    out = np.full_like(comp_of, -1)
+    keep = valid & (pos[np.maximum(comp_of, 0)] >= 0)
+    out[keep] = pieces[root[pos[comp_of[keep]]]]
+    return out
 
 
 def associate(
@@ -171,100 +223,113 @@ def associate(
     *,
     cfg: AssociationConfig = AssociationConfig(),
     backend: str = "auto",
+    weights: Sequence | None = None,
     progress: bool = False,
 ) -> Association:
-    """Make per-view mask ids (arbitrary per view) globally consistent.
+    """Make per-view mask ids (arbitrary per view) globally consistent through the 3D Gaussians.
+
+    1. Per view, the Gaussians on the visible surface and the mask each lies in (from blend weights
+       or rendered depth), giving every Gaussian a label per view (0 = not seen there).
+    2. A co-labelling graph: each seen Gaussian is linked to those of its k nearest seen neighbours in
+       3D that share its mask in at least ``min_agreement`` of their common views. Masks that the 2D
+       segmenter merged or split in a few views do not break this, because the vote is over all views.
+    3. Connected components of the graph are the global objects (the id -> Gaussian-set bank); two
+       partial objects seen from different sides join as soon as a view sees both in one mask.
+    4. Each mask takes the id of the object owning at least ``match_share`` of its Gaussians, else it
+       is left out (0), so masks straddling objects never teach the field a wrong id.
 
     Args:
         scene: the Gaussians (geometry is only read).
         cameras: C views; each is resized to its mask's resolution.
         masks: C id maps (H, W) int, 0 = no mask, ids arbitrary per view.
+        weights: optional per-view blend weights at the masks' resolution (``cfg.surface`` 'weights'
+            or 'auto' then uses them; otherwise visible surfaces come from rendered depth).
     """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
     assert len(masks) == len(cameras), (len(masks), len(cameras))
-    samples: list[SurfaceSample] = []
+    use_weights = weights is not None and cfg.surface in ("auto", "weights")
+    if cfg.surface == "weights" and weights is None:
+        raise ValueError("AssociationConfig.surface='weights' needs the views' blend weights")
     it = range(len(cameras))
     if progress:
         from rich.progress import track
 
         it = track(it, description="association: visible surfaces")
+    n = scene.num_gaussians
+    labels = np.zeros((n, len(masks)), np.int32)  # (N, V) per-view mask id under each Gaussian
     for v in it:
         h, w = masks[v].shape
-        samples.append(
-            surface_samples(scene, cameras[v].resized_to(w, h), masks[v], cfg=cfg, backend=backend)
-        )
+        if use_weights:
+            smp = surface_from_weights(weights[v], masks[v], cfg=cfg)
+        else:
+            smp = surface_samples(scene, cameras[v].resized_to(w, h), masks[v], cfg=cfg, backend=backend)
+        labels[smp.gaussians, v] = smp.labels
+    # masks with too few visible Gaussians carry no reliable evidence
+    for v in range(len(masks)):
+        col = labels[:, v]
+        ids, cnt = np.unique(col[col > 0], return_counts=True)
+        small = ids[cnt < cfg.min_mask_gaussians]
+        if len(small):
+            col[np.isin(col, small)] = 0
 
-    # per view: per-view mask id -> Gaussian indices (masks with too few visible Gaussians are skipped)
-    per_view: list[dict[int, np.ndarray]] = []
-    for s in samples:
-        d: dict[int, np.ndarray] = {}
-        if len(s.labels):
-            order = np.argsort(s.labels, kind="stable")
-            labs, starts = np.unique(s.labels[order], return_index=True)
-            for lab, chunk in zip(labs, np.split(s.gaussians[order], starts[1:]), strict=True):
-                if lab > 0 and len(chunk) >= cfg.min_mask_gaussians:
-                    d[int(lab)] = chunk
-        per_view.append(d)
+    # only "core" Gaussians, seen in enough views, enter the graph: those seen in few views (grazing
+    # surfaces, contact points between objects) carry labels that would chain touching objects together
+    n_seen = (labels > 0).sum(1)
+    core_min = max(cfg.min_core_views, int(np.ceil(cfg.core_views_share * n_seen.max()))) if n else 0
+    seen = np.nonzero(n_seen >= max(core_min, 1))[0]
+    comp_of = np.full(n, -1, np.int64)
+    if len(seen) > 1:
+        pts = scene.means.detach().cpu().numpy()[seen]
+        k = min(cfg.graph_k, len(seen) - 1)
+        _, nb = cKDTree(pts).query(pts, k=k + 1)
+        pairs = np.stack([np.repeat(np.arange(len(seen)), k), nb[:, 1:].reshape(-1)], 1)
+        ok = _links(labels[seen], pairs, cfg)
+        pairs = pairs[ok]
+        g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(seen), len(seen)))
+        _, comp = connected_components(g, directed=False)
+        comp_of[seen] = comp
+    elif len(seen) == 1:
+        comp_of[seen] = 0
+    comp_of = _merge_pieces(comp_of, labels, cfg)
+    # the bank: components large enough, numbered 1..G by decreasing size
+    sizes = np.bincount(comp_of[comp_of >= 0]) if (comp_of >= 0).any() else np.zeros(0, np.int64)
+    order = [int(c) for c in np.argsort(-sizes, kind="stable") if sizes[c] >= cfg.min_object_gaussians]
+    new_id = np.zeros(len(sizes) + 1, np.int64)  # component -> global id (0 = dropped); index -1 -> 0
+    for i, c in enumerate(order):
+        new_id[c] = i + 1
+    gid = new_id[comp_of]  # (N,) global id per Gaussian, 0 = none (comp_of -1 maps to the last slot)
+    gid[comp_of < 0] = 0
+    gaussian_sets = {i + 1: np.nonzero(gid == i + 1)[0] for i in range(len(order))}
 
-    order = view_order(cameras)
-    n = scene.num_gaussians
-    bank = _Bank(n)
-    assign: list[dict[int, int]] = [{} for _ in masks]
-    for p in range(max(1, cfg.passes)):
-        new_bank = _Bank(n) if p > 0 else bank
-        if p > 0:
-            new_bank.votes = np.zeros_like(bank.votes)
-            new_bank.count = bank.count
-        co = np.zeros((0, 0))
-        sep = np.zeros((0, 0))
-        for v in order:
-            view_objs: list[int] = []
-            for lab, gs in per_view[v].items():
-                best, cooc = _match(bank, gs, cfg)
-                if best < 0:
-                    best = new_bank.new_object()
-                    if p > 0:  # keep both banks the same width
-                        while bank.count < new_bank.count:
-                            bank.new_object()
-                new_bank.votes[gs, best] += 1.0
-                assign[v][lab] = best
-                view_objs.append(best)
-                g = max(new_bank.count, bank.count)
-                if co.shape[0] < g:
-                    co = np.pad(co, ((0, g - co.shape[0]), (0, g - co.shape[0])))
-                    sep = np.pad(sep, ((0, g - sep.shape[0]), (0, g - sep.shape[0])))
-                for a in cooc:
-                    for b in cooc:
-                        if a < b:
-                            co[a, b] += 1
-            uniq = sorted(set(view_objs))
-            for i, a in enumerate(uniq):
-                for b in uniq[i + 1 :]:
-                    sep[a, b] += 1
-        bank = new_bank
-        # merge objects that co-occur inside masks much more often than they are seen apart
-        roots = _merge_roots(co, sep, bank.count, cfg)
-        if any(r != g for g, r in enumerate(roots)):
-            merged = np.zeros_like(bank.votes)
-            for g, r in enumerate(roots):
-                merged[:, r] += bank.votes[:, g]
-            bank.votes = merged
-            assign = [{lab: roots[g] for lab, g in a.items()} for a in assign]
-
-    # final Gaussian sets; drop objects that own too few Gaussians; renumber 1..G
-    owners = bank.owners(np.arange(n))
-    sizes = np.bincount(owners[owners >= 0], minlength=bank.count)
-    keep = [g for g in range(bank.count) if sizes[g] >= cfg.min_object_gaussians]
-    new_id = {g: i + 1 for i, g in enumerate(keep)}
-    gaussian_sets = {new_id[g]: np.nonzero(owners == g)[0] for g in keep}
-    mask_assignment = [{lab: new_id.get(g, 0) for lab, g in a.items()} for a in assign]
+    mask_assignment: list[dict[int, int]] = []
     id_maps = []
     for v, m in enumerate(masks):
+        col = labels[:, v]
+        assign: dict[int, int] = {}
+        sel = np.nonzero(col > 0)[0]
+        if len(sel):
+            key = col[sel].astype(np.int64) * (len(order) + 1) + gid[sel]
+            uk, cnt = np.unique(key, return_counts=True)
+            lab, obj = uk // (len(order) + 1), uk % (len(order) + 1)
+            for lb in np.unique(lab):
+                rows = lab == lb
+                tot = cnt[rows].sum()
+                best = int(np.argmax(np.where(obj[rows] > 0, cnt[rows], -1)))
+                if obj[rows][best] > 0 and cnt[rows][best] >= cfg.match_share * tot:
+                    assign[int(lb)] = int(obj[rows][best])
+                else:
+                    assign[int(lb)] = 0
+        mask_assignment.append(assign)
         lut = np.zeros(int(m.max()) + 1 if m.size else 1, np.int32)
-        for lab, gid in mask_assignment[v].items():
-            lut[lab] = gid
+        for lb, g_ in assign.items():
+            if lb < len(lut):
+                lut[lb] = g_
         id_maps.append(lut[m])
     return Association(
-        id_maps=id_maps, num_objects=len(keep), gaussian_sets=gaussian_sets, mask_assignment=mask_assignment
+        id_maps=id_maps, num_objects=len(order), gaussian_sets=gaussian_sets, mask_assignment=mask_assignment
     )
 
 

@@ -123,11 +123,20 @@ def build_field(
     t["masks"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    weights = None
+    if train.renderer == "weights" or (train.renderer == "auto" and dev.type != "cuda"):
+        from realm.render._weights import blend_weights
+
+        weights = blend_weights(scene, small)
+        log(f"blend weights of {len(small)} views: {sum(w.nnz for w in weights) / 1e6:.1f}M non-zeros")
+    t["weights"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
     if ms.associated:
         id_maps, num_ids, _ = compact_ids(id_maps)
         sets = None
     else:
-        a = associate(scene, small, id_maps, cfg=assoc, backend=backend, progress=progress)
+        a = associate(scene, small, id_maps, cfg=assoc, backend=backend, weights=weights, progress=progress)
         id_maps, num_ids, sets = a.id_maps, a.num_objects, a.gaussian_sets
     t["association"] = time.perf_counter() - t0
     log(

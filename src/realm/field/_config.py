@@ -3,38 +3,62 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass(frozen=True)
 class AssociationConfig:
     """How per-view masks are linked into global objects through the 3D Gaussians."""
 
+    surface: Literal["auto", "weights", "depth"] = "auto"
+    """How a view's visible Gaussians are found: 'weights' (a Gaussian belongs to the mask holding most
+    of its blend weight; needs the reference renderer's weights), 'depth' (its projected centre lies in
+    the mask and its depth agrees with the rendered depth; any backend). 'auto': weights on the CPU,
+    depth on CUDA."""
+    min_weight_mass: float = 0.3
+    """('weights') A Gaussian must carry at least this much blend weight (pixel units) in a mask."""
+    weight_share: float = 0.6
+    """('weights') ...and at least this share of its weight in the whole view."""
     depth_tolerance: float = 0.03
     """A Gaussian is on the visible surface of a view when |z - rendered depth| <= this share of depth."""
     min_alpha: float = 0.5
     """Pixels whose rendered opacity is below this do not see any surface."""
     min_mask_gaussians: int = 8
     """Masks with fewer visible Gaussians than this are ignored (too small to associate)."""
-    match_share: float = 0.5
-    """A mask joins the object owning at least this share of its already-labelled Gaussians."""
-    min_labelled_share: float = 0.15
-    """...provided at least this share of the mask's Gaussians is already labelled; else a new object."""
-    merge_share: float = 0.3
-    """In one mask, two objects that each own at least this share of it 'co-occur' there."""
-    merge_min_cooccur: int = 2
-    """Objects co-occurring in at least this many masks..."""
-    merge_ratio: float = 2.0
-    """...and more than ``merge_ratio`` times as often as they are seen separated, are merged."""
+    min_core_views: int = 4
+    """Gaussians seen in fewer views than this take no part in the linking graph."""
+    core_views_share: float = 0.25
+    """...nor those seen in fewer than this share of the most-seen Gaussian's views."""
+    graph_k: int = 8
+    """Each labelled Gaussian is compared with its k nearest labelled neighbours in 3D."""
+    min_common_views: int = 4
+    """Two neighbours are compared only when both are visible in at least this many views."""
+    min_agreement: float = 1.0
+    """Neighbours lying in the same mask in at least this share of their common views are linked
+    (strict, so that noisy mask boundaries never chain two touching objects together)."""
+    merge_agreement: float = 0.5
+    """Linked pieces are merged into one object when, over the views seeing both, their majority masks
+    coincide at least this often (pieces of one object: nearly always; neighbours: only where the 2D
+    segmenter merged them)."""
+    merge_min_views: int = 3
+    """Pieces are compared only when at least this many views see both."""
+    min_piece_gaussians: int = 5
+    """Pieces smaller than this take no part in merging (and are dropped unless merged)."""
+    match_share: float = 0.7
+    """A mask takes the id of the object owning at least this share of its Gaussians; masks straddling
+    objects (e.g. two neighbours merged by the 2D segmenter) are left out of training."""
     min_object_gaussians: int = 20
     """Objects left with fewer Gaussians than this after association are dropped."""
-    passes: int = 2
-    """Passes over the views (later passes re-assign every mask against the grown bank)."""
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """Training of per-Gaussian identity features and the linear classifier (geometry frozen)."""
 
+    renderer: Literal["auto", "weights", "render"] = "auto"
+    """'weights': precompute each view's sparse blend weights once, then every step is a sparse matrix
+    product (exact, far faster on the CPU); 'render': rasterise every step (gsplat on CUDA). 'auto':
+    weights on the CPU, render on CUDA."""
     feature_dim: int = 16
     """Dimension of each Gaussian's identity feature."""
     steps: int = 1500

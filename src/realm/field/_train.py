@@ -50,11 +50,16 @@ def train_field(
     resume: bool = False,
     progress: bool = True,
     on_step: Callable[[int, float], None] | None = None,
+    weights: Sequence | None = None,
 ) -> IdentityField:
     """Fit per-Gaussian features (N, D) and a linear classifier D -> ``num_ids`` so that the
     classified alpha-blended feature map of each view matches its id map (cross-entropy, id 0 ignored),
     plus the 3D regularisation (KL between each sampled Gaussian's id distribution and its k nearest
     neighbours'). Geometry is frozen (the scene is only read). Runs on the scene's device.
+
+    ``weights``: optional per-view blend weights at the training resolution (see
+    :func:`realm.render._weights.blend_weights`); with ``cfg.renderer`` 'weights'/'auto' on the CPU the
+    feature maps are then sparse products instead of renders (computed here when not given).
     """
     from realm.render import render
 
@@ -72,6 +77,11 @@ def train_field(
         for i, m in enumerate(id_maps)
     ]  # class = id - 1, -1 = ignore
     usable = [i for i, t in enumerate(targets) if bool((t >= 0).any())]
+    mode = cfg.renderer if cfg.renderer != "auto" else ("render" if dev.type == "cuda" else "weights")
+    if mode == "weights" and weights is None:
+        from realm.render._weights import blend_weights
+
+        weights = blend_weights(scene, cams)
     if not usable:
         raise ValueError("no view has any labelled pixel")
 
@@ -143,8 +153,13 @@ def train_field(
             loss = torch.zeros((), device=dev)
             for j in pick:
                 v = usable[j]
-                out = render(scene, cams[v], features=features, rgb=False, depth="none", backend=backend)
-                logits = classifier(out.features[0])  # (H, W, K)
+                if mode == "weights":
+                    fmap = weights[v].render(features)  # (H, W, D)
+                else:
+                    fmap = render(
+                        scene, cams[v], features=features, rgb=False, depth="none", backend=backend
+                    ).features[0]
+                logits = classifier(fmap)  # (H, W, K)
                 loss = loss + F.cross_entropy(
                     logits.reshape(-1, num_ids), targets[v].reshape(-1), ignore_index=-1
                 )
