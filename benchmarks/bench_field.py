@@ -1,0 +1,264 @@
+"""Identity-field build benchmark: simulated masks -> association -> training -> held-out quality.
+
+The scene is realm.sim's procedural room (``generate_scene``) resampled to ``--gaussians`` Gaussians
+(benchmarks/_bigscene.py) with ``--views`` training and ``--test-views`` held-out cameras; ground-truth
+id maps are rendered in memory with ``realm.agent.GroundTruthOracle`` (setup, not timed as build).
+Stages timed (CUDA synchronised before every clock read), as ``realm field build --masks sim`` runs them:
+
+* masks: ``realm.sim.simulate_instance_masks`` on every training view's GT map (an EVALUATION TOOL:
+  SAM-like errors drawn from ground truth), resized to the training resolution;
+* blend weights (CPU only, when ``TrainConfig.renderer`` resolves to 'weights'): each view's sparse
+  blend weights, computed once and shared by association and training, as ``build_field`` does;
+* association: ``realm.field.associate`` (per-view masks -> global ids through the Gaussians);
+* training: ``realm.field.train_field`` with the default ``TrainConfig`` (``--steps`` / ``--max-side``
+  override its ``steps`` / ``max_side``), no checkpoint file;
+* quality: rendered id maps on the held-out views vs ground truth (``realm.field.best_match_iou``, mean
+  over GT instances, and over queryable objects only) and per-Gaussian ``label_purity``.
+
+GPU (goal: build under 5 minutes on an H100 for >= 500k Gaussians and 150 views):
+    source .gpu/setup.sh && PYTHONPATH=src:$PYTHONPATH python benchmarks/bench_field.py
+CPU smoke (tiny scene): python benchmarks/bench_field.py --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+_HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(_HERE))
+try:
+    import realm  # noqa: F401
+except ImportError:  # not installed (the GPU machine): use the checkout's src/
+    sys.path.insert(0, str(_HERE.parent / "src"))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from _bigscene import (  # noqa: E402
+    Clock,
+    build_big_scene,
+    device_name,
+    print_table,
+    render_backend,
+    render_gt_maps,
+    resolve,
+    write_json,
+)
+
+QUICK = dict(
+    gaussians=5000, views=12, test_views=3, steps=20, preset="small", width=64, height=48, device="cpu"
+)
+"""``--quick``: a tiny CPU scene (values for options left at their defaults)."""
+DEFAULTS = dict(
+    gaussians=500_000,
+    views=150,
+    test_views=12,
+    steps=None,
+    preset="default",
+    width=320,
+    height=240,
+    device="auto",
+)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--gaussians", type=int, default=None, help="Gaussians in the scene (default 500000)")
+    ap.add_argument("--views", type=int, default=None, help="training views (default 150)")
+    ap.add_argument("--test-views", type=int, default=None, help="held-out views (default 12)")
+    ap.add_argument("--steps", type=int, default=None, help="training steps (default: TrainConfig().steps)")
+    ap.add_argument("--max-side", type=int, default=None, help="training render size (default: TrainConfig)")
+    ap.add_argument("--width", type=int, default=None, help="native image width (default 320)")
+    ap.add_argument("--height", type=int, default=None, help="native image height (default 240)")
+    ap.add_argument("--preset", default=None, help="realm.sim preset (default 'default')")
+    ap.add_argument("--device", default=None, help="'auto' (default), 'cuda', 'cpu'")
+    ap.add_argument("--backend", default="auto", help="render backend: auto, gsplat, torch")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--gt-batch", type=int, default=16, help="cameras per ground-truth render call")
+    ap.add_argument("--progress", action="store_true", help="show the training progress bar")
+    ap.add_argument("--quick", action="store_true", help="tiny CPU scene (5k Gaussians, 12 views, 20 steps)")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the report as JSON here")
+    args = ap.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    base = {**DEFAULTS, **(QUICK if args.quick else {})}
+    for k, v in base.items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
+    if args.max_side is None:
+        from realm.field import TrainConfig
+
+        args.max_side = 64 if args.quick else TrainConfig().max_side
+    return args
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Run the benchmark; returns the report (also printed by :func:`main`)."""
+    from realm._util import resize_nearest
+    from realm.field import (
+        AssociationConfig,
+        TrainConfig,
+        associate,
+        best_match_iou,
+        label_purity,
+        train_field,
+    )
+    from realm.field._train import training_cameras
+    from realm.sim import simulate_instance_masks
+
+    dev = resolve(args.device)
+    backend = render_backend(args.backend, dev)
+    clock = Clock(dev)
+    setup = Clock(dev)
+    with setup("scene (generate + resample)"):
+        big = build_big_scene(
+            args.gaussians,
+            num_train=args.views,
+            num_test=args.test_views,
+            width=args.width,
+            height=args.height,
+            preset=args.preset,
+            seed=args.seed,
+            device=dev,
+        )
+    scene = big.scene
+    with setup("ground-truth id maps (train + test)"):
+        gt_train = render_gt_maps(scene, big.train, batch=args.gt_batch, backend=args.backend)
+        gt_test = render_gt_maps(scene, big.test, batch=args.gt_batch, backend=args.backend)
+
+    tcfg = dataclasses.replace(TrainConfig(), max_side=args.max_side)
+    if args.steps is not None:
+        tcfg = dataclasses.replace(tcfg, steps=args.steps)
+    small = training_cameras(big.train, tcfg.max_side)
+
+    with clock("masks (simulated)"):
+        masks = [
+            resize_nearest(
+                simulate_instance_masks(g, seed=args.seed, view_key=big.train.names[i]),
+                int(small.width[i]),
+                int(small.height[i]),
+            )
+            for i, g in enumerate(gt_train)
+        ]
+    # as build_field does: on the CPU (TrainConfig.renderer 'auto') the views' sparse blend weights are
+    # computed once and used by both association and training; on CUDA every step renders with gsplat
+    renderer = getattr(tcfg, "renderer", "render")
+    weights = None
+    if renderer == "weights" or (renderer == "auto" and dev.type != "cuda"):
+        from realm.render._weights import blend_weights
+
+        with clock("blend weights (CPU path)"):
+            weights = blend_weights(scene, small)
+    kw = {} if weights is None else {"weights": weights}
+    with clock("association"):
+        assoc = associate(scene, small, masks, cfg=AssociationConfig(), backend=args.backend, **kw)
+    with clock("training"):
+        field = train_field(
+            scene,
+            small,
+            assoc.id_maps,
+            assoc.num_objects,
+            cfg=tcfg,
+            backend=args.backend,
+            checkpoint=None,
+            progress=args.progress,
+            **kw,
+        )
+    with clock("quality (held-out renders + IoU + purity)"):
+        preds = []
+        for s in range(0, len(big.test), args.gt_batch):
+            ids = field.render_ids(scene, big.test[s : s + args.gt_batch], backend=args.backend)
+            preds.extend(ids.cpu().numpy())
+        per = best_match_iou(preds, gt_test)
+        purity = label_purity(field.gaussian_labels().cpu().numpy(), big.gt_ids.cpu().numpy())
+
+    st = clock.seconds
+    build = sum(v for k, v in st.items() if not k.startswith("quality"))
+    loop = float(field.provenance.get("train_seconds", float("nan")))
+    objs = [k for k in big.object_ids if k in per]
+    report: dict[str, Any] = {
+        "benchmark": "identity-field build",
+        "device": device_name(dev),
+        "render_backend": backend,
+        "scene": big.source,
+        "gaussians": scene.num_gaussians,
+        "train_views": len(big.train),
+        "test_views": len(big.test),
+        "native_resolution": [int(big.train.width[0]), int(big.train.height[0])],
+        "train_resolution": [int(small.width[0]), int(small.height[0])],
+        "train_config": dataclasses.asdict(tcfg),
+        "setup_s": dict(setup.seconds),
+        "stages_s": dict(st),
+        "build_total_s": build,
+        "build_plus_quality_s": build + st["quality (held-out renders + IoU + purity)"],
+        "training_loop_s": loop,
+        "training_setup_s": st["training"] - loop,
+        "train_steps_per_s": tcfg.steps / loop if loop > 0 else float("nan"),
+        "gt_instances_in_scene": int(len(big.instances)),
+        "associated_ids": int(assoc.num_objects),
+        "quality": {
+            "held_out_views": len(gt_test),
+            "best_match_iou_mean_all": float(np.mean(list(per.values()))) if per else 0.0,
+            "best_match_iou_mean_objects": float(np.mean([per[k] for k in objs])) if objs else float("nan"),
+            "objects_seen": len(objs),
+            "label_purity": float(purity),
+            "best_match_iou_per_instance": {
+                big.instances[k - 1].name: round(v, 4) for k, v in sorted(per.items())
+            },
+        },
+    }
+    return report
+
+
+def print_report(r: dict[str, Any]) -> None:
+    print(f"\nidentity-field build benchmark on {r['device']}, render backend {r['render_backend']!r}")
+    print(f"scene: {r['scene']}; {r['train_views']} train + {r['test_views']} held-out views")
+    print(
+        f"native {r['native_resolution'][0]}x{r['native_resolution'][1]}, training renders "
+        f"{r['train_resolution'][0]}x{r['train_resolution'][1]}, {r['train_config']['steps']} steps x "
+        f"{r['train_config']['views_per_step']} views (TrainConfig defaults otherwise)"
+    )
+    print("masks are SIMULATED from ground truth (realm.sim, an evaluation tool), not SAM")
+    print_table("setup (not part of the build)", [(k, f"{v:.3f}") for k, v in r["setup_s"].items()])
+    rows = [(k, f"{v:.3f}") for k, v in r["stages_s"].items()]
+    rows += [
+        ("  training: set-up before the loop (kNN, targets, optimiser)", f"{r['training_setup_s']:.3f}"),
+        ("  training: optimisation loop", f"{r['training_loop_s']:.3f}"),
+        ("**build total (all stages above but quality)**", f"**{r['build_total_s']:.3f}**"),
+        ("build + quality", f"{r['build_plus_quality_s']:.3f}"),
+    ]
+    print_table("identity-field build", rows)
+    q = r["quality"]
+    print(
+        f"\nassociated ids: {r['associated_ids']} (GT instances in the scene: {r['gt_instances_in_scene']}); "
+        f"{r['train_steps_per_s']:.1f} training steps/s"
+    )
+    print(
+        f"held-out best-match IoU (mean over GT instances, {q['held_out_views']} views): {q['best_match_iou_mean_all']:.4f}"
+    )
+    print(
+        f"held-out best-match IoU (mean over {q['objects_seen']} queryable objects): {q['best_match_iou_mean_objects']:.4f}"
+    )
+    print(f"per-Gaussian label purity: {q['label_purity']:.4f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    t0 = time.perf_counter()
+    report = run(args)
+    report["wall_s"] = time.perf_counter() - t0
+    print_report(report)
+    print(f"\nwall clock, everything: {report['wall_s']:.1f} s")
+    if args.json is not None:
+        write_json(args.json, report)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,159 @@
+"""Smoke tests of the GPU benchmark scripts in their tiny CPU mode (--quick), and of the scene resampler."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import re
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import pytest
+import torch
+
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
+
+
+def _load(name: str) -> ModuleType:
+    if str(BENCH) not in sys.path:
+        sys.path.insert(0, str(BENCH))  # the scripts import their sibling _bigscene
+    if name.startswith("_"):
+        return importlib.import_module(name)
+    spec = importlib.util.spec_from_file_location(f"_smoke_{name}", BENCH / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _table_rows(text: str, title: str) -> dict[str, list[str]]:
+    """Rows (first cell -> other cells) of the Markdown table printed under ``title``."""
+    block = text.split(f"\n{title}\n", 1)[1]
+    rows = {}
+    for line in block.splitlines()[3:]:
+        if not line.startswith("|"):
+            break
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        rows[cells[0]] = cells[1:]
+    return rows
+
+
+def _num(cell: str) -> float:
+    return float(re.match(r"\**(-?[0-9.]+)", cell).group(1))
+
+
+def test_bench_field_quick(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bench = _load("bench_field")
+    out = tmp_path / "field.json"
+    assert bench.main(["--quick", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    r = json.loads(out.read_text())
+    assert r["gaussians"] == 5000 and r["train_views"] == 12 and r["train_config"]["steps"] == 20
+    assert r["device"].startswith("cpu")
+
+    rows = _table_rows(text, "identity-field build")
+    for stage in (
+        "masks (simulated)",
+        "association",
+        "training",
+        "quality (held-out renders + IoU + purity)",
+    ):
+        t = _num(rows[stage][0])
+        assert math.isfinite(t) and t > 0, (stage, t)
+        assert t == pytest.approx(r["stages_s"][stage], abs=1e-3)
+    total = _num(rows["**build total (all stages above but quality)**"][0])
+    parts = [v for k, v in r["stages_s"].items() if not k.startswith("quality")]
+    assert total == pytest.approx(sum(parts), abs=3e-3) and len(parts) >= 3
+    assert 0 < r["training_loop_s"] <= r["stages_s"]["training"]
+
+    q = r["quality"]
+    assert q["held_out_views"] == 3
+    for v in [q["best_match_iou_mean_all"], q["label_purity"], *q["best_match_iou_per_instance"].values()]:
+        assert 0.0 <= v <= 1.0
+    assert q["objects_seen"] >= 1 and 0.0 <= q["best_match_iou_mean_objects"] <= 1.0
+    assert r["associated_ids"] >= 1
+    m = re.search(r"held-out best-match IoU \(mean over GT instances, 3 views\): ([0-9.]+)", text)
+    assert m and float(m.group(1)) == pytest.approx(q["best_match_iou_mean_all"], abs=1e-4)
+
+
+def test_bench_query_quick(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bench = _load("bench_query")
+    out = tmp_path / "query.json"
+    assert bench.main(["--quick", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    (r,) = json.loads(out.read_text())
+    assert r["gaussians"] == 5000 and r["device"].startswith("cpu")
+    assert "SIMULATED" in text
+    assert len(r["warm"]) == 2 and r["first"] is None
+
+    for run in [r["cold"], *r["warm"]]:
+        t = run["timings"]
+        assert all(math.isfinite(v) and v >= 0 for v in t.values()), t
+        assert t["total"] > 0 and 0 < t["ours_total"] <= t["total"]
+        mllm = sum(v for k, v in t.items() if k.startswith("mllm_") and k != "mllm_total")
+        sam = sum(v for k, v in t.items() if k.startswith("sam_") and k != "sam_total")
+        assert t["ours_total"] == pytest.approx(t["total"] - mllm - sam, abs=1e-9)
+        assert t["wall"] >= t["total"] - 1e-6
+        assert 0 < t["sim_oracle_global"] <= t["ours_global_views"]
+        assert t.get("sim_oracle_local", 0.0) <= t.get("ours_local_views", 0.0)
+        assert t["sim_oracle"] == pytest.approx(t["sim_oracle_global"] + t.get("sim_oracle_local", 0.0))
+    # the cold query pays for K-means and the candidate renders; a warm one only for its own views
+    cold_g = r["cold"]["timings"]["ours_global_views"] - r["cold"]["timings"]["sim_oracle_global"]
+    warm_g = [w["timings"]["ours_global_views"] - w["timings"]["sim_oracle_global"] for w in r["warm"]]
+    assert all(0 <= w < cold_g for w in warm_g), (cold_g, warm_g)
+
+    rows = _table_rows(text, "seconds per query")
+    for key in (
+        "total",
+        "**ours_total** (as QueryEngine reports it)",
+        "**ours_total without the GT-oracle renders**",
+    ):
+        cold = _num(rows[key][1])
+        assert math.isfinite(cold) and cold > 0
+        warm = _num(rows[key][2])
+        assert math.isfinite(warm) and warm > 0
+    assert _num(rows["total"][1]) == pytest.approx(r["cold"]["timings"]["total"], abs=1e-4)
+
+
+def test_resample_keeps_surfels_and_ids() -> None:
+    bigscene = _load("_bigscene")
+    from realm.scene import GaussianScene
+
+    g = torch.Generator().manual_seed(0)
+    n = 200
+    q = torch.randn(n, 4, generator=g)
+    ls = torch.log(torch.tensor([0.05, 0.02, 0.001])).repeat(n, 1)  # thin along local z
+    ids = torch.arange(n) % 7 + 1
+    scene = GaussianScene(
+        means=torch.randn(n, 3, generator=g),
+        quats=q,
+        log_scales=ls,
+        opacity_logits=torch.zeros(n),
+        sh=torch.zeros(n, 1, 3),
+        attributes={"instance_id": ids},
+    )
+    dense = bigscene.resample_gaussians(scene, 50 * n, seed=1)
+    assert dense.num_gaussians == 50 * n
+    src = torch.arange(50 * n) % n
+    assert torch.equal(dense.attributes["instance_id"], ids[src])
+    # copies are shrunk by sqrt(N / target) along the tangent axes only
+    f = math.sqrt(1 / 50)
+    assert torch.allclose(dense.scales[:, :2], scene.scales[src, :2] * f, rtol=1e-5)
+    assert torch.allclose(dense.scales[:, 2], scene.scales[src, 2], rtol=1e-5)
+    # offsets lie in each surfel's tangent plane, and the mixture keeps the surfel's spread
+    from realm.render._projection import quat_to_rotmat
+
+    rot = quat_to_rotmat(scene.quats)[src]
+    local = torch.einsum("tji,tj->ti", rot, dense.means - scene.means[src])  # R^T offset
+    assert local[:, 2].abs().max() < 1e-5
+    spread = local[:, :2].pow(2).mean(0) + (f * scene.scales[0, :2]) ** 2
+    np.testing.assert_allclose(spread.sqrt().numpy(), scene.scales[0, :2].numpy(), rtol=0.05)
+    # thinning: a subset with grown tangent scales
+    thin = bigscene.resample_gaussians(scene, n // 4, seed=1)
+    assert thin.num_gaussians == n // 4
+    assert torch.allclose(thin.scales[:, 0], torch.full((n // 4,), 0.05 * 2.0), rtol=1e-5)
+    assert torch.allclose(thin.scales[:, 2], torch.full((n // 4,), 0.001), rtol=1e-5)
