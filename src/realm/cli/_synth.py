@@ -33,7 +33,7 @@ def synth(
         train_views: training cameras (default: the preset's).
         test_views: held-out cameras (default: the preset's).
         gaussians_per_object: Gaussian budget of a typical object (default: the preset's).
-        preset: "default" (10 objects, ~55k Gaussians, 320x240) or "small" (7 objects, ~15k, 160x120).
+        preset: "default" (10 objects, ~55k Gaussians, 320x240) or "small" (7 objects, ~17k, 160x120).
         backend: renderer backend ("auto", "torch", "gsplat").
         device: "auto", "cpu" or "cuda".
         overwrite: replace ``out`` if it exists.

@@ -161,7 +161,7 @@ class SynthConfig:
     @staticmethod
     def preset(name: str, **overrides: Any) -> SynthConfig:
         """``"default"`` (10 objects, ~55k Gaussians, 120 + 12 views at 320x240) or ``"small"`` (7
-        objects, ~20k Gaussians, 48 + 6 views at 160x120, for tests), with fields overridden."""
+        objects, ~17k Gaussians, 48 + 6 views at 160x120, for tests), with fields overridden."""
         if name not in PRESETS:
             raise ConfigError(f"unknown preset {name!r} (choose from {', '.join(PRESETS)})")
         return dataclasses.replace(PRESETS[name], **overrides)
