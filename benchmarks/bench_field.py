@@ -15,6 +15,11 @@ Stages timed (CUDA synchronised before every clock read), as ``realm field build
 * quality: rendered id maps on the held-out views vs ground truth (``realm.field.best_match_iou``, mean
   over GT instances, and over queryable objects only) and per-Gaussian ``label_purity``.
 
+Diagnostics (untimed): the associated training masks against GT (best-match IoU on the training views),
+and with ``--reference`` (default on, off with --quick) the same training on the GT ids themselves,
+i.e. with perfect masks and association: the gap between the two held-out IoUs is what masks +
+association cost.
+
 GPU (goal: build under 5 minutes on an H100 for >= 500k Gaussians and 150 views):
     source .gpu/setup.sh && PYTHONPATH=src:$PYTHONPATH python benchmarks/bench_field.py
 CPU smoke (tiny scene): python benchmarks/bench_field.py --quick
@@ -81,12 +86,24 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--gt-batch", type=int, default=16, help="cameras per ground-truth render call")
     ap.add_argument("--progress", action="store_true", help="show the training progress bar")
+    ap.add_argument(
+        "--reference",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="also train a field on the GT ids (perfect masks + association), untimed (default: on, off with --quick)",
+    )
     ap.add_argument("--quick", action="store_true", help="tiny CPU scene (5k Gaussians, 12 views, 20 steps)")
-    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    ap.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: torch's; 1 with --quick)"
+    )
     ap.add_argument("--json", type=Path, default=None, help="also write the report as JSON here")
     args = ap.parse_args(argv)
+    if args.quick and args.threads is None:
+        args.threads = 1  # many small ops: extra threads only slow a busy small machine down
     if args.threads is not None:
         torch.set_num_threads(args.threads)
+    if args.reference is None:
+        args.reference = not args.quick
     base = {**DEFAULTS, **(QUICK if args.quick else {})}
     for k, v in base.items():
         if getattr(args, k) is None:
@@ -106,7 +123,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         TrainConfig,
         associate,
         best_match_iou,
-        label_purity,
+        compact_ids,
         train_field,
     )
     from realm.field._train import training_cameras
@@ -171,17 +188,25 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             **kw,
         )
     with clock("quality (held-out renders + IoU + purity)"):
-        preds = []
-        for s in range(0, len(big.test), args.gt_batch):
-            ids = field.render_ids(scene, big.test[s : s + args.gt_batch], backend=args.backend)
-            preds.extend(ids.cpu().numpy())
-        per = best_match_iou(preds, gt_test)
-        purity = label_purity(field.gaussian_labels().cpu().numpy(), big.gt_ids.cpu().numpy())
+        quality = _quality(field, big, gt_test, batch=args.gt_batch, backend=args.backend)
+    # diagnostics, not timed: the associated training masks against GT, and (--reference) a field
+    # trained on the GT ids themselves (perfect masks and association: what training alone can reach)
+    gt_small = [resize_nearest(g, int(small.width[i]), int(small.height[i])) for i, g in enumerate(gt_train)]
+    assoc_iou = best_match_iou(assoc.id_maps, gt_small)
+    quality["association_iou_mean_train_views"] = (
+        float(np.mean(list(assoc_iou.values()))) if assoc_iou else 0.0
+    )
+    reference = None
+    if args.reference:
+        t0 = time.perf_counter()
+        ref_maps, ref_k, _ = compact_ids(gt_small)
+        ref = train_field(scene, small, ref_maps, ref_k, cfg=tcfg, backend=args.backend, progress=False, **kw)
+        reference = _quality(ref, big, gt_test, batch=args.gt_batch, backend=args.backend)
+        reference["seconds"] = time.perf_counter() - t0
 
     st = clock.seconds
     build = sum(v for k, v in st.items() if not k.startswith("quality"))
     loop = float(field.provenance.get("train_seconds", float("nan")))
-    objs = [k for k in big.object_ids if k in per]
     report: dict[str, Any] = {
         "benchmark": "identity-field build",
         "device": device_name(dev),
@@ -202,18 +227,32 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "train_steps_per_s": tcfg.steps / loop if loop > 0 else float("nan"),
         "gt_instances_in_scene": int(len(big.instances)),
         "associated_ids": int(assoc.num_objects),
-        "quality": {
-            "held_out_views": len(gt_test),
-            "best_match_iou_mean_all": float(np.mean(list(per.values()))) if per else 0.0,
-            "best_match_iou_mean_objects": float(np.mean([per[k] for k in objs])) if objs else float("nan"),
-            "objects_seen": len(objs),
-            "label_purity": float(purity),
-            "best_match_iou_per_instance": {
-                big.instances[k - 1].name: round(v, 4) for k, v in sorted(per.items())
-            },
-        },
+        "quality": quality,
+        "reference_gt_ids": reference,
     }
     return report
+
+
+def _quality(field: Any, big: Any, gt_test: list[np.ndarray], *, batch: int, backend: str) -> dict[str, Any]:
+    """Held-out best-match IoU (all GT instances, queryable objects) and per-Gaussian label purity."""
+    from realm.field import best_match_iou, label_purity
+
+    preds = []
+    for s in range(0, len(big.test), batch):
+        preds.extend(field.render_ids(big.scene, big.test[s : s + batch], backend=backend).cpu().numpy())
+    per = best_match_iou(preds, gt_test)
+    purity = label_purity(field.gaussian_labels().cpu().numpy(), big.gt_ids.cpu().numpy())
+    objs = [k for k in big.object_ids if k in per]
+    return {
+        "held_out_views": len(gt_test),
+        "best_match_iou_mean_all": float(np.mean(list(per.values()))) if per else 0.0,
+        "best_match_iou_mean_objects": float(np.mean([per[k] for k in objs])) if objs else float("nan"),
+        "objects_seen": len(objs),
+        "label_purity": float(purity),
+        "best_match_iou_per_instance": {
+            big.instances[k - 1].name: round(v, 4) for k, v in sorted(per.items())
+        },
+    }
 
 
 def print_report(r: dict[str, Any]) -> None:
@@ -246,6 +285,17 @@ def print_report(r: dict[str, Any]) -> None:
         f"held-out best-match IoU (mean over {q['objects_seen']} queryable objects): {q['best_match_iou_mean_objects']:.4f}"
     )
     print(f"per-Gaussian label purity: {q['label_purity']:.4f}")
+    print(
+        f"associated training masks vs GT (best-match IoU, training views): "
+        f"{q['association_iou_mean_train_views']:.4f}"
+    )
+    ref = r.get("reference_gt_ids")
+    if ref is not None:
+        print(
+            f"reference, same training on the GT ids (perfect masks + association; untimed, "
+            f"{ref['seconds']:.1f} s): held-out best-match IoU {ref['best_match_iou_mean_all']:.4f} "
+            f"(objects {ref['best_match_iou_mean_objects']:.4f}), label purity {ref['label_purity']:.4f}"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -116,9 +116,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         action="store_true",
         help="tiny CPU scene only (5k Gaussians, 12 views, 5 refinement steps)",
     )
-    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    ap.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: torch's; 1 with --quick)"
+    )
     ap.add_argument("--json", type=Path, default=None, help="also write the report as JSON here")
     args = ap.parse_args(argv)
+    if args.quick and args.threads is None:
+        args.threads = 1  # many small ops: extra threads only slow a busy small machine down
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     if args.quick:
