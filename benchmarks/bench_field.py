@@ -18,7 +18,8 @@ Stages timed (CUDA synchronised before every clock read), as ``realm field build
 Diagnostics (untimed): the associated training masks against GT (best-match IoU on the training views),
 and with ``--reference`` (default on, off with --quick) the same training on the GT ids themselves,
 i.e. with perfect masks and association: the gap between the two held-out IoUs is what masks +
-association cost.
+association cost. ``--masks perfect`` feeds the association the GT ids renumbered at random per view
+instead of simulated masks, which isolates the association's own errors.
 
 GPU (goal: build under 5 minutes on an H100 for >= 500k Gaussians and 150 views):
     source .gpu/setup.sh && PYTHONPATH=src:$PYTHONPATH python benchmarks/bench_field.py
@@ -85,6 +86,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--backend", default="auto", help="render backend: auto, gsplat, torch")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--gt-batch", type=int, default=16, help="cameras per ground-truth render call")
+    ap.add_argument(
+        "--masks",
+        choices=["sim", "perfect"],
+        default="sim",
+        help="'sim': simulated SAM-like masks; 'perfect': GT ids renumbered at random per view (isolates "
+        "the association's own errors)",
+    )
     ap.add_argument("--progress", action="store_true", help="show the training progress bar")
     ap.add_argument(
         "--reference",
@@ -127,7 +135,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         train_field,
     )
     from realm.field._train import training_cameras
-    from realm.sim import simulate_instance_masks
 
     dev = resolve(args.device)
     backend = render_backend(args.backend, dev)
@@ -156,11 +163,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     with clock("masks (simulated)"):
         masks = [
-            resize_nearest(
-                simulate_instance_masks(g, seed=args.seed, view_key=big.train.names[i]),
-                int(small.width[i]),
-                int(small.height[i]),
-            )
+            resize_nearest(_masks(g, args, big.train.names[i]), int(small.width[i]), int(small.height[i]))
             for i, g in enumerate(gt_train)
         ]
     # as build_field does: on the CPU (TrainConfig.renderer 'auto') the views' sparse blend weights are
@@ -211,6 +214,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "benchmark": "identity-field build",
         "device": device_name(dev),
         "render_backend": backend,
+        "masks": args.masks,
         "scene": big.source,
         "gaussians": scene.num_gaussians,
         "train_views": len(big.train),
@@ -231,6 +235,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "reference_gt_ids": reference,
     }
     return report
+
+
+def _masks(gt: np.ndarray, args: argparse.Namespace, view: str) -> np.ndarray:
+    """One view's masks: simulated SAM-like masks, or ('perfect') the GT ids renumbered at random."""
+    from realm.sim import simulate_instance_masks
+    from realm.sim._masks import seeded_rng
+
+    if args.masks == "sim":
+        return simulate_instance_masks(gt, seed=args.seed, view_key=view)
+    perm = np.concatenate([[0], seeded_rng(args.seed, "perfect-masks", view).permutation(int(gt.max())) + 1])
+    return perm[gt].astype(np.int32)
 
 
 def _quality(field: Any, big: Any, gt_test: list[np.ndarray], *, batch: int, backend: str) -> dict[str, Any]:
@@ -263,7 +278,10 @@ def print_report(r: dict[str, Any]) -> None:
         f"{r['train_resolution'][0]}x{r['train_resolution'][1]}, {r['train_config']['steps']} steps x "
         f"{r['train_config']['views_per_step']} views (TrainConfig defaults otherwise)"
     )
-    print("masks are SIMULATED from ground truth (realm.sim, an evaluation tool), not SAM")
+    if r["masks"] == "sim":
+        print("masks are SIMULATED from ground truth (realm.sim, an evaluation tool), not SAM")
+    else:
+        print("masks are PERFECT: ground-truth ids renumbered at random per view (association diagnostic)")
     print_table("setup (not part of the build)", [(k, f"{v:.3f}") for k, v in r["setup_s"].items()])
     rows = [(k, f"{v:.3f}") for k, v in r["stages_s"].items()]
     rows += [

@@ -80,6 +80,19 @@ def test_bench_field_quick(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert m and float(m.group(1)) == pytest.approx(q["best_match_iou_mean_all"], abs=1e-4)
 
 
+def test_perfect_masks_are_the_gt_partition_renumbered() -> None:
+    bench = _load("bench_field")
+    args = bench.parse_args(["--quick", "--masks", "perfect"])
+    gt = np.zeros((20, 30), np.int32)
+    gt[2:9, 3:12], gt[10:18, 5:25], gt[0:4, 20:30] = 3, 7, 12
+    a, b = bench._masks(gt, args, "view_a"), bench._masks(gt, args, "view_b")
+    for m in (a, b):
+        assert set(np.unique(m[gt > 0])) <= set(range(1, 13)) and (m[gt == 0] == 0).all()
+        pairs = set(zip(gt.ravel().tolist(), m.ravel().tolist(), strict=True))
+        assert len(pairs) == len(np.unique(gt)) == len(np.unique(m))  # one-to-one
+    assert np.array_equal(a, bench._masks(gt, args, "view_a"))  # deterministic per view
+
+
 def test_bench_query_quick(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bench = _load("bench_query")
     out = tmp_path / "query.json"
