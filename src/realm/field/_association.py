@@ -216,6 +216,88 @@ def _merge_pieces(comp_of: np.ndarray, labels: np.ndarray, cfg: AssociationConfi
     return out
 
 
+def _propagate(labels: np.ndarray, gid: np.ndarray, g_count: int, assign: list[dict[int, int]]) -> np.ndarray:
+    """Every seen Gaussian without an id takes the id its assigned masks vote for most."""
+    votes = np.zeros((len(gid), g_count + 1), np.int32)
+    for v, amap in enumerate(assign):
+        col = labels[:, v]
+        sel = np.nonzero(col > 0)[0]
+        if not len(sel):
+            continue
+        lut = np.zeros(int(col.max()) + 1, np.int64)
+        for lb, g_ in amap.items():
+            lut[lb] = g_
+        np.add.at(votes, (sel, lut[col[sel]]), 1)
+    votes[:, 0] = 0
+    out = np.where(votes.max(1) > 0, votes.argmax(1), 0)
+    out[gid > 0] = gid[gid > 0]
+    return out
+
+
+def _leftover_objects(
+    labels: np.ndarray, gid: np.ndarray, g_count: int, cfg: AssociationConfig
+) -> tuple[np.ndarray, int]:
+    """Open objects for masks whose Gaussians (at least ``leftover_share`` of them) no object owns:
+    each joins the new object holding most of its Gaussians (``match_share``), else starts one."""
+    gid = gid.copy()
+    owner = np.zeros(len(gid), np.int64)
+    count: dict[int, int] = {}
+    for v in range(labels.shape[1]):
+        col = labels[:, v]
+        for lb in np.unique(col[col > 0]):
+            gs = np.nonzero(col == lb)[0]
+            free = gs[gid[gs] == 0]
+            if len(free) < cfg.min_mask_gaussians or len(free) < cfg.leftover_share * len(gs):
+                continue
+            own = owner[free]
+            owned = own[own > 0]
+            target = 0
+            if len(owned) >= cfg.match_share * len(free) * 0.5:
+                vals, cnt = np.unique(owned, return_counts=True)
+                if cnt.max() >= cfg.match_share * len(owned):
+                    target = int(vals[cnt.argmax()])
+            if target == 0:
+                target = len(count) + 1
+                count[target] = 0
+            owner[free[owner[free] == 0]] = target
+    kept = 0
+    for t in count:
+        members = np.nonzero(owner == t)[0]
+        if len(members) >= cfg.min_object_gaussians:
+            kept += 1
+            gid[members] = g_count + kept
+    return gid, g_count + kept
+
+
+def _assign_masks(
+    labels: np.ndarray, gid: np.ndarray, g_count: int, cfg: AssociationConfig
+) -> list[dict[int, int]]:
+    """Per view, per mask: the global id owning at least ``match_share`` of the mask's Gaussians that
+    have an id (0 when none does, or when too few of them have one)."""
+    out: list[dict[int, int]] = []
+    for v in range(labels.shape[1]):
+        col = labels[:, v]
+        assign: dict[int, int] = {}
+        sel = np.nonzero(col > 0)[0]
+        if len(sel):
+            key = col[sel].astype(np.int64) * (g_count + 1) + gid[sel]
+            uk, cnt = np.unique(key, return_counts=True)
+            lab, obj = uk // (g_count + 1), uk % (g_count + 1)
+            for lb in np.unique(lab):
+                rows = lab == lb
+                owned = obj[rows] > 0
+                tot = int(cnt[rows][owned].sum())
+                assign[int(lb)] = 0
+                if tot >= max(1, cfg.min_mask_gaussians // 2) and tot >= cfg.min_owned_share * int(
+                    cnt[rows].sum()
+                ):
+                    best = int(np.argmax(np.where(owned, cnt[rows], -1)))
+                    if cnt[rows][best] >= cfg.match_share * tot:
+                        assign[int(lb)] = int(obj[rows][best])
+        out.append(assign)
+    return out
+
+
 def associate(
     scene: GaussianScene,
     cameras: Cameras,
@@ -302,34 +384,23 @@ def associate(
         new_id[c] = i + 1
     gid = new_id[comp_of]  # (N,) global id per Gaussian, 0 = none (comp_of -1 maps to the last slot)
     gid[comp_of < 0] = 0
-    gaussian_sets = {i + 1: np.nonzero(gid == i + 1)[0] for i in range(len(order))}
 
-    mask_assignment: list[dict[int, int]] = []
+    g_count = len(order)
+    full = _propagate(labels, gid, g_count, _assign_masks(labels, gid, g_count, cfg))
+    # objects too rarely seen to have core Gaussians: a greedy bank over masks that no object owns
+    full, g_count = _leftover_objects(labels, full, g_count, cfg)
+    mask_assignment = _assign_masks(labels, full, g_count, cfg)
+    full = _propagate(labels, full, g_count, mask_assignment)
+    gaussian_sets = {i + 1: np.nonzero(full == i + 1)[0] for i in range(g_count)}
     id_maps = []
     for v, m in enumerate(masks):
-        col = labels[:, v]
-        assign: dict[int, int] = {}
-        sel = np.nonzero(col > 0)[0]
-        if len(sel):
-            key = col[sel].astype(np.int64) * (len(order) + 1) + gid[sel]
-            uk, cnt = np.unique(key, return_counts=True)
-            lab, obj = uk // (len(order) + 1), uk % (len(order) + 1)
-            for lb in np.unique(lab):
-                rows = lab == lb
-                tot = cnt[rows].sum()
-                best = int(np.argmax(np.where(obj[rows] > 0, cnt[rows], -1)))
-                if obj[rows][best] > 0 and cnt[rows][best] >= cfg.match_share * tot:
-                    assign[int(lb)] = int(obj[rows][best])
-                else:
-                    assign[int(lb)] = 0
-        mask_assignment.append(assign)
         lut = np.zeros(int(m.max()) + 1 if m.size else 1, np.int32)
-        for lb, g_ in assign.items():
+        for lb, g_ in mask_assignment[v].items():
             if lb < len(lut):
                 lut[lb] = g_
         id_maps.append(lut[m])
     return Association(
-        id_maps=id_maps, num_objects=len(order), gaussian_sets=gaussian_sets, mask_assignment=mask_assignment
+        id_maps=id_maps, num_objects=g_count, gaussian_sets=gaussian_sets, mask_assignment=mask_assignment
     )
 
 

@@ -28,7 +28,9 @@ class AssociationConfig:
     min_core_views: int = 4
     """Gaussians seen in fewer views than this take no part in the linking graph."""
     core_views_share: float = 0.25
-    """...nor those seen in fewer than this share of the most-seen Gaussian's views."""
+    """...nor those seen in fewer than this share of the most-seen Gaussian's views (contact points and
+    grazing surfaces carry labels that would chain touching objects together; rarely seen objects are
+    recovered afterwards from the masks left unassigned)."""
     graph_k: int = 8
     """Each labelled Gaussian is compared with its k nearest labelled neighbours in 3D."""
     min_common_views: int = 4
@@ -47,6 +49,10 @@ class AssociationConfig:
     match_share: float = 0.7
     """A mask takes the id of the object owning at least this share of its Gaussians; masks straddling
     objects (e.g. two neighbours merged by the 2D segmenter) are left out of training."""
+    min_owned_share: float = 0.3
+    """...counting only masks of which at least this share of the Gaussians has an id at all."""
+    leftover_share: float = 0.8
+    """A mask opens a new object only when at least this share of its Gaussians belongs to no object."""
     min_object_gaussians: int = 20
     """Objects left with fewer Gaussians than this after association are dropped."""
 
