@@ -112,6 +112,12 @@ class QueryEngine:
         self._global: dict[tuple, RenderedViews] = {}
         self._up = estimate_up(cameras)
 
+    def _clock(self) -> float:
+        """Wall clock, after waiting for queued GPU work (so stage timings are real)."""
+        if self.scene.device.type == "cuda":
+            torch.cuda.synchronize(self.scene.device)
+        return time.perf_counter()
+
     # ------------------------------------------------------------------ cached pieces
     @property
     def labels(self) -> torch.Tensor:
@@ -163,11 +169,21 @@ class QueryEngine:
             self._global[key] = self.render_views(self.cameras[idx], idx)
         return self._global[key]
 
-    def _sim_views(self, rv: RenderedViews) -> list[Any]:
+    def _sim_views(self, rv: RenderedViews, timings: dict[str, float] | None = None) -> list[Any]:
+        """Ground truth of each rendered view, for simulated models only (timed as 'oracle_gt', which is
+        evaluation overhead and not counted as realm's own time)."""
         if self.oracle is None:
             return [None] * len(rv.images)
         from realm.sim import SimView
 
+        t0 = self._clock()
+        try:
+            return self._sim_views_inner(rv, SimView)
+        finally:
+            if timings is not None:
+                timings["oracle_gt"] = timings.get("oracle_gt", 0.0) + self._clock() - t0
+
+    def _sim_views_inner(self, rv: RenderedViews, SimView: Any) -> list[Any]:  # noqa: N803
         gt = (
             self.oracle.id_maps_sized(rv.cameras)
             if hasattr(self.oracle, "id_maps_sized")
@@ -190,12 +206,12 @@ class QueryEngine:
         cfg = self.cfg
         stage = on_stage or (lambda s: None)
         t: dict[str, float] = {}
-        t_all = time.perf_counter()
+        t_all = self._clock()
         n = self.scene.num_gaussians
 
         # ---------------- global stage
         stage("global views")
-        t0 = time.perf_counter()
+        t0 = self._clock()
         cand = self.candidate_views()
         if cfg.use_global:
             if cfg.topk_ids:
@@ -208,14 +224,14 @@ class QueryEngine:
         gcams = cand.cameras[pos]
         gimgs = [cand.images[p] for p in pos]
         gids = [cand.id_maps[p] for p in pos]
-        sim_views = self._sim_views(RenderedViews(gcams, gimgs, gids, [cand.source[p] for p in pos]))
-        t["ours_global_views"] = time.perf_counter() - t0
+        sim_views = self._sim_views(RenderedViews(gcams, gimgs, gids, [cand.source[p] for p in pos]), t)
+        t["ours_global_views"] = self._clock() - t0 - t.get("oracle_gt", 0.0)
 
         stage("global grounding (MLLM)")
         groundings, wall = ground_views(grounder, gimgs, query, views=sim_views, concurrency=cfg.concurrency)
         t["mllm_global"] = wall
         stage("global masks")
-        t0 = time.perf_counter()
+        t0 = self._clock()
         answers = [
             finish_lmseg(gcams.names[i], gimgs[i], gids[i], groundings[i], segmenter, sim_view=sim_views[i])
             for i in range(len(gimgs))
@@ -227,10 +243,10 @@ class QueryEngine:
             if a.target_id is not None:
                 votes[a.target_id] += 1
                 scores[a.target_id] = scores.get(a.target_id, 0.0) + a.score
-        t["ours_vote"] = time.perf_counter() - t0 - t["sam_global"]
+        t["ours_vote"] = self._clock() - t0 - t["sam_global"]
         empty = np.zeros(n, bool)
         if not votes:
-            t["total"] = time.perf_counter() - t_all
+            t["total"] = self._clock() - t_all
             self._finish_timings(t)
             return QueryResult(
                 query,
@@ -249,11 +265,11 @@ class QueryEngine:
                 message="not found: no global view grounded the query",
             )
         target = max(votes, key=lambda k: (votes[k], scores[k], -k))
-        t0 = time.perf_counter()
+        t0 = self._clock()
         coarse = (self.labels == target).cpu().numpy()
-        t["ours_coarse"] = time.perf_counter() - t0
+        t["ours_coarse"] = self._clock() - t0
         if not cfg.use_local or coarse.sum() == 0:
-            t["total"] = time.perf_counter() - t_all
+            t["total"] = self._clock() - t_all
             self._finish_timings(t)
             return QueryResult(
                 query,
@@ -273,7 +289,7 @@ class QueryEngine:
 
         # ---------------- local stage
         stage("local views")
-        t0 = time.perf_counter()
+        t0 = self._clock()
         seen = [(int((m == target).sum()), i) for i, m in enumerate(cand.id_maps)]
         seen = [i for c, i in sorted(seen, reverse=True) if c >= cfg.min_id_pixels][: cfg.max_local_views]
         means = self.scene.means[torch.as_tensor(coarse, device=self.scene.device)].detach().cpu().numpy()
@@ -293,7 +309,7 @@ class QueryEngine:
         if close is not None:
             lcams_list.append(close)
         if not lcams_list:
-            t["total"] = time.perf_counter() - t_all
+            t["total"] = self._clock() - t_all
             self._finish_timings(t)
             return QueryResult(
                 query,
@@ -313,13 +329,16 @@ class QueryEngine:
             )
         lcams = Cameras.concat(lcams_list)
         local = self.render_views(lcams, src_idx + [-1] * (len(lcams) - len(src_idx)))
-        lsim = self._sim_views(local)
-        t["ours_local_views"] = time.perf_counter() - t0
+        before = t.get("oracle_gt", 0.0)
+        lsim = self._sim_views(local, t)
+        t["ours_local_views"] = (
+            self._clock() - t0 - (t["oracle_gt"] - before if "oracle_gt" in t else 0.0)
+        )
         stage("local grounding (MLLM)")
         lground, wall = ground_views(grounder, local.images, query, views=lsim, concurrency=cfg.concurrency)
         t["mllm_local"] = wall
         stage("local masks")
-        t0 = time.perf_counter()
+        t0 = self._clock()
         lanswers = [
             finish_lmseg(
                 local.cameras.names[i],
@@ -341,10 +360,10 @@ class QueryEngine:
             union = float((a.mask | region).sum()) or 1.0
             if a.target_id == target or inter / union >= cfg.min_local_iou:
                 keep.append(i)
-        t["ours_local_filter"] = time.perf_counter() - t0 - t["sam_local"]
+        t["ours_local_filter"] = self._clock() - t0 - t["sam_local"]
 
         stage("refinement")
-        t0 = time.perf_counter()
+        t0 = self._clock()
         if keep:
             refined = self.refine(
                 coarse,
@@ -354,8 +373,8 @@ class QueryEngine:
             )
         else:
             refined = coarse.copy()
-        t["ours_refine"] = time.perf_counter() - t0
-        t["total"] = time.perf_counter() - t_all
+        t["ours_refine"] = self._clock() - t0
+        t["total"] = self._clock() - t_all
         self._finish_timings(t)
         return QueryResult(
             query,
@@ -379,7 +398,7 @@ class QueryEngine:
         sam = sum(v for k, v in t.items() if k.startswith("sam_"))
         t["mllm_total"] = mllm
         t["sam_total"] = sam
-        t["ours_total"] = t["total"] - mllm - sam
+        t["ours_total"] = t["total"] - mllm - sam - t.get("oracle_gt", 0.0)
 
     # ------------------------------------------------------------------ refinement
     def refine(
@@ -457,16 +476,30 @@ class QueryEngine:
         base = torch.as_tensor(coarse, device=dev)[cand].float()
         logit = ((base * 2 - 1) * cfg.init_logit).clone().requires_grad_(True)
         opt = torch.optim.Adam([logit], lr=cfg.refine_lr)
+        if dev.type == "cpu" and self.backend in ("auto", "torch"):
+            # geometry is frozen: rasterise once into sparse blend weights, then every step is a product
+            from realm.render._weights import blend_weights
+
+            ws = blend_weights(sub, crop_cams)
+
+            def forward() -> torch.Tensor:
+                v = torch.sigmoid(logit)[:, None]
+                return torch.stack([w.render(v)[..., 0] for w in ws])
+        else:
+
+            def forward() -> torch.Tensor:
+                out = render(
+                    sub,
+                    crop_cams,
+                    features=torch.sigmoid(logit)[:, None],
+                    rgb=False,
+                    depth="none",
+                    backend=self.backend,
+                )
+                return out.features[..., 0]
+
         for _ in range(cfg.steps):
-            out = render(
-                sub,
-                crop_cams,
-                features=torch.sigmoid(logit)[:, None],
-                rgb=False,
-                depth="none",
-                backend=self.backend,
-            )
-            loss = (out.features[..., 0] - target).abs().mean()
+            loss = (forward() - target).abs().mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
