@@ -216,6 +216,20 @@ def _merge_pieces(comp_of: np.ndarray, labels: np.ndarray, cfg: AssociationConfi
     return out
 
 
+def _renumber(comp: np.ndarray, min_size: int) -> tuple[np.ndarray, int]:
+    """Component labels (-1 = none) -> ids 1..G by decreasing size, dropping those below ``min_size``."""
+    out = np.zeros(len(comp), np.int64)
+    if not (comp >= 0).any():
+        return out, 0
+    sizes = np.bincount(comp[comp >= 0])
+    order = [int(c) for c in np.argsort(-sizes, kind="stable") if sizes[c] >= min_size]
+    lut = np.zeros(len(sizes), np.int64)
+    for i, c in enumerate(order):
+        lut[c] = i + 1
+    out[comp >= 0] = lut[comp[comp >= 0]]
+    return out, len(order)
+
+
 def _propagate(labels: np.ndarray, gid: np.ndarray, g_count: int, assign: list[dict[int, int]]) -> np.ndarray:
     """Every seen Gaussian without an id takes the id its assigned masks vote for most."""
     votes = np.zeros((len(gid), g_count + 1), np.int32)
@@ -389,6 +403,9 @@ def associate(
     full = _propagate(labels, gid, g_count, _assign_masks(labels, gid, g_count, cfg))
     # objects too rarely seen to have core Gaussians: a greedy bank over masks that no object owns
     full, g_count = _leftover_objects(labels, full, g_count, cfg)
+    # objects that turn out to be the same (their majority masks coincide in most views) are merged
+    merged = _merge_pieces(full - 1, labels, cfg)
+    full, g_count = _renumber(merged, cfg.min_object_gaussians)
     mask_assignment = _assign_masks(labels, full, g_count, cfg)
     full = _propagate(labels, full, g_count, mask_assignment)
     gaussian_sets = {i + 1: np.nonzero(full == i + 1)[0] for i in range(g_count)}
