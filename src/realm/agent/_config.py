@@ -46,6 +46,8 @@ class QueryConfig:
     """Coarse-mask Gaussians start at sigmoid(+init_logit), others at sigmoid(-init_logit)."""
     threshold: float = 0.5
     """Refined per-Gaussian mask values above this are in the 3D mask."""
+    min_refine_weight: float = 0.5
+    """Only Gaussians with at least this much blend weight (pixel units) in the local windows are refined."""
     candidate_margin_px: int = 8
     """Gaussians projecting within this margin of a local target region take part in refinement."""
     min_alpha: float = 0.5

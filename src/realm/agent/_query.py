@@ -331,9 +331,7 @@ class QueryEngine:
         local = self.render_views(lcams, src_idx + [-1] * (len(lcams) - len(src_idx)))
         before = t.get("oracle_gt", 0.0)
         lsim = self._sim_views(local, t)
-        t["ours_local_views"] = (
-            self._clock() - t0 - (t["oracle_gt"] - before if "oracle_gt" in t else 0.0)
-        )
+        t["ours_local_views"] = self._clock() - t0 - (t["oracle_gt"] - before if "oracle_gt" in t else 0.0)
         stage("local grounding (MLLM)")
         lground, wall = ground_views(grounder, local.images, query, views=lsim, concurrency=cfg.concurrency)
         t["mllm_local"] = wall
@@ -414,7 +412,6 @@ class QueryEngine:
         suffices and only Gaussians that can matter are rasterised); Gaussians that project into the
         windows take part; all others keep their coarse value.
         """
-        from realm.render import render
 
         cfg = self.cfg
         dev = self.scene.device
@@ -476,33 +473,31 @@ class QueryEngine:
         base = torch.as_tensor(coarse, device=dev)[cand].float()
         logit = ((base * 2 - 1) * cfg.init_logit).clone().requires_grad_(True)
         opt = torch.optim.Adam([logit], lr=cfg.refine_lr)
-        if dev.type == "cpu" and self.backend in ("auto", "torch"):
-            # geometry is frozen: rasterise once into sparse blend weights, then every step is a product
-            from realm.render._weights import blend_weights
+        # geometry is frozen: rasterise the windows once into sparse blend weights; every step is then a
+        # sparse product (exact; far cheaper than re-rasterising, on the CPU and on CUDA alike)
+        from realm.render._weights import blend_weights
 
-            ws = blend_weights(sub, crop_cams)
+        ws = blend_weights(sub, crop_cams)
+        mass = torch.zeros(len(cand), device=dev)
+        for w in ws:
+            mass.index_add_(0, w.cols, w.vals)
+        # only Gaussians that visibly contribute take part: Adam would move near-invisible ones (tiny,
+        # noisy gradients) as far as visible ones
+        frozen = mass < cfg.min_refine_weight
 
-            def forward() -> torch.Tensor:
-                v = torch.sigmoid(logit)[:, None]
-                return torch.stack([w.render(v)[..., 0] for w in ws])
-        else:
-
-            def forward() -> torch.Tensor:
-                out = render(
-                    sub,
-                    crop_cams,
-                    features=torch.sigmoid(logit)[:, None],
-                    rgb=False,
-                    depth="none",
-                    backend=self.backend,
-                )
-                return out.features[..., 0]
+        def forward() -> torch.Tensor:
+            v = torch.sigmoid(logit)[:, None]
+            return torch.stack([w.render(v)[..., 0] for w in ws])
 
         for _ in range(cfg.steps):
             loss = (forward() - target).abs().mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            logit.grad[frozen] = 0.0
             opt.step()
         refined = coarse.copy()
-        refined[cand.cpu().numpy()] = (torch.sigmoid(logit) > cfg.threshold).detach().cpu().numpy()
+        keep = ~frozen
+        refined[cand[keep].cpu().numpy()] = (
+            (torch.sigmoid(logit[keep]) > cfg.threshold).detach().cpu().numpy()
+        )
         return refined

@@ -1,0 +1,166 @@
+"""LMSeg and the global-to-local agent with the simulated models (evaluation tools) on a small scene."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "field"))
+from _scenes import COLORS, orbit, spheres_scene  # noqa: E402
+
+from realm.agent import GroundTruthOracle, QueryConfig, QueryEngine, lmseg  # noqa: E402
+from realm.field import TrainConfig, associate, train_field  # noqa: E402
+from realm.render._weights import blend_weights  # noqa: E402
+from realm.sim import make_simulated_grounder, make_simulated_segmenter, simulate_instance_masks  # noqa: E402
+
+NAMES = ["red", "green", "blue", "yellow", "magenta", "cyan", "orange", "violet"]
+
+
+@pytest.fixture(scope="module")
+def world():
+    scene, gid = spheres_scene()
+    train, test = orbit(32, 4.0, 0.0), orbit(5, 3.5, 0.3, prefix="t")
+    oracle = GroundTruthOracle(scene, torch.as_tensor(gid), backend="torch")
+    gt_train = oracle.id_maps(train)
+    masks = [
+        simulate_instance_masks(g, seed=0, view_key=n) for g, n in zip(gt_train, train.names, strict=True)
+    ]
+    w = blend_weights(scene, train)
+    a = associate(scene, train, masks, weights=w)
+    field = train_field(
+        scene, train, a.id_maps, a.num_objects, cfg=TrainConfig(steps=400), progress=False, weights=w
+    )
+    instances = [{"id": 1, "name": "ground", "category": "floor", "kind": "room", "color": [0.5] * 3}]
+    prompts = {}
+    for k, nm in enumerate(NAMES):
+        instances.append(
+            {"id": k + 2, "name": f"{nm}_ball", "category": "ball", "kind": "object", "color": COLORS[k]}
+        )
+        prompts[f"{nm}_ball"] = {"explicit": [f"the {nm} ball"], "implicit": [f"the {nm} thing to throw"]}
+    return scene, gid, train, test, oracle, field, instances, prompts
+
+
+def _engine(world, **cfg):
+    scene, _, train, _, oracle, field, *_ = world
+    return QueryEngine(
+        scene,
+        field,
+        train,
+        cfg=QueryConfig(render_max_side=128, n_cluster=12, **cfg),
+        backend="torch",
+        oracle=oracle,
+    )
+
+
+def _iou3d(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def _iou2d(world, eng, mask3d: np.ndarray, target: int) -> float:
+    """Mean IoU of the mask's renderings on the held-out views against the ground-truth masks."""
+    from realm.eval._runner import render_mask
+
+    test, oracle = world[3], world[4]
+    gt = oracle.id_maps(test) == target
+    pred = render_mask(eng, mask3d, test)
+    return float(
+        np.mean([(p & g).sum() / max(1, (p | g).sum()) for p, g in zip(pred, gt, strict=True) if g.any()])
+    )
+
+
+def test_lmseg_at_p0_names_the_right_instance_in_every_view_that_sees_it(world):
+    scene, gid, train, _, oracle, field, instances, prompts = world
+    eng = _engine(world)
+    grounder = make_simulated_grounder("sim:p=0", instances=instances, prompts=prompts)
+    seg = make_simulated_segmenter("sim")
+    labels = field.gaussian_labels().numpy()
+    for target in (3, 8):  # green ball, and one of the two touching balls
+        want = np.bincount(labels[gid == target]).argmax()  # the field's id of that ball
+        query = prompts[instances[target - 1]["name"]]["explicit"][0]
+        rv = eng.render_views(train[list(range(0, 32, 4))], list(range(0, 32, 4)))
+        sims = eng._sim_views(rv)
+        checked, agree, exact = 0, 0, 0
+        for i in range(len(rv.images)):
+            if (sims[i].gt_ids == target).sum() < 60:
+                continue
+            # with the true id map, LMSeg names the target in (nearly) every view that sees it; the
+            # simulated segmenter may pick an occluder when the target is mostly hidden behind it
+            r = lmseg(
+                rv.cameras.names[i], rv.images[i], sims[i].gt_ids, query, grounder, seg, sim_view=sims[i]
+            )
+            assert r.grounding.extra.get("simulated") is True
+            exact += r.target_id == target
+            # with the trained field's id map it names the field's id for that ball in most views
+            r = lmseg(
+                rv.cameras.names[i], rv.images[i], rv.id_maps[i], query, grounder, seg, sim_view=sims[i]
+            )
+            agree += r.target_id == want
+            checked += 1
+        assert checked >= 3 and exact >= checked - 1 and agree >= 0.7 * checked, (
+            target,
+            exact,
+            agree,
+            checked,
+        )
+
+
+def test_query_finds_every_object_at_p0_and_refines(world):
+    scene, gid, *_, instances, prompts = world
+    eng = _engine(world)
+    grounder = make_simulated_grounder("sim:p=0", instances=instances, prompts=prompts)
+    seg = make_simulated_segmenter("sim")
+    for k, nm in enumerate(NAMES):
+        for kind in ("explicit", "implicit"):
+            r = eng.run(prompts[f"{nm}_ball"][kind][0], grounder, seg)
+            assert r.found, r.message
+            iou, coarse = _iou2d(world, eng, r.mask3d, k + 2), _iou2d(world, eng, r.coarse_mask3d, k + 2)
+            assert iou > 0.7, (nm, kind, iou, coarse)
+            assert r.timings["ours_total"] > 0 and r.timings["mllm_total"] >= 0
+    # candidate views are cached: the second query did not re-render them
+    assert len(eng._global) == 1
+
+
+def test_global_voting_beats_a_single_view_at_p03(world):
+    scene, gid, *_, instances, prompts = world
+    grounder = make_simulated_grounder("sim:p=0.3,seed=2", instances=instances, prompts=prompts)
+    seg = make_simulated_segmenter("sim")
+    full, single = _engine(world), _engine(world, use_global=False, use_local=False)
+    ious_full, ious_single = [], []
+    for k, nm in enumerate(NAMES):
+        for q in prompts[f"{nm}_ball"].values():
+            ious_full.append(_iou2d(world, full, full.run(q[0], grounder, seg).mask3d, k + 2))
+            ious_single.append(_iou2d(world, single, single.run(q[0], grounder, seg).mask3d, k + 2))
+    print("p=0.3 rendered mIoU: full", np.mean(ious_full), "single view", np.mean(ious_single))
+    assert np.mean(ious_full) > 0.8
+    assert np.mean(ious_full) > np.mean(ious_single) + 0.05, (np.mean(ious_full), np.mean(ious_single))
+
+
+def test_unknown_query_is_not_found_not_an_error(world):
+    *_, instances, prompts = world
+    eng = _engine(world)
+    r = eng.run(
+        "the piano",
+        make_simulated_grounder("sim:p=0", instances=instances, prompts=prompts),
+        make_simulated_segmenter("sim"),
+    )
+    assert not r.found and "not found" in r.message and not r.mask3d.any()
+    assert r.to_json()["found"] is False
+
+
+def test_ablation_switches_run(world):
+    scene, gid, *_, instances, prompts = world
+    grounder = make_simulated_grounder("sim:p=0", instances=instances, prompts=prompts)
+    seg = make_simulated_segmenter("sim")
+    for cfg in (
+        dict(view_sampling="random"),
+        dict(topk_ids=False),
+        dict(n_global=2),
+        dict(steps=0),
+        dict(use_local=False),
+    ):
+        r = _engine(world, **cfg).run("the blue ball", grounder, seg)
+        assert r.found and _iou2d(world, _engine(world), r.mask3d, 4) > 0.7, cfg
