@@ -45,7 +45,9 @@ class Cameras:
         for name in ("fx", "fy", "cx", "cy"):
             setattr(self, name, np.broadcast_to(np.asarray(getattr(self, name), np.float64), (c,)).copy())
         for name in ("width", "height"):
-            setattr(self, name, np.broadcast_to(np.asarray(getattr(self, name)).astype(np.int64), (c,)).copy())
+            setattr(
+                self, name, np.broadcast_to(np.asarray(getattr(self, name)).astype(np.int64), (c,)).copy()
+            )
         if not self.distortion:
             self.distortion = [{} for _ in range(c)]
         if not self.image_paths:
