@@ -166,18 +166,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             resize_nearest(_masks(g, args, big.train.names[i]), int(small.width[i]), int(small.height[i]))
             for i, g in enumerate(gt_train)
         ]
-    # as build_field does: on the CPU (TrainConfig.renderer 'auto') the views' sparse blend weights are
-    # computed once and used by both association and training; on CUDA every step renders with gsplat
+    # as build_field does: the views' sparse blend weights are computed once; association always uses
+    # them, training uses them on the CPU (TrainConfig.renderer 'auto'), on CUDA it renders with gsplat
     renderer = getattr(tcfg, "renderer", "render")
-    weights = None
-    if renderer == "weights" or (renderer == "auto" and dev.type != "cuda"):
-        from realm.render._weights import blend_weights
+    from realm.render._weights import blend_weights
 
-        with clock("blend weights (CPU path)"):
-            weights = blend_weights(scene, small)
-    kw = {} if weights is None else {"weights": weights}
+    with clock("blend weights"):
+        weights = blend_weights(scene, small)
+    train_on_weights = renderer == "weights" or (renderer == "auto" and dev.type != "cuda")
+    kw = {"weights": weights} if train_on_weights else {}
     with clock("association"):
-        assoc = associate(scene, small, masks, cfg=AssociationConfig(), backend=args.backend, **kw)
+        assoc = associate(scene, small, masks, cfg=AssociationConfig(), backend=args.backend, weights=weights)
     with clock("training"):
         field = train_field(
             scene,

@@ -124,7 +124,8 @@ def build_field(
 
     t0 = time.perf_counter()
     weights = None
-    if train.renderer == "weights" or (train.renderer == "auto" and dev.type != "cuda"):
+    train_on_weights = train.renderer == "weights" or (train.renderer == "auto" and dev.type != "cuda")
+    if train_on_weights or assoc.surface in ("auto", "weights"):
         from realm.render._weights import blend_weights
 
         weights = blend_weights(scene, small)

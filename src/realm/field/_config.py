@@ -13,8 +13,7 @@ class AssociationConfig:
     surface: Literal["auto", "weights", "depth"] = "auto"
     """How a view's visible Gaussians are found: 'weights' (a Gaussian belongs to the mask holding most
     of its blend weight; needs the reference renderer's weights), 'depth' (its projected centre lies in
-    the mask and its depth agrees with the rendered depth; any backend). 'auto': weights on the CPU,
-    depth on CUDA."""
+    the mask and its depth agrees with the rendered depth; any backend, less robust). 'auto': weights."""
     min_weight_mass: float = 0.3
     """('weights') A Gaussian must carry at least this much blend weight (pixel units) in a mask."""
     weight_share: float = 0.6
