@@ -271,7 +271,8 @@ def run_device(args: argparse.Namespace, dev: torch.device, sizes: dict[str, Any
         if len(oracle.calls) > 1:
             tm["sim_oracle_local"] = oracle.calls[1]
         tm["sim_oracle"] = sum(oracle.calls)
-        tm["ours_total_excl_oracle"] = tm["ours_total"] - tm["sim_oracle"]
+        # QueryEngine already keeps its oracle time ('oracle_gt') out of ours_total; this check is kept
+        tm["ours_total_excl_oracle"] = tm["total"] - tm["mllm_total"] - tm["sam_total"] - tm["sim_oracle"]
         tm["wall"] = wall
         return {
             "query": q[0],
@@ -350,11 +351,11 @@ LABELS = {
     "mllm_local": "mllm_local (SIMULATED grounder, not ours)",
     "sam_global": "sam_global (SIMULATED segmenter, not ours)",
     "sam_local": "sam_local (SIMULATED segmenter, not ours)",
-    "sim_oracle_global": "  of which GT-oracle renders for the simulated models",
-    "sim_oracle_local": "  of which GT-oracle renders for the simulated models",
-    "sim_oracle": "GT-oracle renders, both (evaluation only, inside ours_*_views)",
+    "sim_oracle_global": "  GT-oracle renders for the simulated models (global; not in ours_*)",
+    "sim_oracle_local": "  GT-oracle renders for the simulated models (local; not in ours_*)",
+    "sim_oracle": "GT-oracle renders, both (evaluation only, excluded from ours_total)",
     "ours_total": "**ours_total** (as QueryEngine reports it)",
-    "ours_total_excl_oracle": "**ours_total without the GT-oracle renders**",
+    "ours_total_excl_oracle": "total - MLLM - SAM - oracle (cross-check of ours_total)",
     "wall": "wall (CUDA-synchronised around run)",
 }
 

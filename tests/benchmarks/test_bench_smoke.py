@@ -109,21 +109,21 @@ def test_bench_query_quick(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
         assert t["total"] > 0 and 0 < t["ours_total"] <= t["total"]
         mllm = sum(v for k, v in t.items() if k.startswith("mllm_") and k != "mllm_total")
         sam = sum(v for k, v in t.items() if k.startswith("sam_") and k != "sam_total")
-        assert t["ours_total"] == pytest.approx(t["total"] - mllm - sam, abs=1e-9)
+        oracle = t.get("oracle_gt", 0.0)  # ground truth for the simulated models: not realm's time
+        assert t["ours_total"] == pytest.approx(t["total"] - mllm - sam - oracle, abs=1e-9)
         assert t["wall"] >= t["total"] - 1e-6
-        assert 0 < t["sim_oracle_global"] <= t["ours_global_views"]
-        assert t.get("sim_oracle_local", 0.0) <= t.get("ours_local_views", 0.0)
+        assert 0 < t["sim_oracle_global"] and t["oracle_gt"] == pytest.approx(t["sim_oracle"], rel=0.5, abs=0.05)
         assert t["sim_oracle"] == pytest.approx(t["sim_oracle_global"] + t.get("sim_oracle_local", 0.0))
     # the cold query pays for K-means and the candidate renders; a warm one only for its own views
-    cold_g = r["cold"]["timings"]["ours_global_views"] - r["cold"]["timings"]["sim_oracle_global"]
-    warm_g = [w["timings"]["ours_global_views"] - w["timings"]["sim_oracle_global"] for w in r["warm"]]
+    cold_g = r["cold"]["timings"]["ours_global_views"]  # the engine keeps oracle time out of ours_*
+    warm_g = [w["timings"]["ours_global_views"] for w in r["warm"]]
     assert all(0 <= w < cold_g for w in warm_g), (cold_g, warm_g)
 
     rows = _table_rows(text, "seconds per query")
     for key in (
         "total",
         "**ours_total** (as QueryEngine reports it)",
-        "**ours_total without the GT-oracle renders**",
+        "total - MLLM - SAM - oracle (cross-check of ours_total)",
     ):
         cold = _num(rows[key][1])
         assert math.isfinite(cold) and cold > 0
