@@ -169,14 +169,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     # as build_field does: the views' sparse blend weights are computed once; association always uses
     # them, training uses them on the CPU (TrainConfig.renderer 'auto'), on CUDA it renders with gsplat
     renderer = getattr(tcfg, "renderer", "render")
-    from realm.render._weights import blend_weights
+    weights = None
+    if renderer == "weights" or (renderer == "auto" and dev.type != "cuda"):
+        from realm.render._weights import blend_weights
 
-    with clock("blend weights"):
-        weights = blend_weights(scene, small)
-    train_on_weights = renderer == "weights" or (renderer == "auto" and dev.type != "cuda")
-    kw = {"weights": weights} if train_on_weights else {}
+        with clock("blend weights (CPU path)"):
+            weights = blend_weights(scene, small)
+    kw = {} if weights is None else {"weights": weights}
     with clock("association"):
-        assoc = associate(scene, small, masks, cfg=AssociationConfig(), backend=args.backend, weights=weights)
+        assoc = associate(scene, small, masks, cfg=AssociationConfig(), backend=args.backend, **kw)
     with clock("training"):
         field = train_field(
             scene,

@@ -13,7 +13,8 @@ class AssociationConfig:
     surface: Literal["auto", "weights", "depth"] = "auto"
     """How a view's visible Gaussians are found: 'weights' (a Gaussian belongs to the mask holding most
     of its blend weight; needs the reference renderer's weights), 'depth' (its projected centre lies in
-    the mask and its depth agrees with the rendered depth; any backend, less robust). 'auto': weights."""
+    the mask and its depth agrees with the rendered depth; any backend, less robust). 'auto': weights on
+    the CPU, depth on CUDA (computing weights for 500k+ Gaussians there is too slow)."""
     min_weight_mass: float = 0.3
     """('weights') A Gaussian must carry at least this much blend weight (pixel units) in a mask."""
     weight_share: float = 0.6
