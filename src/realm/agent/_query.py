@@ -496,16 +496,14 @@ class QueryEngine:
             # culled in every window are frozen
             with torch.no_grad():
                 vis = render(sub, crop_cams, features=None, rgb=False, depth="none", backend=self.backend)
-            frozen = ~vis.meta["visible"].any(0)
+            seen = vis.meta["visible"].any(0)
+            frozen = ~seen
+            sub_seen = sub.subset(seen)  # culled in every window: contributes to no pixel, so dropped
 
             def forward() -> torch.Tensor:
+                feats = torch.sigmoid(logit[seen])[:, None]
                 out = render(
-                    sub,
-                    crop_cams,
-                    features=torch.sigmoid(logit)[:, None],
-                    rgb=False,
-                    depth="none",
-                    backend=self.backend,
+                    sub_seen, crop_cams, features=feats, rgb=False, depth="none", backend=self.backend
                 )
                 return out.features[..., 0]
 
