@@ -268,7 +268,8 @@ class QueryEngine:
         t0 = self._clock()
         coarse = (self.labels == target).cpu().numpy()
         t["ours_coarse"] = self._clock() - t0
-        if not cfg.use_local or coarse.sum() == 0:
+
+        def coarse_result(message: str = "") -> QueryResult:
             t["total"] = self._clock() - t_all
             self._finish_timings(t)
             return QueryResult(
@@ -285,7 +286,11 @@ class QueryEngine:
                 [],
                 t,
                 asdict(cfg),
+                message=message,
             )
+
+        if not cfg.use_local or coarse.sum() == 0:
+            return coarse_result()
 
         # ---------------- local stage
         stage("local views")
@@ -309,24 +314,7 @@ class QueryEngine:
         if close is not None:
             lcams_list.append(close)
         if not lcams_list:
-            t["total"] = self._clock() - t_all
-            self._finish_timings(t)
-            return QueryResult(
-                query,
-                True,
-                target,
-                coarse.copy(),
-                coarse,
-                dict(votes),
-                scores,
-                answers,
-                [],
-                list(gcams.names),
-                [],
-                t,
-                asdict(cfg),
-                message="no local view sees the target; coarse mask kept",
-            )
+            return coarse_result("no local view sees the target; coarse mask kept")
         lcams = Cameras.concat(lcams_list)
         local = self.render_views(lcams, src_idx + [-1] * (len(lcams) - len(src_idx)))
         before = t.get("oracle_gt", 0.0)
