@@ -18,6 +18,7 @@ import json
 import math
 import os
 import platform
+import re
 import shutil
 import subprocess
 import time
@@ -416,16 +417,63 @@ def _nanmean(xs: list[float]) -> float:
     return float(np.mean(xs)) if xs else float("nan")
 
 
-def field_to_gt(engine) -> dict[int, int]:
-    """Identity-field id -> the GT instance id most of its Gaussians carry (the simulated models'
+def field_to_gt(field_dir: str | Path, scene_dir: str | Path) -> dict[int, int]:
+    """Identity-field id -> the GT instance id most of its Gaussians carry (the synthetic scene's
     ground truth; used only to score whether a query chose the right object)."""
-    labels = engine.labels.cpu().numpy()
-    gt = engine.oracle.gaussian_ids.cpu().numpy()
+    from realm.field import IdentityField
+
+    with torch.no_grad():
+        labels = IdentityField.load(field_dir).gaussian_labels().cpu().numpy()
+    gt = np.load(Path(scene_dir) / "gaussian_ids.npy").astype(np.int64)
+    assert labels.shape == gt.shape, (labels.shape, gt.shape)
     out = {}
     for k in np.unique(labels):
         counts = np.bincount(gt[labels == k])
         out[int(k)] = int(counts.argmax())
     return out
+
+
+RUNS_DIR = "runs"
+"""Folder (in OUT) of the saved per-scene run results that a later call reuses."""
+
+
+def run_fingerprint(cfg: AccuracyConfig, spec: RunSpec, info: SceneInfo, field_record: dict, commit) -> dict:
+    """Everything a scene's run result depends on: scene, field, error model, query config, query set,
+    and the realm commit (uncommitted code changes are not seen: delete OUT/runs/ to recompute)."""
+    from realm.sim import SimGrounderConfig, SimSegmenterConfig
+
+    return _jsonable(
+        {
+            "synth": info.synth_config,
+            "field": field_record,
+            "p": spec.p,
+            "seed": cfg.seed,
+            "grounder": asdict(SimGrounderConfig()),
+            "segmenter": asdict(SimSegmenterConfig()),
+            "query": asdict(spec.query_config(cfg.query)),
+            "kinds": list(cfg.kinds),
+            "queries_per_kind": cfg.queries_per_kind,
+            "correct_iou": cfg.correct_iou,
+            "git_commit": commit,
+        }
+    )
+
+
+def _run_path(out: Path, scene: str, key: str) -> Path:
+    return out / RUNS_DIR / scene / (re.sub(r"[^A-Za-z0-9._-]", "_", key) + ".json")
+
+
+def load_saved_run(path: Path, fingerprint: dict) -> SceneRun | None:
+    """The saved result at ``path`` when its fingerprint equals ``fingerprint``, else None."""
+    if not path.is_file():
+        return None
+    try:
+        d = json.loads(path.read_text())
+        if d.get("fingerprint") != fingerprint:
+            return None
+        return SceneRun(**d["result"])
+    except (OSError, json.JSONDecodeError, TypeError, KeyError):
+        return None
 
 
 def score_run(
@@ -580,29 +628,48 @@ def run_accuracy(
         for name in cfg.scenes:
             info = scenes[name]
             ds = datasets[name]
-            session = open_session(
-                info.scene_dir,
-                info.field_dir,
-                mllm=f"sim:p={the_plan.runs[0].p},seed={cfg.seed}",
-                sam=f"sim:seed={cfg.seed}",
-                cfg=cfg.query,
-                device=device,
-                backend=backend,
-            )
-            if not session.simulated or session.engine.oracle is None:  # pragma: no cover - guarded by specs
-                raise ConfigError(f"{info.scene_dir}: the accuracy benchmark needs the simulated models")
-            instances, prompts, _ = read_ground_truth(Path(info.scene_dir))
-            name_to_gt = {i.name: i.id for i in instances}
-            session.engine.oracle = CachedOracle(session.engine.oracle, max_views=cfg.oracle_cache_views)
-            f2gt = field_to_gt(session.engine)
+            instances = [i for i in json.loads((Path(info.scene_dir) / "instances.json").read_text())]
+            name_to_gt = {i["name"]: int(i["id"]) for i in instances}
+            f2gt = field_to_gt(info.field_dir, info.scene_dir)
+            covered = set(f2gt.values())
             info.objects_without_field_id = sorted(
-                i.name for i in instances if i.kind == "object" and i.id not in set(f2gt.values())
+                i["name"] for i in instances if i["kind"] == "object" and i["id"] not in covered
             )
+            record = _field_record(Path(info.scene_dir), cfg)
+            session = None
             grounders: dict[float, Any] = {}
             for r_i, spec in enumerate(the_plan.runs):
+                tag = f"[{name} {r_i + 1}/{len(the_plan.runs)}] {spec.key}"
+                fp = run_fingerprint(cfg, spec, info, record, env.get("git_commit"))
+                path = _run_path(out, name, spec.key)
+                res = load_saved_run(path, fp) if cfg.reuse_runs else None
+                if res is not None:
+                    per_run[spec.key][name] = res
+                    done += res.n_queries
+                    bar.update(t_q, completed=done)
+                    bar.log(f"{tag}: reusing {path} (same fingerprint)")
+                    continue
+                if session is None:
+                    session = open_session(
+                        info.scene_dir,
+                        info.field_dir,
+                        mllm=f"sim:p={spec.p},seed={cfg.seed}",
+                        sam=f"sim:seed={cfg.seed}",
+                        cfg=cfg.query,
+                        device=device,
+                        backend=backend,
+                    )
+                    if session.engine.oracle is None:  # pragma: no cover - the specs above are simulated
+                        raise ConfigError(
+                            f"{info.scene_dir}: the accuracy benchmark needs the simulated models"
+                        )
+                    session.engine.oracle = CachedOracle(
+                        session.engine.oracle, max_views=cfg.oracle_cache_views
+                    )
+                    gt_instances, gt_prompts, _ = read_ground_truth(Path(info.scene_dir))
                 if spec.p not in grounders:
                     grounders[spec.p] = make_simulated_grounder(
-                        f"sim:p={spec.p},seed={cfg.seed}", instances=instances, prompts=prompts
+                        f"sim:p={spec.p},seed={cfg.seed}", instances=gt_instances, prompts=gt_prompts
                     )
                 # one engine per scene: candidate views (K-means, renders, id maps) are cached per
                 # view-choice configuration and shared by every run and error rate
@@ -622,15 +689,15 @@ def run_accuracy(
                     name_to_gt=name_to_gt,
                     correct_iou=cfg.correct_iou,
                 )
+                write_json_atomic(path, {"fingerprint": fp, "result": asdict(res)})
                 per_run[spec.key][name] = res
                 done += res.n_queries
                 bar.update(t_q, completed=done)
                 bar.log(
-                    f"[{name} {r_i + 1}/{len(the_plan.runs)}] {spec.key}: mIoU {100 * res.miou:.1f} "
-                    f"mBIoU {100 * res.mbiou:.1f} (coarse {100 * res.coarse_miou:.1f}), right object "
-                    f"{100 * res.right_object_rate:.0f}% of {res.n_queries} queries, {res.wall_s:.1f} s"
+                    f"{tag}: mIoU {100 * res.miou:.1f} mBIoU {100 * res.mbiou:.1f} (coarse "
+                    f"{100 * res.coarse_miou:.1f}), right object {100 * res.right_object_rate:.0f}% of "
+                    f"{res.n_queries} queries, {res.wall_s:.1f} s"
                 )
-            session.engine.cfg = cfg.query
         bar.update(t_q, description="queries done")
         timings["queries"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_all

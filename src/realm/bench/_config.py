@@ -115,6 +115,9 @@ class AccuracyConfig:
     """Identity-field training renders have at most this many pixels on the longer side."""
     correct_iou: float = 0.5
     """Reported alongside mIoU: share of queries whose mean test-view IoU is at least this."""
+    reuse_runs: bool = True
+    """Reuse a scene's saved run result (OUT/runs/) when its fingerprint (scene, field, error model,
+    query config, queries, realm commit) matches, so an interrupted suite resumes where it stopped."""
     oracle_cache_views: int = 1024
     """Ground-truth id maps kept per scene for the simulated models (each view's rendered once; 0: none)."""
     query: QueryConfig = QueryConfig()
