@@ -15,7 +15,15 @@ import numpy as np
 import pytest
 
 from realm.bench import AccuracyConfig, prepare_scene, run_accuracy, synth_config
-from realm.bench._accuracy import CachedOracle, _field_matches, _field_record, _scene_matches
+from realm.bench._accuracy import (
+    CachedOracle,
+    _field_matches,
+    _field_record,
+    _run_path,
+    _scene_matches,
+    load_saved_run,
+    run_fingerprint,
+)
 from realm.sim._scene_gen import SMALL_CATEGORIES
 
 TINY = dataclasses.replace(AccuracyConfig.quick(), train_steps=150)
@@ -100,8 +108,8 @@ def test_p0_full_method_finds_every_resolvable_object(bench):
     assert full.right_object_rate == pytest.approx(len(resolvable) / len(queries))
 
 
-def test_reuses_scene_and_field(bench):
-    out, _ = bench
+def test_reuses_scene_field_and_runs(bench):
+    out, res = bench
     mtimes = {p: p.stat().st_mtime_ns for p in (out / "fields/standard").iterdir()}
     info = prepare_scene("standard", TINY, out, device="cpu", log=lambda s: None)
     assert info.reused_scene and info.reused_field
@@ -113,6 +121,20 @@ def test_reuses_scene_and_field(bench):
     assert not _scene_matches(
         out / "scenes/standard", synth_config("standard", dataclasses.replace(TINY, seed=1))
     )
+    # a second call loads every run from OUT/runs/ instead of querying again
+    again = run_accuracy(TINY, out, device="cpu", progress=False, write=False)
+    assert len(again.reused_runs) == len(res.runs)
+    for key, run in res.runs.items():
+        assert again.runs[key].miou == run.miou
+        assert again.runs[key].scenes["standard"].queries == run.scenes["standard"].queries
+    # another error model is another run
+    spec = res.plan.runs[0]
+    info = res.scenes["standard"]
+    record = _field_record(out / "scenes/standard", TINY)
+    fp = run_fingerprint(TINY, spec, info, record, res.environment["git_commit"])
+    path = _run_path(out, "standard", spec.key)
+    assert load_saved_run(path, fp) is not None
+    assert load_saved_run(path, {**fp, "p": 0.5}) is None
 
 
 def test_cached_oracle_returns_the_oracles_maps(bench):

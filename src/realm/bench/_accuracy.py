@@ -126,6 +126,8 @@ class AccuracyResult:
     environment: dict[str, Any]
     timings_s: dict[str, float]
     """'scenes' (preparing scenes + fields), 'queries' (every run), 'total'."""
+    reused_runs: list[str] = field(default_factory=list)
+    """'scene:run key' of the scene runs loaded from OUT/runs/ (their times are from the earlier call)."""
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -135,6 +137,7 @@ class AccuracyResult:
             "config": asdict(self.config),
             "environment": self.environment,
             "timings_s": self.timings_s,
+            "reused_runs": self.reused_runs,
             "scenes": {k: asdict(v) for k, v in self.scenes.items()},
             "main_table": [asdict(r) for r in self.plan.main],
             "ablation_table": [asdict(r) for r in self.plan.ablations],
@@ -600,6 +603,7 @@ def run_accuracy(
     env = environment_info(dev, backend)
     scenes: dict[str, SceneInfo] = {}
     per_run: dict[str, dict[str, SceneRun]] = {r.key: {} for r in the_plan.runs}
+    reused: list[str] = []
     timings: dict[str, float] = {}
     with _Bar(progress, console) as bar:
         bar.log(f"realm bench accuracy -> {out}")
@@ -628,7 +632,7 @@ def run_accuracy(
         for name in cfg.scenes:
             info = scenes[name]
             ds = datasets[name]
-            instances = [i for i in json.loads((Path(info.scene_dir) / "instances.json").read_text())]
+            instances = json.loads((Path(info.scene_dir) / "instances.json").read_text())
             name_to_gt = {i["name"]: int(i["id"]) for i in instances}
             f2gt = field_to_gt(info.field_dir, info.scene_dir)
             covered = set(f2gt.values())
@@ -645,6 +649,7 @@ def run_accuracy(
                 res = load_saved_run(path, fp) if cfg.reuse_runs else None
                 if res is not None:
                     per_run[spec.key][name] = res
+                    reused.append(f"{name}:{spec.key}")
                     done += res.n_queries
                     bar.update(t_q, completed=done)
                     bar.log(f"{tag}: reusing {path} (same fingerprint)")
@@ -702,7 +707,9 @@ def run_accuracy(
         timings["queries"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_all
     runs = {spec.key: combine(spec, per_run[spec.key]) for spec in the_plan.runs}
-    result = AccuracyResult(cfg, the_plan, scenes, runs, env, {k: round(v, 3) for k, v in timings.items()})
+    result = AccuracyResult(
+        cfg, the_plan, scenes, runs, env, {k: round(v, 3) for k, v in timings.items()}, reused
+    )
     if write:
         from realm.bench._report import write_report
 
