@@ -39,7 +39,9 @@ class SceneSpec:
 
 SCENES: dict[str, SceneSpec] = {
     "standard": SceneSpec("the preset's defaults with 8 objects (the quick suite's scene)", 8, 0.6, 1, 2, 0),
-    "easy": SceneSpec("few objects, spread out; no look-alikes, no small objects", 6, 0.0, 0, 0, 1),
+    "easy": SceneSpec(
+        "few objects, spread out; no look-alike pairs, no small object required", 6, 0.0, 0, 0, 1
+    ),
     "cluttered": SceneSpec(
         "many objects, every one placed against another (heavy occlusion)", 12, 1.0, 1, 2, 2
     ),

@@ -84,11 +84,11 @@ def _plots(result, out: Path) -> dict[str, str]:
     )
 
     bars: dict[str, dict[str, float]] = {}
-    for row in result.plan.main:
-        bars[f"{row.title}, p={row.p:g}"] = result.runs[row.run].timing_means_s
-    for row in result.plan.ablations:
-        if row.method != "full":
-            bars.setdefault(f"{row.title}, p={row.p:g}", result.runs[row.run].timing_means_s)
+    shown: set[str] = set()
+    for row in (*result.plan.main, *result.plan.ablations):
+        if row.run not in shown:  # a run two rows share (n_cluster = 24 is the full method) once
+            shown.add(row.run)
+            bars[f"{row.title}, p={row.p:g}"] = result.runs[row.run].timing_means_s
     plot_stage_times(bars, out / TIMES_PLOT)
     written["times"] = TIMES_PLOT
     return written
