@@ -203,6 +203,24 @@ def _in_image_order(views: set[str], images: dict[str, Path]) -> list[str]:
     return [v for v in images if v in views]
 
 
+def _instance_objects(root: Path) -> list[str]:
+    """Queryable object names of a realm synthetic scene (``instances.json``), else []."""
+    import json
+
+    p = root / "instances.json"
+    if not p.is_file():
+        return []
+    try:
+        rows = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return []
+    return [
+        str(r["name"])
+        for r in rows
+        if isinstance(r, dict) and r.get("kind", "object") == "object" and "name" in r
+    ]
+
+
 def _assemble(
     root: Path,
     layout: Layout,
@@ -217,7 +235,13 @@ def _assemble(
     """The dataset, with prompts from ``prompts``, else the first prompt file found, else object names."""
     if prompts is None:
         prompts = next((root / n for n in PROMPT_FILE_NAMES if (root / n).is_file()), None)
-    prompt_map = default_prompts(objects) if prompts is None else read_prompts(prompts, objects)
+    if prompts is None:
+        prompt_map = default_prompts(objects)
+    else:
+        # a realm synthetic scene lists every object in instances.json; objects that no test view shows
+        # have prompts but no test masks: they are known (not an error) and simply not scored
+        known = list(objects) + [o for o in _instance_objects(root) if o not in objects]
+        prompt_map = {o: q for o, q in read_prompts(prompts, known).items() if o in objects}
     return SegDataset(
         root=root,
         layout=layout,
