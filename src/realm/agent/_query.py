@@ -457,7 +457,7 @@ class QueryEngine:
             & (z > 0)
         ).any(0)
         cand = torch.nonzero(inside).squeeze(1)
-        if len(cand) == 0:
+        if len(cand) == 0 or cfg.steps <= 0:  # nothing to optimise: skip the weights/renders
             return coarse.copy()
         sub = self.scene.subset(cand)
         base = torch.as_tensor(coarse, device=dev)[cand].float()
