@@ -143,7 +143,10 @@ def _time_cpu(fn, repeats: int) -> tuple[float, float]:
     return statistics.median(ts), statistics.median(cs)
 
 
-def _time_cuda(fn, repeats: int, warmup: int = 5) -> float:
+def _time_cuda(fn, repeats: int, warmup: int = 5, calls: int = 1) -> float:
+    """Median seconds per call over ``repeats`` measurements of ``calls`` back-to-back calls each,
+    between CUDA events after a full synchronisation (calls=1: the latency of a lone call, host
+    overhead included; calls>1: the per-call cost of a stream of renders, as in training)."""
     for _ in range(warmup):
         fn()
     torch.cuda.synchronize()
@@ -151,10 +154,11 @@ def _time_cuda(fn, repeats: int, warmup: int = 5) -> float:
     for _ in range(repeats):
         a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
         a.record()
-        fn()
+        for _ in range(calls):
+            fn()
         b.record()
         torch.cuda.synchronize()
-        ts.append(a.elapsed_time(b) / 1000.0)
+        ts.append(a.elapsed_time(b) / 1000.0 / calls)
     return statistics.median(ts)
 
 
@@ -166,6 +170,22 @@ def _row(rows: list[tuple[str, str, str]], name: str, seconds: float, note: str 
 def _cpu_row(rows: list[tuple[str, str, str]], name: str, times: tuple[float, float]) -> None:
     wall, cpu = times
     _row(rows, name, wall, f"CPU time {cpu * 1000:.0f} ms (all threads)")
+
+
+def _compare(
+    rows: list[tuple[str, str, str]], raw_name: str, ours_name: str, raw, ours, repeats: int
+) -> None:
+    """Rows for raw gsplat vs realm, for a lone call and for 10 back-to-back calls (best of 3
+    interleaved measurements each, to share any clock drift)."""
+    for calls in (1, 10):
+        t_raw, t_ours = [], []
+        for _ in range(3):
+            t_raw.append(_time_cuda(raw, repeats, calls=calls))
+            t_ours.append(_time_cuda(ours, repeats, calls=calls))
+        tr, to = min(t_raw), min(t_ours)
+        how = "one call" if calls == 1 else f"{calls} back-to-back calls"
+        _row(rows, f"raw {raw_name}, {how})", tr)
+        _row(rows, f"realm {ours_name}, {how})", to, f"raw/realm = {tr / to:.3f}")
 
 
 def cpu_bench(repeats: int) -> list[tuple[str, str, str]]:
@@ -247,14 +267,14 @@ def gpu_bench(repeats: int) -> list[tuple[str, str, str]]:
         def ours(depth: str = depth) -> None:
             render(scene, cams, depth=depth, backend="gsplat")
 
-        # interleave to share any clock drift
-        t_raw, t_ours = [], []
-        for _ in range(3):
-            t_raw.append(_time_cuda(raw, repeats))
-            t_ours.append(_time_cuda(ours, repeats))
-        tr, to = min(t_raw), min(t_ours)
-        _row(rows, f"raw gsplat.rasterization forward ({mode})", tr)
-        _row(rows, f"realm render(backend='gsplat') forward ({mode})", to, f"raw/realm = {tr / to:.3f}")
+        _compare(
+            rows,
+            f"gsplat.rasterization forward ({mode}",
+            f"render(backend='gsplat') forward ({mode}",
+            raw,
+            ours,
+            repeats,
+        )
 
     g_scene = scene.replace(means=scene.means.clone().requires_grad_(), sh=scene.sh.clone().requires_grad_())
 
@@ -279,9 +299,14 @@ def gpu_bench(repeats: int) -> list[tuple[str, str, str]]:
         out = render(g_scene, cams, backend="gsplat")
         (out.colors.sum() + out.depth.sum()).backward()
 
-    tr, to = _time_cuda(raw_fb, repeats), _time_cuda(ours_fb, repeats)
-    _row(rows, "raw gsplat forward+backward (RGB+ED)", tr)
-    _row(rows, "realm render(backend='gsplat') forward+backward", to, f"raw/realm = {tr / to:.3f}")
+    _compare(
+        rows,
+        "gsplat forward+backward (RGB+ED",
+        "render(backend='gsplat') forward+backward (RGB+ED",
+        raw_fb,
+        ours_fb,
+        repeats,
+    )
 
     # information only: the reference backend on the GPU (smaller scene so it stays quick)
     small, scams, _ = bench_scene(200_000)

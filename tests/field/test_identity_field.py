@@ -19,6 +19,7 @@ from realm.field import (
     label_purity,
     train_field,
 )
+from realm.field._association import surface_from_render, surface_from_weights
 from realm.render._weights import blend_weights
 from realm.sim import simulate_instance_masks
 
@@ -59,6 +60,34 @@ def test_association_recovers_every_instance_purely(world):
         assert counts.max() / counts.sum() > 0.85, (k, dict(zip(ids, counts, strict=True)))
         majority[k] = int(ids[counts.argmax()])
     assert sorted(majority.values()) == list(range(1, 10))  # one object per instance, none twice
+
+
+def test_render_gradient_surfaces_equal_sparse_weight_surfaces(world):
+    """The GPU path (per-mask weight masses from one backward pass) labels the same Gaussians."""
+    scene, _, train, _, _, _, masks, weights = world
+    for v in (0, 7):
+        a = surface_from_weights(weights[v], masks[v])
+        b = surface_from_render(scene, train[[v]], masks[v], backend="torch")
+        assert len(a.gaussians) > 500
+        ia, ib = dict(zip(a.gaussians, a.labels, strict=True)), dict(zip(b.gaussians, b.labels, strict=True))
+        same = sum(ib.get(g) == lab for g, lab in ia.items())
+        # weights below the sparse extraction's floor make the rare borderline difference
+        assert same >= 0.995 * max(len(ia), len(ib)), (same, len(ia), len(ib))
+
+
+def test_association_without_precomputed_weights_matches(world):
+    scene, gid, train, _, _, _, masks, weights = world
+
+    def purity(a):
+        return label_purity(
+            np.concatenate([np.full(len(m), k) for k, m in a.gaussian_sets.items()]),
+            np.concatenate([gid[m] for m in a.gaussian_sets.values()]),
+        )
+
+    a = associate(scene, train, masks, backend="torch")
+    b = associate(scene, train, masks, weights=weights)
+    assert a.num_objects == b.num_objects == 9
+    assert abs(purity(a) - purity(b)) < 0.01, (purity(a), purity(b))
 
 
 def test_association_with_depth_surfaces_also_separates_objects(world):

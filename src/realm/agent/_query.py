@@ -401,8 +401,6 @@ class QueryEngine:
         windows take part; all others keep their coarse value.
         """
 
-        from realm.render import render
-
         cfg = self.cfg
         dev = self.scene.device
         # rescale to the refinement resolution
@@ -463,37 +461,17 @@ class QueryEngine:
         base = torch.as_tensor(coarse, device=dev)[cand].float()
         logit = ((base * 2 - 1) * cfg.init_logit).clone().requires_grad_(True)
         opt = torch.optim.Adam([logit], lr=cfg.refine_lr)
-        if dev.type == "cpu":
-            # geometry is frozen: rasterise the windows once into sparse blend weights; every step is
-            # then a sparse product (exact, and far cheaper than re-rasterising on the CPU)
-            from realm.render._weights import blend_weights
+        # geometry is frozen: rasterisation is set up once (sparse blend weights on the CPU, gsplat's
+        # projection and tile lists on CUDA); every step then only blends the mask values
+        from realm.render._frozen import FrozenRaster
 
-            ws = blend_weights(sub, crop_cams)
-            mass = torch.zeros(len(cand), device=dev)
-            for w in ws:
-                mass.index_add_(0, w.cols, w.vals)
-            # only Gaussians that visibly contribute take part: Adam would move near-invisible ones
-            # (tiny, noisy gradients) as far as visible ones
-            frozen = mass < cfg.min_refine_weight
+        fr = FrozenRaster.build(sub, crop_cams, backend=self.backend)
+        # only Gaussians that visibly contribute take part: Adam would move near-invisible ones
+        # (tiny, noisy gradients) as far as visible ones
+        frozen = fr.weight_mass() < cfg.min_refine_weight
 
-            def forward() -> torch.Tensor:
-                v = torch.sigmoid(logit)[:, None]
-                return torch.stack([w.render(v)[..., 0] for w in ws])
-        else:
-            # on CUDA gsplat re-renders the windows every step (its weights are not exposed); Gaussians
-            # culled in every window are frozen
-            with torch.no_grad():
-                vis = render(sub, crop_cams, features=None, rgb=False, depth="none", backend=self.backend)
-            seen = vis.meta["visible"].any(0)
-            frozen = ~seen
-            sub_seen = sub.subset(seen)  # culled in every window: contributes to no pixel, so dropped
-
-            def forward() -> torch.Tensor:
-                feats = torch.sigmoid(logit[seen])[:, None]
-                out = render(
-                    sub_seen, crop_cams, features=feats, rgb=False, depth="none", backend=self.backend
-                )
-                return out.features[..., 0]
+        def forward() -> torch.Tensor:
+            return fr.render(torch.sigmoid(logit)[:, None])[..., 0]
 
         for _ in range(cfg.steps):
             loss = (forward() - target).abs().mean()

@@ -211,13 +211,7 @@ def optimize_style(
     t0 = time.perf_counter()
     mask = check_mask(scene, mask)
     kw = dict(render_kw or {})
-    frozen = scene.replace(
-        means=scene.means.detach(),
-        quats=scene.quats.detach(),
-        log_scales=scene.log_scales.detach(),
-        opacity_logits=scene.opacity_logits.detach(),
-        sh=scene.sh.detach(),
-    )
+    frozen = scene.detached()
     if cfg.view_selection == "coverage" and len(cameras) > cfg.num_views:
         cameras = views_covering(
             frozen, mask, cameras, cfg.num_views, probe_resolution=cfg.probe_resolution, **kw

@@ -119,6 +119,58 @@ def surface_from_weights(
     return SurfaceSample(gaussians=g[ok].cpu().numpy(), labels=(uk[ok] % lmax).cpu().numpy().astype(np.int32))
 
 
+def surface_from_render(
+    scene: GaussianScene,
+    camera: Cameras,
+    mask_ids: np.ndarray,
+    *,
+    cfg: AssociationConfig = AssociationConfig(),
+    backend: str = "auto",
+    max_channels: int = 64,
+) -> SurfaceSample:
+    """:func:`surface_from_weights` without precomputed weights, through any render backend.
+
+    Renders zero features (N, K) with one channel per mask (plus one for unmasked pixels) and
+    back-propagates the masks' one-hot maps: the gradient of feature (i, k) is Gaussian i's total
+    blend weight inside mask k. Masks are processed ``max_channels`` at a time (gsplat on CUDA: a few
+    milliseconds per view for 500k+ Gaussians).
+    """
+    from realm.render import render
+
+    assert len(camera) == 1, len(camera)
+    h, w = mask_ids.shape
+    assert (int(camera.width[0]), int(camera.height[0])) == (w, h), (
+        camera.width,
+        camera.height,
+        mask_ids.shape,
+    )
+    dev = scene.device
+    n = scene.num_gaussians
+    m = torch.as_tensor(mask_ids.astype(np.int64), device=dev)
+    labels_in_view = torch.unique(m)
+    mass_best = torch.zeros(n, device=dev)
+    label_best = torch.zeros(n, dtype=torch.int64, device=dev)
+    total = torch.zeros(n, device=dev)
+    geo = scene.detached()
+    for s0 in range(0, len(labels_in_view), max_channels):
+        chunk = labels_in_view[s0 : s0 + max_channels]
+        feats = torch.zeros(n, len(chunk), device=dev, requires_grad=True)
+        with torch.enable_grad():
+            out = render(geo, camera, features=feats, rgb=False, depth="none", backend=backend)
+            onehot = (m[..., None] == chunk).to(out.features.dtype)  # (H, W, K)
+            (out.features[0] * onehot).sum().backward()
+        g = feats.grad  # (N, K) blend-weight mass of each Gaussian per mask
+        total += g.sum(1)
+        g = torch.where((chunk > 0)[None], g, torch.zeros_like(g))  # label 0 = no mask: never a label
+        gm, gi = g.max(1)
+        better = gm > mass_best
+        mass_best = torch.where(better, gm, mass_best)
+        label_best = torch.where(better, chunk[gi], label_best)
+    ok = (label_best > 0) & (mass_best >= cfg.min_weight_mass) & (mass_best >= cfg.weight_share * total)
+    idx = torch.nonzero(ok).squeeze(1)
+    return SurfaceSample(gaussians=idx.cpu().numpy(), labels=label_best[idx].cpu().numpy().astype(np.int32))
+
+
 def view_order(cameras: Cameras) -> list[int]:
     """Greedy nearest-neighbour chain over camera centres (consecutive views overlap)."""
     c = cameras.centers
@@ -135,84 +187,202 @@ def view_order(cameras: Cameras) -> list[int]:
     return order
 
 
-def _links(labels: np.ndarray, pairs: np.ndarray, cfg: AssociationConfig, chunk: int = 1 << 18) -> np.ndarray:
-    """Boolean per pair (i, j): the two Gaussians lie in the same mask in most of their common views."""
-    keep = np.zeros(len(pairs), bool)
-    for s0 in range(0, len(pairs), chunk):
-        p = pairs[s0 : s0 + chunk]
-        li, lj = labels[p[:, 0]], labels[p[:, 1]]  # (P, V)
+def _roots(parent: np.ndarray) -> np.ndarray:
+    while True:
+        nxt = parent[parent]
+        if np.array_equal(nxt, parent):
+            return parent
+        parent = nxt
+
+
+def _modal_masks(labels: np.ndarray, min_count: int) -> np.ndarray:
+    """(V,) the majority mask of a cluster's (M, V) labels per view, 0 where fewer than ``min_count``
+    of its Gaussians are labelled."""
+    out = np.zeros(labels.shape[1], np.int64)
+    for v in range(labels.shape[1]):
+        c = labels[:, v]
+        c = c[c > 0]
+        if len(c) >= min_count:
+            out[v] = np.bincount(c).argmax()
+    return out
+
+
+def _linkage(labels: np.ndarray, pts: np.ndarray, cfg: AssociationConfig) -> np.ndarray:
+    """Cluster Gaussians (labels (M, V), positions (M, 3)) by average linkage over a kNN graph.
+
+    Edge (i, j) carries how often i and j lie in the same mask over their common views. In rounds,
+    each cluster joins the neighbouring cluster whose edges to it agree most on average (at least
+    ``link_agreement``; one join per cluster per round). Two clusters of ``modal_min_gaussians`` or more
+    join only if their majority masks also coincide in at least ``merge_agreement`` of the views seeing
+    both, so that a thin band of ambiguous contact Gaussians cannot chain two objects together.
+    Returns (M,) cluster labels.
+    """
+    from scipy.spatial import cKDTree
+
+    m = len(pts)
+    if m < 2:
+        return np.zeros(m, np.int64)
+    k = min(cfg.graph_k, m - 1)
+    _, nb = cKDTree(pts).query(pts, k=k + 1)
+    i = np.repeat(np.arange(m), k)
+    j = nb[:, 1:].reshape(-1)
+    common = np.zeros(len(i), np.int32)
+    agree = np.zeros(len(i), np.int32)
+    chunk = 1 << 18
+    for s0 in range(0, len(i), chunk):
+        li, lj = labels[i[s0 : s0 + chunk]], labels[j[s0 : s0 + chunk]]
         both = (li > 0) & (lj > 0)
-        common = both.sum(1)
-        agree = ((li == lj) & both).sum(1)
-        keep[s0 : s0 + chunk] = (common >= cfg.min_common_views) & (
-            agree >= cfg.min_agreement * np.maximum(common, 1)
-        )
-    return keep
+        common[s0 : s0 + chunk] = both.sum(1)
+        agree[s0 : s0 + chunk] = ((li == lj) & both).sum(1)
+    keep = common >= cfg.min_common_views
+    i, j = i[keep], j[keep]
+    w, s = common[keep].astype(np.float64), agree[keep].astype(np.float64)
+    parent = np.arange(m)
+    while True:
+        r = parent.copy()
+        a, b = r[i], r[j]
+        cross = a != b
+        if not cross.any():
+            break
+        lo, hi = np.minimum(a[cross], b[cross]), np.maximum(a[cross], b[cross])
+        uk, inv = np.unique(lo.astype(np.int64) * m + hi, return_inverse=True)
+        mean = np.bincount(inv, s[cross]) / np.bincount(inv, w[cross])
+        cand = np.nonzero(mean >= cfg.link_agreement)[0]
+        if not len(cand):
+            break
+        cand = cand[np.argsort(-mean[cand], kind="stable")]
+        size = np.bincount(r, minlength=m)
+        by_root = np.argsort(r, kind="stable")
+        start = np.concatenate([[0], np.cumsum(size)])
+        used: set[int] = set()
+        modal: dict[int, np.ndarray] = {}
+        joined = 0
+        for e in cand:
+            x, y = int(uk[e] // m), int(uk[e] % m)
+            if x in used or y in used:
+                continue
+            if size[x] >= cfg.modal_min_gaussians and size[y] >= cfg.modal_min_gaussians:
+                for z in (x, y):
+                    if z not in modal:
+                        members = by_root[start[z] : start[z + 1]]
+                        modal[z] = _modal_masks(labels[members], cfg.modal_view_gaussians)
+                mx, my = modal[x], modal[y]
+                both = (mx > 0) & (my > 0)
+                if both.sum() >= cfg.merge_min_views and (mx[both] == my[both]).mean() < cfg.merge_agreement:
+                    continue
+            used.update((x, y))
+            parent[y] = x
+            joined += 1
+        if not joined:
+            break
+        parent = _roots(parent)
+    return parent
+
+
+def _group_modal(group: np.ndarray, labels: np.ndarray, n_groups: int, min_count: int) -> np.ndarray:
+    """(G, V) majority mask of each group per view (0 where fewer than ``min_count`` of its Gaussians
+    are labelled there); ``group`` (M,) in 0..G-1 for the Gaussians whose (M, V) ``labels`` are given."""
+    v_count = labels.shape[1]
+    modal = np.zeros((n_groups, v_count), np.int64)
+    for v in range(v_count):
+        lab = labels[:, v]
+        ok = lab > 0
+        if not ok.any():
+            continue
+        top = int(lab.max()) + 1
+        uk, cnt = np.unique(group[ok].astype(np.int64) * top + lab[ok], return_counts=True)
+        g_, l_ = uk // top, uk % top
+        order = np.lexsort((-cnt, g_))  # per group, the most frequent label first
+        first = np.ones(len(order), bool)
+        first[1:] = g_[order][1:] != g_[order][:-1]
+        best = order[first]
+        keep = cnt[best] >= min_count
+        modal[g_[best][keep], v] = l_[best][keep]
+    return modal
+
+
+def _agreement(modal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(G, G) views seeing both groups, and the share of those where their majority masks coincide."""
+    seen = modal > 0
+    common = seen.astype(np.int32) @ seen.T.astype(np.int32)
+    same = np.zeros_like(common)
+    for v in range(modal.shape[1]):
+        idx = np.nonzero(seen[:, v])[0]
+        if len(idx) > 1:
+            m = modal[idx, v]
+            same[np.ix_(idx, idx)] += m[:, None] == m[None, :]
+    return common, same / np.maximum(common, 1)
 
 
 def _merge_pieces(comp_of: np.ndarray, labels: np.ndarray, cfg: AssociationConfig) -> np.ndarray:
-    """Merge graph components whose majority masks coincide in most views that see both."""
+    """Merge pieces (components, or objects) that are one object: their majority masks coincide in at
+    least ``merge_agreement`` of the views seeing both (at least ``merge_min_views``).
+
+    Agglomerative: in rounds, each group joins its best-agreeing partner, and the majority masks are
+    recomputed for the merged groups before the next round, so a piece that agrees with two different
+    objects cannot bridge them. Pieces under ``min_object_gaussians`` never take part in that; each
+    joins the final group it agrees with best. Pieces under ``min_piece_gaussians`` are dropped.
+    """
     valid = comp_of >= 0
     if not valid.any():
         return comp_of
     sizes = np.bincount(comp_of[valid])
     pieces = np.nonzero(sizes >= cfg.min_piece_gaussians)[0]
-    if len(pieces) < 2:
-        return comp_of
-    # small pieces are compared but never bridge two others: only pieces of at least
-    # ``min_object_gaussians`` can be merged with each other; a small one joins its best large match
-    large = sizes[pieces] >= cfg.min_object_gaussians
+    out = np.full_like(comp_of, -1)
+    if len(pieces) == 0:
+        return out
     pos = np.full(len(sizes), -1)
     pos[pieces] = np.arange(len(pieces))
-    v_count = labels.shape[1]
-    modal = np.zeros((len(pieces), v_count), np.int64)  # majority mask of each piece per view (0 = unseen)
-    sel = np.nonzero(valid & (pos[np.maximum(comp_of, 0)] >= 0))[0]
-    pc = pos[comp_of[sel]]
-    for v in range(v_count):
-        lab = labels[sel, v]
-        ok = lab > 0
-        if not ok.any():
-            continue
-        key = pc[ok] * (int(lab.max()) + 1) + lab[ok]
-        uk, cnt = np.unique(key, return_counts=True)
-        piece, lb = uk // (int(lab.max()) + 1), uk % (int(lab.max()) + 1)
-        best = np.zeros(len(pieces), np.int64)
-        best_cnt = np.zeros(len(pieces), np.int64)
-        for p_, l_, c_ in zip(piece, lb, cnt, strict=True):
-            if c_ > best_cnt[p_]:
-                best_cnt[p_], best[p_] = c_, l_
-        modal[:, v] = best
-    seen = modal > 0
-    common = seen.astype(np.int32) @ seen.T.astype(np.int32)  # (P, P) views seeing both
-    same = np.zeros_like(common)
-    for v in range(v_count):
-        m = modal[:, v]
-        idx = np.nonzero(m > 0)[0]
-        if len(idx) > 1:
-            eq = m[idx][:, None] == m[idx][None, :]
-            same[np.ix_(idx, idx)] += eq
-    parent = np.arange(len(pieces))
-
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return int(x)
-
-    rate = same / np.maximum(common, 1)
-    ok = (common >= cfg.merge_min_views) & (rate >= cfg.merge_agreement)
-    np.fill_diagonal(ok, False)
-    a_idx, b_idx = np.nonzero(np.triu(ok & large[:, None] & large[None, :], 1))
-    for a, b in zip(a_idx, b_idx, strict=True):
-        parent[find(int(b))] = find(int(a))
-    for a in np.nonzero(~large)[0]:  # a small piece joins the large piece it agrees with best
-        cand = np.nonzero(ok[a] & large)[0]
-        if len(cand):
-            parent[find(int(a))] = find(int(cand[np.argmax(rate[a, cand])]))
-    root = np.array([find(i) for i in range(len(pieces))])
-    out = np.full_like(comp_of, -1)
-    keep = valid & (pos[np.maximum(comp_of, 0)] >= 0)
-    out[keep] = pieces[root[pos[comp_of[keep]]]]
+    sel = np.nonzero(valid)[0]
+    sel = sel[pos[comp_of[sel]] >= 0]
+    pc = pos[comp_of[sel]]  # piece index per selected Gaussian
+    lab = labels[sel]
+    large = sizes[pieces] >= cfg.min_object_gaussians
+    group = np.arange(len(pieces))  # piece -> group (a large piece's index)
+    while True:
+        live = np.nonzero(large & (group == np.arange(len(pieces))))[0]
+        if len(live) < 2:
+            break
+        gpos = np.full(len(pieces), -1)
+        gpos[live] = np.arange(len(live))
+        member = gpos[group[pc]]
+        inl = member >= 0
+        modal = _group_modal(member[inl], lab[inl], len(live), cfg.modal_view_gaussians)
+        common, rate = _agreement(modal)
+        ok = (common >= cfg.merge_min_views) & (rate >= cfg.merge_agreement)
+        np.fill_diagonal(ok, False)
+        a_idx, b_idx = np.nonzero(np.triu(ok, 1))
+        if not len(a_idx):
+            break
+        order = np.argsort(-rate[a_idx, b_idx], kind="stable")
+        used: set[int] = set()
+        for e in order:
+            a, b = int(a_idx[e]), int(b_idx[e])
+            if a in used or b in used:
+                continue
+            used.update((a, b))
+            ga, gb = live[a], live[b]
+            group[group == gb] = ga
+    # small pieces join the group they agree with best (never bridging two)
+    small = np.nonzero(~large)[0]
+    roots = np.nonzero(large & (group == np.arange(len(pieces))))[0]
+    if len(small) and len(roots):
+        both = np.concatenate([roots, small])
+        gpos = np.full(len(pieces), -1)
+        gpos[roots] = np.arange(len(roots))
+        gpos[small] = len(roots) + np.arange(len(small))
+        key = np.where(large[pc], gpos[group[pc]], gpos[pc])
+        modal = _group_modal(key, lab, len(both), cfg.modal_view_gaussians)
+        common, rate = _agreement(modal)
+        for si, p in enumerate(small):
+            row = len(roots) + si
+            cand = np.nonzero(
+                (common[row, : len(roots)] >= cfg.merge_min_views)
+                & (rate[row, : len(roots)] >= cfg.merge_agreement)
+            )[0]
+            if len(cand):
+                group[p] = roots[cand[np.argmax(rate[row, cand])]]
+    out[sel] = pieces[group[pc]]
     return out
 
 
@@ -230,8 +400,11 @@ def _renumber(comp: np.ndarray, min_size: int) -> tuple[np.ndarray, int]:
     return out, len(order)
 
 
-def _propagate(labels: np.ndarray, gid: np.ndarray, g_count: int, assign: list[dict[int, int]]) -> np.ndarray:
-    """Every seen Gaussian without an id takes the id its assigned masks vote for most."""
+def _propagate(
+    labels: np.ndarray, gid: np.ndarray, g_count: int, assign: list[dict[int, int]], share: float
+) -> np.ndarray:
+    """Every seen Gaussian without an id takes the id its assigned masks vote for most, provided those
+    masks hold it in at least ``share`` of the views that label it."""
     votes = np.zeros((len(gid), g_count + 1), np.int32)
     for v, amap in enumerate(assign):
         col = labels[:, v]
@@ -242,8 +415,10 @@ def _propagate(labels: np.ndarray, gid: np.ndarray, g_count: int, assign: list[d
         for lb, g_ in amap.items():
             lut[lb] = g_
         np.add.at(votes, (sel, lut[col[sel]]), 1)
+    seen = votes.sum(1)
     votes[:, 0] = 0
-    out = np.where(votes.max(1) > 0, votes.argmax(1), 0)
+    best = votes.max(1)
+    out = np.where((best > 0) & (best >= share * seen), votes.argmax(1), 0)
     out[gid > 0] = gid[gid > 0]
     return out
 
@@ -341,14 +516,7 @@ def associate(
         weights: optional per-view blend weights at the masks' resolution (``cfg.surface`` 'weights'
             or 'auto' then uses them; otherwise visible surfaces come from rendered depth).
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
-
     assert len(masks) == len(cameras), (len(masks), len(cameras))
-    use_weights = weights is not None and cfg.surface in ("auto", "weights")
-    if cfg.surface == "weights" and weights is None:
-        raise ValueError("AssociationConfig.surface='weights' needs the views' blend weights")
     it = range(len(cameras))
     if progress:
         from rich.progress import track
@@ -358,10 +526,12 @@ def associate(
     labels = np.zeros((n, len(masks)), np.int32)  # (N, V) per-view mask id under each Gaussian
     for v in it:
         h, w = masks[v].shape
-        if use_weights:
+        if cfg.surface == "depth":
+            smp = surface_samples(scene, cameras[v].resized_to(w, h), masks[v], cfg=cfg, backend=backend)
+        elif weights is not None:
             smp = surface_from_weights(weights[v], masks[v], cfg=cfg)
         else:
-            smp = surface_samples(scene, cameras[v].resized_to(w, h), masks[v], cfg=cfg, backend=backend)
+            smp = surface_from_render(scene, cameras[v].resized_to(w, h), masks[v], cfg=cfg, backend=backend)
         labels[smp.gaussians, v] = smp.labels
     # masks with too few visible Gaussians carry no reliable evidence
     for v in range(len(masks)):
@@ -371,24 +541,12 @@ def associate(
         if len(small):
             col[np.isin(col, small)] = 0
 
-    # only "core" Gaussians, seen in enough views, enter the graph: those seen in few views (grazing
-    # surfaces, contact points between objects) carry labels that would chain touching objects together
+    # only "core" Gaussians, seen in enough views, enter the graph; the others get ids afterwards
     n_seen = (labels > 0).sum(1)
-    core_min = max(cfg.min_core_views, int(np.ceil(cfg.core_views_share * n_seen.max()))) if n else 0
-    seen = np.nonzero(n_seen >= max(core_min, 1))[0]
+    seen = np.nonzero(n_seen >= max(cfg.min_core_views, 1))[0]
     comp_of = np.full(n, -1, np.int64)
-    if len(seen) > 1:
-        pts = scene.means.detach().cpu().numpy()[seen]
-        k = min(cfg.graph_k, len(seen) - 1)
-        _, nb = cKDTree(pts).query(pts, k=k + 1)
-        pairs = np.stack([np.repeat(np.arange(len(seen)), k), nb[:, 1:].reshape(-1)], 1)
-        ok = _links(labels[seen], pairs, cfg)
-        pairs = pairs[ok]
-        g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(seen), len(seen)))
-        _, comp = connected_components(g, directed=False)
-        comp_of[seen] = comp
-    elif len(seen) == 1:
-        comp_of[seen] = 0
+    if len(seen):
+        comp_of[seen] = _linkage(labels[seen], scene.means.detach().cpu().numpy()[seen], cfg)
     comp_of = _merge_pieces(comp_of, labels, cfg)
     # the bank: components large enough, numbered 1..G by decreasing size
     sizes = np.bincount(comp_of[comp_of >= 0]) if (comp_of >= 0).any() else np.zeros(0, np.int64)
@@ -400,14 +558,14 @@ def associate(
     gid[comp_of < 0] = 0
 
     g_count = len(order)
-    full = _propagate(labels, gid, g_count, _assign_masks(labels, gid, g_count, cfg))
+    full = _propagate(labels, gid, g_count, _assign_masks(labels, gid, g_count, cfg), cfg.propagate_share)
     # objects too rarely seen to have core Gaussians: a greedy bank over masks that no object owns
     full, g_count = _leftover_objects(labels, full, g_count, cfg)
     # objects that turn out to be the same (their majority masks coincide in most views) are merged
     merged = _merge_pieces(full - 1, labels, cfg)
     full, g_count = _renumber(merged, cfg.min_object_gaussians)
     mask_assignment = _assign_masks(labels, full, g_count, cfg)
-    full = _propagate(labels, full, g_count, mask_assignment)
+    full = _propagate(labels, full, g_count, mask_assignment, cfg.propagate_share)
     gaussian_sets = {i + 1: np.nonzero(full == i + 1)[0] for i in range(g_count)}
     id_maps = []
     for v, m in enumerate(masks):

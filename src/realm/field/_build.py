@@ -125,9 +125,10 @@ def build_field(
     t0 = time.perf_counter()
     weights = None
     train_on_weights = train.renderer == "weights" or (train.renderer == "auto" and dev.type != "cuda")
-    # blend weights need the reference rasteriser: cheap on the CPU at training resolution, too slow for
-    # 500k+ Gaussians x 150 views on CUDA, where association uses rendered depth ('auto')
-    if train_on_weights or assoc.surface == "weights" or (assoc.surface == "auto" and dev.type != "cuda"):
+    # sparse blend weights need the reference rasteriser: cheap on the CPU at training resolution, too
+    # slow for 500k+ Gaussians x 150 views on CUDA, where association gets the same per-mask weight
+    # masses from one gsplat backward pass per view and training renders every step
+    if train_on_weights:
         from realm.render._weights import blend_weights
 
         weights = blend_weights(scene, small)

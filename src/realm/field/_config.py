@@ -12,9 +12,9 @@ class AssociationConfig:
 
     surface: Literal["auto", "weights", "depth"] = "auto"
     """How a view's visible Gaussians are found: 'weights' (a Gaussian belongs to the mask holding most
-    of its blend weight; needs the reference renderer's weights), 'depth' (its projected centre lies in
-    the mask and its depth agrees with the rendered depth; any backend, less robust). 'auto': weights on
-    the CPU, depth on CUDA (computing weights for 500k+ Gaussians there is too slow)."""
+    of its blend weight: from precomputed sparse weights when given, else from one backward pass of a
+    render with a channel per mask, any backend), 'depth' (its projected centre lies in the mask and
+    its depth agrees with the rendered depth; cheaper, less robust). 'auto' = 'weights'."""
     min_weight_mass: float = 0.3
     """('weights') A Gaussian must carry at least this much blend weight (pixel units) in a mask."""
     weight_share: float = 0.6
@@ -25,19 +25,23 @@ class AssociationConfig:
     """Pixels whose rendered opacity is below this do not see any surface."""
     min_mask_gaussians: int = 8
     """Masks with fewer visible Gaussians than this are ignored (too small to associate)."""
-    min_core_views: int = 4
-    """Gaussians seen in fewer views than this take no part in the linking graph."""
-    core_views_share: float = 0.25
-    """...nor those seen in fewer than this share of the most-seen Gaussian's views (contact points and
-    grazing surfaces carry labels that would chain touching objects together; rarely seen objects are
-    recovered afterwards from the masks left unassigned)."""
+    min_core_views: int = 10
+    """Gaussians seen in fewer views than this take no part in the linking graph (their labels are too
+    few to compare; they get an id afterwards from the masks they lie in)."""
     graph_k: int = 8
     """Each labelled Gaussian is compared with its k nearest labelled neighbours in 3D."""
-    min_common_views: int = 4
+    min_common_views: int = 8
     """Two neighbours are compared only when both are visible in at least this many views."""
-    min_agreement: float = 1.0
-    """Neighbours lying in the same mask in at least this share of their common views are linked
-    (strict, so that noisy mask boundaries never chain two touching objects together)."""
+    link_agreement: float = 0.85
+    """Clusters are joined (average linkage over the neighbour pairs between them) while their pairs lie
+    in the same mask in at least this share of their common views, on average."""
+    modal_min_gaussians: int = 30
+    """Two clusters that both have at least this many Gaussians are joined only if their majority masks
+    also agree (``merge_agreement``): this stops chains of contact points (a bowl's base that the masks
+    give to the table) from joining two objects."""
+    modal_view_gaussians: int = 5
+    """A cluster's majority mask in a view counts only when at least this many of its Gaussians are
+    labelled there."""
     merge_agreement: float = 0.5
     """Linked pieces are merged into one object when, over the views seeing both, their majority masks
     coincide at least this often (pieces of one object: nearly always; neighbours: only where the 2D
@@ -53,6 +57,10 @@ class AssociationConfig:
     """...counting only masks of which at least this share of the Gaussians has an id at all."""
     leftover_share: float = 0.8
     """A mask opens a new object only when at least this share of its Gaussians belongs to no object."""
+    propagate_share: float = 0.5
+    """A Gaussian outside the bank takes an object's id only when masks assigned to that object hold it
+    in at least this share of the views that label it (a wall Gaussian that a dilated mask of the
+    object in front covers in a few views keeps no id, and may open its own object later)."""
     min_object_gaussians: int = 20
     """Objects left with fewer Gaussians than this after association are dropped."""
 
@@ -61,10 +69,11 @@ class AssociationConfig:
 class TrainConfig:
     """Training of per-Gaussian identity features and the linear classifier (geometry frozen)."""
 
-    renderer: Literal["auto", "weights", "render"] = "auto"
+    renderer: Literal["auto", "weights", "frozen", "render"] = "auto"
     """'weights': precompute each view's sparse blend weights once, then every step is a sparse matrix
-    product (exact, far faster on the CPU); 'render': rasterise every step (gsplat on CUDA). 'auto':
-    weights on the CPU, render on CUDA."""
+    product (exact, far faster on the CPU); 'frozen': per view, set rasterisation up once and then only
+    blend the features each step (gsplat's rasteriser on CUDA); 'render': rasterise every step.
+    'auto': weights on the CPU, frozen on CUDA."""
     feature_dim: int = 16
     """Dimension of each Gaussian's identity feature."""
     steps: int = 1500
@@ -91,3 +100,5 @@ class TrainConfig:
     """Write a resumable checkpoint every this many steps (0 = only at the end)."""
     seed: int = 0
     """Seed of every random choice (feature init, view order, regularisation samples)."""
+    progress_every: int = 20
+    """The progress bar's loss is read (a device synchronisation) every this many steps."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -77,7 +78,8 @@ def train_field(
         for i, m in enumerate(id_maps)
     ]  # class = id - 1, -1 = ignore
     usable = [i for i, t in enumerate(targets) if bool((t >= 0).any())]
-    mode = cfg.renderer if cfg.renderer != "auto" else ("render" if dev.type == "cuda" else "weights")
+    mode = cfg.renderer if cfg.renderer != "auto" else ("frozen" if dev.type == "cuda" else "weights")
+    rasters: dict[int, Any] = {}  # 'frozen': per view, rasterisation set up once (geometry is frozen)
     if mode == "weights" and weights is None:
         from realm.render._weights import blend_weights
 
@@ -155,6 +157,12 @@ def train_field(
                 v = usable[j]
                 if mode == "weights":
                     fmap = weights[v].render(features)  # (H, W, D)
+                elif mode == "frozen":
+                    if v not in rasters:
+                        from realm.render._frozen import FrozenRaster
+
+                        rasters[v] = FrozenRaster.build(scene, cams[v], backend=backend)
+                    fmap = rasters[v].render(features)[0]
                 else:
                     fmap = render(
                         scene, cams[v], features=features, rgb=False, depth="none", backend=backend
@@ -175,11 +183,14 @@ def train_field(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            lv = float(loss.detach())
-            if prog is not None:
-                prog.update(task, advance=1, loss=lv)
-            if on_step is not None:
-                on_step(step, lv)
+            # reading the loss synchronises with the device: only when someone looks at it
+            last = step + 1 == cfg.steps
+            if on_step is not None or (prog is not None and (step % cfg.progress_every == 0 or last)):
+                lv = float(loss.detach())
+                if on_step is not None:
+                    on_step(step, lv)
+                if prog is not None:
+                    prog.update(task, completed=step + 1, loss=lv)
             if cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0:
                 save_ckpt(step + 1)
     finally:

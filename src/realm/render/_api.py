@@ -94,16 +94,32 @@ def project_means(scene: GaussianScene, cameras: Cameras) -> tuple[Tensor, Tenso
     )
 
 
+_CAMERA_CACHE: dict[tuple, tuple[Tensor, Tensor]] = {}
+_CAMERA_CACHE_SIZE = 256
+
+
 def _camera_tensors(cameras: Cameras, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
-    """(C, 4, 4) world-to-camera and (C, 3, 3) intrinsics on ``device``, in one host-to-device copy."""
+    """(C, 4, 4) world-to-camera and (C, 3, 3) intrinsics on ``device``.
+
+    Cached by value (the cameras' bytes), so re-rendering the same views costs no host-to-device copy;
+    a miss is one pinned, asynchronous copy on CUDA (no host/device synchronisation)."""
     c = len(cameras)
     host = np.concatenate([cameras.world_to_cam.reshape(c, 16), cameras.K().reshape(c, 9)], axis=1)
-    both = torch.from_numpy(host.astype(np.float32 if dtype == torch.float32 else np.float64))
-    if device.type == "cuda":  # pinned + asynchronous: no host/device synchronisation per render call
+    host = host.astype(np.float32 if dtype == torch.float32 else np.float64)
+    key = (host.tobytes(), str(device), dtype)
+    hit = _CAMERA_CACHE.get(key)
+    if hit is not None:
+        return hit
+    both = torch.from_numpy(host)
+    if device.type == "cuda":
         both = both.pin_memory().to(device, non_blocking=True)
     else:
         both = both.to(device)
-    return both[:, :16].reshape(c, 4, 4).contiguous(), both[:, 16:].reshape(c, 3, 3).contiguous()
+    out = both[:, :16].reshape(c, 4, 4).contiguous(), both[:, 16:].reshape(c, 3, 3).contiguous()
+    if len(_CAMERA_CACHE) >= _CAMERA_CACHE_SIZE:
+        _CAMERA_CACHE.pop(next(iter(_CAMERA_CACHE)))
+    _CAMERA_CACHE[key] = out
+    return out
 
 
 def _check_backgrounds(backgrounds: Tensor | None, c: int, like: Tensor) -> Tensor | None:

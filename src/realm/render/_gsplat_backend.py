@@ -31,6 +31,22 @@ def _rasterization(device: torch.device):
     return rasterization
 
 
+def activated(scene: GaussianScene) -> tuple[Tensor, Tensor]:
+    """(N, 3) scales and (N,) opacities of ``scene``; cached on the scene while its log-scales and
+    opacity logits are unchanged (same tensors, same in-place version) and need no gradient, so that
+    repeated renders of a frozen scene skip the two element-wise passes."""
+    ls, ol = scene.log_scales, scene.opacity_logits
+    if ls.requires_grad or ol.requires_grad:
+        return scene.scales, scene.opacities
+    key = (id(ls), ls._version, id(ol), ol._version)
+    hit = scene.__dict__.get("_realm_activated")
+    if hit is not None and hit[0] == key:
+        return hit[1], hit[2]
+    scales, opac = scene.scales, scene.opacities
+    scene.__dict__["_realm_activated"] = (key, scales, opac)
+    return scales, opac
+
+
 def render_gsplat(
     scene: GaussianScene,
     viewmats: Tensor,
@@ -72,11 +88,12 @@ def render_gsplat(
     if with_depth:
         acc = depth == "accumulated"
         mode = ("D" if acc else "ED") if mode == "D" else ("RGB+D" if acc else "RGB+ED")
+    scales, opacities = activated(scene)
     img, alpha, gmeta = rasterization(
         scene.means,
         scene.quats,
-        scene.scales,
-        scene.opacities,
+        scales,
+        opacities,
         colors,
         viewmats,
         Ks,

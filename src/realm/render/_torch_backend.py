@@ -20,6 +20,29 @@ def camera_positions(viewmats: Tensor) -> Tensor:
     return -torch.einsum("cji,cj->ci", rot, t)
 
 
+class RenderMeta(dict):
+    """``RenderOutput.meta``: a dict whose ``radii`` and ``visible`` entries are derived from
+    ``radii_xy`` on first access (two fewer kernels per render when nobody reads them)."""
+
+    _DERIVED = ("radii", "visible")
+
+    def __missing__(self, key: str):
+        if key == "radii":
+            value = self["radii_xy"].amax(dim=-1)
+        elif key == "visible":
+            value = (self["radii_xy"] > 0).all(dim=-1)
+        else:
+            raise KeyError(key)
+        self[key] = value
+        return value
+
+    def get(self, key, default=None):
+        return self[key] if key in self or key in self._DERIVED else default
+
+    def __contains__(self, key) -> bool:
+        return dict.__contains__(self, key) or key in self._DERIVED
+
+
 def make_meta(
     backend: str,
     radii: Tensor,
@@ -31,19 +54,17 @@ def make_meta(
     height: int,
 ) -> dict:
     """The ``RenderOutput.meta`` dict every backend returns (radii (C, N, 2) int)."""
-    return {
-        "backend": backend,
-        "radii": radii.amax(dim=-1),
-        "radii_xy": radii,
-        "visible": (radii > 0).all(dim=-1),
-        "means2d": means2d,
-        "depths": depths,
-        "conics": conics,
-        "opacities": opacities,
-        "width": width,
-        "height": height,
-        "n_gaussians": int(radii.shape[1]),
-    }
+    return RenderMeta(
+        backend=backend,
+        radii_xy=radii,
+        means2d=means2d,
+        depths=depths,
+        conics=conics,
+        opacities=opacities,
+        width=width,
+        height=height,
+        n_gaussians=int(radii.shape[1]),
+    )
 
 
 def render_torch(

@@ -48,14 +48,41 @@ class BlendWeights:
             warnings.simplefilter("ignore", UserWarning)
             return torch.sparse_coo_tensor(idx, self.vals, shape, is_coalesced=True).to_sparse_csr()
 
+    @functools.cached_property
+    def matrix_t(self) -> Tensor:
+        """The (N, H*W) transpose as its own CSR tensor (the backward product; torch's own backward of a
+        CSR product is some 20x slower)."""
+        idx = torch.stack([self.cols, self.rows])
+        shape = (self.num_gaussians, self.height * self.width)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            return torch.sparse_coo_tensor(idx, self.vals, shape).coalesce().to_sparse_csr()
+
     def render(self, features: Tensor) -> Tensor:
         """(N, D) features -> (H, W, D) alpha-blended map (differentiable w.r.t. ``features``)."""
-        return (self.matrix @ features).reshape(self.height, self.width, -1)
+        if features.requires_grad and torch.is_grad_enabled():
+            out = _SparseProduct.apply(self, features)
+        else:
+            out = self.matrix @ features
+        return out.reshape(self.height, self.width, -1)
 
     def alpha(self) -> Tensor:
         """(H, W) accumulated opacity (sum of weights) -- equal to the render's alpha up to pruning."""
         ones = torch.ones(self.matrix.shape[1], 1, dtype=self.matrix.dtype, device=self.matrix.device)
         return self.render(ones)[..., 0]
+
+
+class _SparseProduct(torch.autograd.Function):
+    """W @ F with the backward W^T @ G through the precomputed transpose."""
+
+    @staticmethod
+    def forward(ctx, weights: BlendWeights, features: Tensor) -> Tensor:  # type: ignore[override]
+        ctx.weights = weights
+        return weights.matrix @ features
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):  # type: ignore[override]
+        return None, ctx.weights.matrix_t @ grad.contiguous()
 
 
 @torch.no_grad()

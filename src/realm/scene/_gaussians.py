@@ -96,6 +96,16 @@ class GaussianScene:
         """A copy with some fields replaced (tensors are shared, not copied)."""
         return dataclasses.replace(self, **changes)
 
+    def detached(self) -> GaussianScene:
+        """A copy whose geometry and SH tensors are detached from autograd (same storage)."""
+        return self.replace(
+            means=self.means.detach(),
+            quats=self.quats.detach(),
+            log_scales=self.log_scales.detach(),
+            opacity_logits=self.opacity_logits.detach(),
+            sh=self.sh.detach(),
+        )
+
     def to(self, device: torch.device | str) -> GaussianScene:
         return GaussianScene(
             means=self.means.to(device),
