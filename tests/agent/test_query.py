@@ -75,8 +75,11 @@ def _iou2d(world, eng, mask3d: np.ndarray, target: int) -> float:
 def test_lmseg_at_p0_names_the_right_instance_in_every_view_that_sees_it(world):
     scene, gid, train, _, oracle, field, instances, prompts = world
     eng = _engine(world)
-    grounder = make_simulated_grounder("sim:p=0", instances=instances, prompts=prompts)
-    seg = make_simulated_segmenter("sim")
+    # p = 0 and no malformed replies: a grounder that never errs (it still jitters the box); no
+    # segmenter leakage either: a leak from a crescent-shaped, mostly hidden ball into the ball in front
+    # of it names the front ball (tests/agent/test_lmseg_synth.py runs the default error model)
+    grounder = make_simulated_grounder("sim:p=0,malformed_rate=0", instances=instances, prompts=prompts)
+    seg = make_simulated_segmenter("sim:leak_rate=0")
     labels = field.gaussian_labels().numpy()
     for target in (3, 8):  # green ball, and one of the two touching balls
         want = np.bincount(labels[gid == target]).argmax()  # the field's id of that ball
@@ -87,8 +90,7 @@ def test_lmseg_at_p0_names_the_right_instance_in_every_view_that_sees_it(world):
         for i in range(len(rv.images)):
             if (sims[i].gt_ids == target).sum() < 60:
                 continue
-            # with the true id map, LMSeg names the target in (nearly) every view that sees it; the
-            # simulated segmenter may pick an occluder when the target is mostly hidden behind it
+            # with the true id map, LMSeg names the target in every view that sees it
             r = lmseg(
                 rv.cameras.names[i], rv.images[i], sims[i].gt_ids, query, grounder, seg, sim_view=sims[i]
             )
@@ -100,7 +102,7 @@ def test_lmseg_at_p0_names_the_right_instance_in_every_view_that_sees_it(world):
             )
             agree += r.target_id == want
             checked += 1
-        assert checked >= 3 and exact >= checked - 1 and agree >= 0.7 * checked, (
+        assert checked >= 3 and exact == checked and agree >= 0.7 * checked, (
             target,
             exact,
             agree,

@@ -56,8 +56,28 @@ class LMSegResult:
         }
 
 
-def id_under_mask(mask: np.ndarray, id_map: np.ndarray) -> tuple[int | None, float]:
-    """The id covering most of ``mask`` in ``id_map`` (0 ignored) and its share of the mask."""
+def _box_iou(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> float:
+    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = iw * ih
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def id_under_mask(
+    mask: np.ndarray,
+    id_map: np.ndarray,
+    box_xyxy: Sequence[float] | None = None,
+    *,
+    min_share: float = 0.25,
+) -> tuple[int | None, float]:
+    """The id that ``mask`` names in ``id_map`` (0 ignored), and its share of the mask.
+
+    Without a box: the id covering most of the mask. With the grounder's XYXY pixel box: among the ids
+    covering at least ``min_share`` of the mask, the one maximising share x IoU(box, bounding box of
+    that id's pixels in the mask); a mask that leaked into a neighbour then still names the object the
+    box was drawn around (the leaked part does not fill the box).
+    """
     assert mask.shape == id_map.shape, (mask.shape, id_map.shape)
     total = int(mask.sum())
     if total == 0:
@@ -68,6 +88,15 @@ def id_under_mask(mask: np.ndarray, id_map: np.ndarray) -> tuple[int | None, flo
         return None, 0.0
     ids, counts = np.unique(vals, return_counts=True)
     k = int(counts.argmax())
+    if box_xyxy is not None:
+        box = tuple(float(v) for v in box_xyxy)
+        box = (min(box[0], box[2]), min(box[1], box[3]), max(box[0], box[2]), max(box[1], box[3]))
+        best = -1.0
+        for j in np.flatnonzero(counts >= min_share * total).tolist():
+            ys, xs = np.nonzero(mask & (id_map == ids[j]))
+            fit = _box_iou(box, (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)))
+            if counts[j] / total * fit > best:
+                best, k = counts[j] / total * fit, j
     return int(ids[k]), float(counts[k] / total)
 
 
@@ -139,7 +168,7 @@ def finish_lmseg(
     t1 = time.perf_counter()
     res.mask = bm.mask
     res.mask_score = float(bm.score)
-    res.target_id, res.score = id_under_mask(bm.mask, id_map)
+    res.target_id, res.score = id_under_mask(bm.mask, id_map, grounding.box_xyxy)
     res.timings["ids"] = time.perf_counter() - t1
     return res
 

@@ -387,10 +387,12 @@ class SimulatedGrounder:
 class SimSegmenterConfig:
     """Error model of :class:`SimulatedSegmenter`."""
 
-    pick: Literal["iou", "majority"] = "iou"
-    """Which GT instance a box means: "iou" = the instance whose whole mask in the view has the highest
-    IoU with the box rectangle (robust for thin objects on large backgrounds); "majority" = the instance
-    with the most pixels inside the box."""
+    pick: Literal["bbox", "iou", "majority"] = "bbox"
+    """Which GT instance a box means: "bbox" = the instance whose visible bounding box has the highest
+    IoU with the box (a box drawn around a partly hidden object means that object, not the occluder
+    covering most of the box; ties go to more pixels inside); "iou" = the instance whose whole mask in
+    the view has the highest IoU with the box rectangle; "majority" = the instance with the most pixels
+    inside the box."""
     max_boundary_px: int = 2
     """The mask is eroded/dilated by a uniform random integer radius in [-r, r] pixels per call, with
     r = min(max_boundary_px, round(max_boundary_frac * sqrt(clean mask area)))."""
@@ -401,14 +403,32 @@ class SimSegmenterConfig:
 
     def __post_init__(self) -> None:
         _rate("SimSegmenterConfig.leak_rate", self.leak_rate)
-        if self.pick not in ("iou", "majority"):
-            raise ConfigError(f"SimSegmenterConfig.pick={self.pick!r}: must be 'iou' or 'majority'")
+        if self.pick not in ("bbox", "iou", "majority"):
+            raise ConfigError(f"SimSegmenterConfig.pick={self.pick!r}: must be 'bbox', 'iou' or 'majority'")
         if self.max_boundary_px < 0:
             raise ConfigError(f"SimSegmenterConfig.max_boundary_px={self.max_boundary_px!r}: must be >= 0")
         if self.max_boundary_frac < 0:
             raise ConfigError(
                 f"SimSegmenterConfig.max_boundary_frac={self.max_boundary_frac!r}: must be >= 0"
             )
+
+
+def _best_bbox_instance(gt: np.ndarray, box: tuple[int, int, int, int], inside: np.ndarray) -> int:
+    """Among the instances with pixels inside the integer XYXY ``box``, the one whose visible bounding
+    box has the highest IoU with it (ties: more pixels inside)."""
+    x0, y0, x1, y1 = box
+    best, best_key = 0, (-1.0, -1)
+    for k in np.flatnonzero(inside).tolist():
+        ys, xs = np.nonzero(gt == k)
+        bx0, by0, bx1, by1 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
+        iw = max(0, min(x1, bx1) - max(x0, bx0))
+        ih = max(0, min(y1, by1) - max(y0, by0))
+        inter = iw * ih
+        union = (x1 - x0) * (y1 - y0) + (bx1 - bx0) * (by1 - by0) - inter
+        key = (inter / union if union else 0.0, int(inside[k]))
+        if key > best_key:
+            best, best_key = int(k), key
+    return best
 
 
 class SimulatedSegmenter:
@@ -469,6 +489,8 @@ class SimulatedSegmenter:
             return empty
         if cfg.pick == "majority":
             chosen = int(np.argmax(inside))
+        elif cfg.pick == "bbox":
+            chosen = _best_bbox_instance(gt, (x0, y0, x1, y1), inside)
         else:
             total = np.bincount(np.where(gt > 0, gt, 0).ravel().astype(np.int64), minlength=n)
             iou = inside / np.maximum(total + crop.size - inside, 1)
