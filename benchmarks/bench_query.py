@@ -338,7 +338,9 @@ def _row_keys(r: dict[str, Any]) -> list[str]:
         "sim_oracle_global",
         *STAGES[1:4],
         "sim_oracle_local",
-        *STAGES[4:],
+        *STAGES[4:6],
+        "refine_steps_only",
+        *STAGES[6:],
         "sim_oracle",
         "ours_total_excl_oracle",
         "wall",
@@ -347,6 +349,7 @@ def _row_keys(r: dict[str, Any]) -> list[str]:
 
 
 LABELS = {
+    "refine_steps_only": "  of ours_refine: the optimisation steps alone (rest = set-up)",
     "mllm_global": "mllm_global (SIMULATED grounder, not ours)",
     "mllm_local": "mllm_local (SIMULATED grounder, not ours)",
     "sam_global": "sam_global (SIMULATED segmenter, not ours)",

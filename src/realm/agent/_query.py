@@ -356,6 +356,7 @@ class QueryEngine:
                 local.cameras[keep],
                 [lanswers[i].mask for i in keep],
                 [local.id_maps[i] == target for i in keep],
+                timings=t,
             )
         else:
             refined = coarse.copy()
@@ -393,6 +394,8 @@ class QueryEngine:
         cams: Cameras,
         masks: list[np.ndarray],
         regions: list[np.ndarray],
+        *,
+        timings: dict[str, float] | None = None,
     ) -> np.ndarray:
         """Optimise per-Gaussian mask values so that their rendering matches the local 2D masks (L1).
 
@@ -469,6 +472,8 @@ class QueryEngine:
         # only Gaussians that visibly contribute take part: Adam would move near-invisible ones
         # (tiny, noisy gradients) as far as visible ones
         frozen = fr.weight_mass() < cfg.min_refine_weight
+        frozen_idx = torch.nonzero(frozen).squeeze(1)  # once: boolean indexing syncs every step
+        t_steps = self._clock()
 
         def forward() -> torch.Tensor:
             return fr.render(torch.sigmoid(logit)[:, None])[..., 0]
@@ -477,8 +482,10 @@ class QueryEngine:
             loss = (forward() - target).abs().mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            logit.grad[frozen] = 0.0
+            logit.grad.index_fill_(0, frozen_idx, 0.0)
             opt.step()
+        if timings is not None:  # the optimisation loop alone (the rest of ours_refine is set-up)
+            timings["refine_steps_only"] = self._clock() - t_steps
         refined = coarse.copy()
         keep = ~frozen
         refined[cand[keep].cpu().numpy()] = (
