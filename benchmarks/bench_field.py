@@ -166,8 +166,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             resize_nearest(_masks(g, args, big.train.names[i]), int(small.width[i]), int(small.height[i]))
             for i, g in enumerate(gt_train)
         ]
-    # as build_field does: the views' sparse blend weights are computed once; association always uses
-    # them, training uses them on the CPU (TrainConfig.renderer 'auto'), on CUDA it renders with gsplat
+    # as build_field does: on the CPU (TrainConfig.renderer 'auto') the views' sparse blend weights are
+    # computed once and shared by association and training; on CUDA association takes the per-mask
+    # weight masses from gsplat backward passes and training uses FrozenRaster
     renderer = getattr(tcfg, "renderer", "render")
     weights = None
     if renderer == "weights" or (renderer == "auto" and dev.type != "cuda"):

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from realm.models._types import BoxSegmenter, Grounder, Grounding
+from realm.models._types import BoxSegmenter, Grounder, Grounding, box_iou_xyxy
 
 
 def is_simulated(model: Any) -> bool:
@@ -56,14 +56,6 @@ class LMSegResult:
         }
 
 
-def _box_iou(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> float:
-    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = iw * ih
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
 def id_under_mask(
     mask: np.ndarray,
     id_map: np.ndarray,
@@ -94,7 +86,9 @@ def id_under_mask(
         best = -1.0
         for j in np.flatnonzero(counts >= min_share * total).tolist():
             ys, xs = np.nonzero(mask & (id_map == ids[j]))
-            fit = _box_iou(box, (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)))
+            fit = box_iou_xyxy(
+                box, (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
+            )
             if counts[j] / total * fit > best:
                 best, k = counts[j] / total * fit, j
     return int(ids[k]), float(counts[k] / total)

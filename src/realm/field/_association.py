@@ -132,8 +132,7 @@ def surface_from_render(
 
     Renders zero features (N, K) with one channel per mask (plus one for unmasked pixels) and
     back-propagates the masks' one-hot maps: the gradient of feature (i, k) is Gaussian i's total
-    blend weight inside mask k. Masks are processed ``max_channels`` at a time (gsplat on CUDA: a few
-    milliseconds per view for 500k+ Gaussians).
+    blend weight inside mask k. Masks are processed ``max_channels`` at a time.
     """
     from realm.render import render
 
@@ -499,14 +498,17 @@ def associate(
 ) -> Association:
     """Make per-view mask ids (arbitrary per view) globally consistent through the 3D Gaussians.
 
-    1. Per view, the Gaussians on the visible surface and the mask each lies in (from blend weights
-       or rendered depth), giving every Gaussian a label per view (0 = not seen there).
-    2. A co-labelling graph: each seen Gaussian is linked to those of its k nearest seen neighbours in
-       3D that share its mask in at least ``min_agreement`` of their common views. Masks that the 2D
-       segmenter merged or split in a few views do not break this, because the vote is over all views.
-    3. Connected components of the graph are the global objects (the id -> Gaussian-set bank); two
-       partial objects seen from different sides join as soon as a view sees both in one mask.
-    4. Each mask takes the id of the object owning at least ``match_share`` of its Gaussians, else it
+    1. Per view, the Gaussians on the visible surface and the mask each lies in (the mask holding most
+       of a Gaussian's blend weight, or rendered depth), giving every Gaussian a label per view.
+    2. Gaussians seen in at least ``min_core_views`` views are clustered by average linkage over a 3D
+       k-nearest-neighbour graph whose edges say how often two neighbours share a mask
+       (:func:`_linkage`); two large clusters join only if their majority masks agree too, so masks
+       that the 2D segmenter merged in a few views, or contact bands, do not chain objects.
+    3. Pieces whose majority masks coincide in most views seeing both are merged agglomeratively
+       (:func:`_merge_pieces`): the id -> Gaussian-set bank.
+    4. The other seen Gaussians take the id of the masks holding them in most of their views
+       (``propagate_share``); masks that no object owns open new objects; objects found twice merge.
+    5. Each mask takes the id of the object owning at least ``match_share`` of its Gaussians, else it
        is left out (0), so masks straddling objects never teach the field a wrong id.
 
     Args:

@@ -16,6 +16,15 @@ import numpy as np
 BoxXYXY = tuple[float, float, float, float]
 
 
+def box_iou_xyxy(a: BoxXYXY, b: BoxXYXY) -> float:
+    """IoU of two XYXY pixel boxes (x0 <= x1, y0 <= y1); 0 when the union is empty."""
+    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = iw * ih
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
 @dataclass(frozen=True)
 class Grounding:
     """One grounder answer for one image and one query."""

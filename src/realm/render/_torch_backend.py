@@ -37,7 +37,7 @@ class RenderMeta(dict):
         return value
 
     def get(self, key, default=None):
-        return self[key] if key in self or key in self._DERIVED else default
+        return self[key] if key in self else default
 
     def __contains__(self, key) -> bool:
         return dict.__contains__(self, key) or key in self._DERIVED

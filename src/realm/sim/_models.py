@@ -22,7 +22,7 @@ import numpy as np
 from scipy import ndimage
 
 from realm.errors import ConfigError, ModelError
-from realm.models._types import BoxMask, BoxXYXY, Grounding
+from realm.models._types import BoxMask, BoxXYXY, Grounding, box_iou_xyxy
 from realm.sim._masks import disc, seeded_rng
 
 NEEDS_GT_ERROR = "simulated model needs ground truth"
@@ -416,18 +416,13 @@ class SimSegmenterConfig:
 def _best_bbox_instance(gt: np.ndarray, box: tuple[int, int, int, int], inside: np.ndarray) -> int:
     """Among the instances with pixels inside the integer XYXY ``box``, the one whose visible bounding
     box has the highest IoU with it (ties: more pixels inside)."""
-    x0, y0, x1, y1 = box
+    slices = ndimage.find_objects(np.where(gt > 0, gt, 0).astype(np.int64))  # one pass for every id
     best, best_key = 0, (-1.0, -1)
     for k in np.flatnonzero(inside).tolist():
-        ys, xs = np.nonzero(gt == k)
-        bx0, by0, bx1, by1 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
-        iw = max(0, min(x1, bx1) - max(x0, bx0))
-        ih = max(0, min(y1, by1) - max(y0, by0))
-        inter = iw * ih
-        union = (x1 - x0) * (y1 - y0) + (bx1 - bx0) * (by1 - by0) - inter
-        key = (inter / union if union else 0.0, int(inside[k]))
-        if key > best_key:
-            best, best_key = int(k), key
+        sy, sx = slices[k - 1]
+        fit = box_iou_xyxy(tuple(float(v) for v in box), (sx.start, sy.start, sx.stop, sy.stop))
+        if (fit, int(inside[k])) > best_key:
+            best, best_key = int(k), (fit, int(inside[k]))
     return best
 
 
