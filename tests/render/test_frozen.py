@@ -6,14 +6,15 @@ import pytest
 import torch
 from _render_ref import random_cameras, random_scene
 
+from realm.errors import ConfigError
 from realm.render import available_backends, render
 from realm.render._frozen import FrozenRaster
 
 
-def _check(scene, cams, backend: str, atol: float) -> None:
+def _check(scene, cams, backend: str, atol: float, mode: str = "raster") -> None:
     g = torch.Generator().manual_seed(3)
     feats = torch.rand(scene.num_gaussians, 3, generator=g).to(scene.device)
-    fr = FrozenRaster.build(scene, cams, backend=backend, min_weight=0.0)
+    fr = FrozenRaster.build(scene, cams, backend=backend, min_weight=0.0, mode=mode)
     a_in = feats.clone().requires_grad_()
     b_in = feats.clone().requires_grad_()
     a = fr.render(a_in)
@@ -39,9 +40,17 @@ def test_frozen_raster_matches_render_on_cpu() -> None:
 
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_frozen_raster_matches_render_with_gsplat() -> None:
+@pytest.mark.parametrize("mode", ["raster", "weights"])
+def test_frozen_raster_matches_render_with_gsplat(mode: str) -> None:
     if "gsplat" not in available_backends():
         pytest.skip("gsplat is not importable")
     scene = random_scene(20_000, seed=1, spread=1.2).to(torch.device("cuda"))
     cams = random_cameras(3, seed=8, width=160, height=120, dist=3.0)
-    _check(scene, cams, "gsplat", atol=1e-5)
+    _check(scene, cams, "gsplat", atol=1e-5, mode=mode)
+
+
+def test_frozen_raster_rejects_unknown_mode() -> None:
+    scene = random_scene(50, seed=0)
+    cams = random_cameras(1, seed=1, width=16, height=12)
+    with pytest.raises(ConfigError, match="mode 'fast'"):
+        FrozenRaster.build(scene, cams, backend="torch", mode="fast")

@@ -75,11 +75,12 @@ def common_size(cameras: Cameras) -> tuple[int, int]:
     """The (width, height) shared by every camera; ConfigError if they differ or there are none."""
     if len(cameras) == 0:
         raise ConfigError("render needs at least one camera, got 0")
-    w, h = np.unique(cameras.width), np.unique(cameras.height)
-    if w.size != 1 or h.size != 1:
-        sizes = sorted({(int(a), int(b)) for a, b in zip(cameras.width, cameras.height, strict=True)})
+    w, h = cameras.width, cameras.height
+    w0, h0 = int(w[0]), int(h[0])
+    if len(w) > 1 and ((w != w0).any() or (h != h0).any()):
+        sizes = sorted({(int(a), int(b)) for a, b in zip(w, h, strict=True)})
         raise ConfigError(f"cameras of one render call must share one size, got {sizes}")
-    return int(w[0]), int(h[0])
+    return w0, h0
 
 
 def project_means(scene: GaussianScene, cameras: Cameras) -> tuple[Tensor, Tensor]:
@@ -102,14 +103,23 @@ def _camera_tensors(cameras: Cameras, device: torch.device, dtype: torch.dtype) 
     """(C, 4, 4) world-to-camera and (C, 3, 3) intrinsics on ``device``.
 
     Cached by value (the cameras' bytes), so re-rendering the same views costs no host-to-device copy;
-    a miss is one pinned, asynchronous copy on CUDA (no host/device synchronisation)."""
-    c = len(cameras)
-    host = np.concatenate([cameras.world_to_cam.reshape(c, 16), cameras.K().reshape(c, 9)], axis=1)
-    host = host.astype(np.float32 if dtype == torch.float32 else np.float64)
-    key = (host.tobytes(), str(device), dtype)
+    a miss is one pinned, asynchronous copy on CUDA (no host/device synchronisation). The key is built
+    from the raw arrays (no intermediate copies): this runs before every render's first kernel launch."""
+    key = (
+        cameras.world_to_cam.tobytes(),
+        cameras.fx.tobytes(),
+        cameras.fy.tobytes(),
+        cameras.cx.tobytes(),
+        cameras.cy.tobytes(),
+        device,
+        dtype,
+    )
     hit = _CAMERA_CACHE.get(key)
     if hit is not None:
         return hit
+    c = len(cameras)
+    host = np.concatenate([cameras.world_to_cam.reshape(c, 16), cameras.K().reshape(c, 9)], axis=1)
+    host = host.astype(np.float32 if dtype == torch.float32 else np.float64)
     both = torch.from_numpy(host)
     if device.type == "cuda":
         both = both.pin_memory().to(device, non_blocking=True)

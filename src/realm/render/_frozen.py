@@ -6,8 +6,13 @@ the whole compositing on the CPU) can then be done once:
 
 * ``"torch"`` (any device): the views' sparse blend weights (:mod:`realm.render._weights`); a render is
   one sparse product per view.
-* ``"gsplat"`` (CUDA): one gsplat ``rasterization`` call keeps its projected Gaussians and tile
-  intersections; a render is gsplat's ``rasterize_to_pixels`` alone (forward and backward).
+* ``"gsplat"`` (CUDA), ``mode="raster"``: one gsplat ``rasterization`` call keeps its projected
+  Gaussians and tile intersections; a render is gsplat's ``rasterize_to_pixels`` alone (forward and
+  backward). Memory does not grow with the number of calls; each call re-walks the tiles.
+* ``"gsplat"``, ``mode="weights"``: gsplat lists each pixel's contributing Gaussians once
+  (``rasterize_to_indices_in_range``) and the weights of all views are stacked into one sparse matrix;
+  a render is one sparse product (forward and backward). Far cheaper per call when few pixels are
+  rendered many times (mask refinement), memory grows with the number of (pixel, Gaussian) pairs.
 
 Both give the same maps as :func:`realm.render.render` with ``features=...``, differentiably with
 respect to the features.
@@ -18,6 +23,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from realm.errors import ConfigError
 from realm.render._api import _camera_tensors, common_size, resolve_backend
 from realm.scene import Cameras, GaussianScene
 
@@ -27,6 +33,9 @@ class FrozenRaster:
 
     Build with :meth:`build`; :meth:`render` maps (N, D) features to (C, H, W, D) maps.
     """
+
+    backend: str
+    """'torch' (sparse weights per view), 'gsplat' (raster mode) or 'gsplat-weights'."""
 
     def __init__(self, backend: str, width: int, height: int, num_gaussians: int, state: dict) -> None:
         self.backend = backend
@@ -45,15 +54,25 @@ class FrozenRaster:
         backend: str = "auto",
         near: float = 0.01,
         min_weight: float = 1e-3,
+        mode: str = "raster",
     ) -> FrozenRaster:
         """Set up rasterisation of ``scene`` from ``cameras`` (all of one size) once.
 
-        ``min_weight``: ('torch') blend weights below this are dropped (each changes a rendered value by
-        less than that); gsplat keeps gsplat's own 1/255 alpha cut-off."""
+        ``min_weight``: (sparse weights: 'torch', or gsplat with ``mode="weights"``) blend weights below
+        this are dropped (each changes a rendered value by less than that); gsplat's ``"raster"`` mode
+        keeps gsplat's own 1/255 alpha cut-off. ``mode``: 'raster' or 'weights' (gsplat only, see the
+        module docstring; the torch backend always uses weights)."""
+        if mode not in ("raster", "weights"):
+            raise ConfigError(f"FrozenRaster mode {mode!r} is not 'raster' or 'weights'")
         width, height = common_size(cameras)
         dev = scene.device
         name = resolve_backend(backend, dev)
         geo = scene.detached()
+        if name == "gsplat" and mode == "weights":
+            from realm.render._weights import blend_weights_gsplat
+
+            state = {"weights": [blend_weights_gsplat(geo, cameras, near=near, min_weight=min_weight)]}
+            return cls("gsplat-weights", width, height, geo.num_gaussians, state)
         if name == "gsplat":
             from gsplat import rasterization
 
@@ -104,6 +123,8 @@ class FrozenRaster:
                 s["flatten_ids"],
             )
             return img
+        if self.backend == "gsplat-weights":  # one stacked (C*H, W) matrix
+            return s["weights"][0].render(features).reshape(-1, self.height, self.width, features.shape[1])
         return torch.stack([w.render(features) for w in s["weights"]])
 
     def weight_mass(self) -> Tensor:

@@ -158,3 +158,118 @@ def blend_weights(
         order = torch.argsort(r_ * n + c_)  # (row, col) order; each pair occurs once
         out.append(BlendWeights(r_[order], c_[order], v_[order], w, h, n))
     return out
+
+
+def pair_weights(
+    g_ids: Tensor,
+    p_ids: Tensor,
+    c_ids: Tensor,
+    means2d: Tensor,
+    conics: Tensor,
+    opacities: Tensor,
+    log_t: Tensor,
+    width: int,
+    height: int,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Compositing weights of listed (Gaussian, pixel, view) pairs, with gsplat's formulas.
+
+    g_ids, p_ids, c_ids: (M,) Gaussian, row-major pixel and view index of each pair, each pixel's pairs in
+    front-to-back order (pixels may interleave); means2d (C, N, 2), conics (C, N, 3), opacities (C, N)
+    as projected by gsplat; log_t: (C*H*W,) float64 log transmittance of every pixel before these pairs,
+    updated in place. Returns (key, gaussian, weight) per pair, sorted by key = view * H*W + pixel, where
+    weight = alpha * T, alpha = min(0.999, o exp(-sigma)) at the pixel centre, T = the product of
+    (1 - alpha) over the pixel's earlier pairs times its transmittance so far.
+    """
+    g_ids, p_ids, c_ids = g_ids.long(), p_ids.long(), c_ids.long()
+    key = c_ids * (height * width) + p_ids
+    # a stable sort groups the pairs by pixel and keeps their front-to-back order
+    key, order = torch.sort(key, stable=True)
+    g_ids, p_ids, c_ids = g_ids[order], p_ids[order], c_ids[order]
+    px = (p_ids % width).to(means2d.dtype) + 0.5
+    py = torch.div(p_ids, width, rounding_mode="floor").to(means2d.dtype) + 0.5
+    m = means2d[c_ids, g_ids]
+    co = conics[c_ids, g_ids]
+    dx, dy = m[:, 0] - px, m[:, 1] - py
+    sigma = 0.5 * (co[:, 0] * dx * dx + co[:, 2] * dy * dy) + co[:, 1] * dx * dy
+    alpha = (opacities[c_ids, g_ids] * torch.exp(-sigma)).clamp_max(0.999)
+    logs = torch.log1p(-alpha.double())
+    # exclusive per-pixel prefix sums of log(1 - alpha)
+    csum = torch.cumsum(logs, 0) - logs
+    first = torch.ones_like(key, dtype=torch.bool)
+    first[1:] = key[1:] != key[:-1]
+    seg = torch.cumsum(first.long(), 0) - 1
+    excl = csum - csum[first][seg]
+    w = alpha * torch.exp(log_t[key] + excl).to(alpha.dtype)
+    log_t.index_add_(0, key, logs)
+    return key, g_ids, w
+
+
+@torch.no_grad()
+def blend_weights_gsplat(
+    scene: GaussianScene,
+    cameras: Cameras,
+    *,
+    min_weight: float = 1e-3,
+    near: float = 0.01,
+    batch_per_iter: int = 100,
+) -> BlendWeights:
+    """Blend weights of C cameras of one size from gsplat's CUDA rasteriser, stacked into one matrix.
+
+    gsplat projects and sorts once; ``rasterize_to_indices_in_range`` lists every (Gaussian, pixel) pair
+    its compositing would use (alpha >= 1/255, before transmittance 1e-4), in depth order per pixel; the
+    weight ``alpha * T`` is computed here with gsplat's formulas. The result is one
+    :class:`BlendWeights` of width W and height C*H (view c's rows are ``c*H .. c*H+H-1``), so rendering
+    all views is a single sparse product.
+    """
+    from gsplat import rasterization
+    from gsplat.cuda._wrapper import rasterize_to_indices_in_range
+
+    from realm.render._api import _camera_tensors, common_size
+
+    width, height = common_size(cameras)
+    dev, n, c = scene.device, scene.num_gaussians, len(cameras)
+    viewmats, ks = _camera_tensors(cameras, dev, scene.means.dtype)
+    _, _, meta = rasterization(
+        scene.means,
+        scene.quats,
+        scene.scales,
+        scene.opacities,
+        scene.means.new_zeros(n, 1),
+        viewmats,
+        ks,
+        width,
+        height,
+        near_plane=near,
+        packed=False,
+        render_mode="RGB",
+    )
+    means2d, conics = meta["means2d"].contiguous(), meta["conics"].contiguous()  # (C, N, 2), (C, N, 3)
+    opac = meta["opacities"].contiguous()  # (C, N)
+    offsets, flat, ts = meta["isect_offsets"], meta["flatten_ids"], meta["tile_size"]
+    hw = height * width
+    n_isects = int(flat.numel())
+    ends = torch.cat([offsets.flatten()[1:], offsets.new_tensor([n_isects])])
+    max_range = int((ends - offsets.flatten()).max()) if n_isects else 0
+    num_batches = (max_range + ts * ts - 1) // (ts * ts)
+    log_t = torch.zeros(c * hw, dtype=torch.float64, device=dev)  # log transmittance per pixel
+    rows, cols, vals = [], [], []
+    for step in range(0, num_batches, batch_per_iter):
+        trans = log_t.exp().float().reshape(c, height, width)
+        g_ids, p_ids, c_ids = rasterize_to_indices_in_range(
+            step, step + batch_per_iter, trans, means2d, conics, opac, width, height, ts, offsets, flat
+        )
+        if g_ids.numel() == 0:
+            break
+        key, g_ids, w = pair_weights(g_ids, p_ids, c_ids, means2d, conics, opac, log_t, width, height)
+        keep = w > min_weight
+        # stacked rows: view c, pixel p -> (c*H + y)*W + x = c*H*W + p
+        rows.append(key[keep])
+        cols.append(g_ids[keep])
+        vals.append(w[keep])
+    if rows:
+        r_, c_, v_ = torch.cat(rows), torch.cat(cols), torch.cat(vals)
+    else:
+        r_ = c_ = torch.zeros(0, dtype=torch.int64, device=dev)
+        v_ = torch.zeros(0, device=dev)
+    order = torch.argsort(r_ * n + c_)
+    return BlendWeights(r_[order], c_[order], v_[order], width, c * height, n)
