@@ -266,10 +266,12 @@ def run_device(args: argparse.Namespace, dev: torch.device, sizes: dict[str, Any
         _sync(dev)
         wall = time.perf_counter() - t
         tm = dict(res.timings)
-        assert len(oracle.calls) <= 2, oracle.calls
+        assert len(oracle.calls) <= 3, oracle.calls  # global, verification (close votes), local
         tm["sim_oracle_global"] = oracle.calls[0] if oracle.calls else 0.0
         if len(oracle.calls) > 1:
-            tm["sim_oracle_local"] = oracle.calls[1]
+            tm["sim_oracle_local"] = oracle.calls[-1]
+        if len(oracle.calls) > 2:
+            tm["sim_oracle_verify"] = oracle.calls[1]
         tm["sim_oracle"] = sum(oracle.calls)
         # QueryEngine already keeps its oracle time ('oracle_gt') out of ours_total; this check is kept
         tm["ours_total_excl_oracle"] = tm["total"] - tm["mllm_total"] - tm["sam_total"] - tm["sim_oracle"]

@@ -166,3 +166,29 @@ def test_ablation_switches_run(world):
     ):
         r = _engine(world, **cfg).run("the blue ball", grounder, seg)
         assert r.found and _iou2d(world, _engine(world), r.mask3d, 4) > 0.7, cfg
+
+
+def test_verification_resolves_a_tied_vote(world):
+    """A 1-1 tie between the right id and a wrong one: close-ups around both candidates are asked
+    again, and their answers (a close-up of the wrong ball shows the right one only when it is near,
+    one of the right ball shows it large) make the right id win."""
+    from collections import Counter
+
+    scene, gid, *_, instances, prompts = world
+    eng = _engine(world)
+    grounder = make_simulated_grounder("sim:p=0,malformed_rate=0", instances=instances, prompts=prompts)
+    seg = make_simulated_segmenter("sim")
+    labels = eng.labels.numpy()
+    right = int(np.bincount(labels[gid == 4]).argmax())  # the field's id of the blue ball
+    wrong = int(np.bincount(labels[gid == 7]).argmax())  # ... and of the cyan one
+    votes, scores = Counter({right: 1, wrong: 1}), {right: 0.5, wrong: 1.0}  # the wrong id wins the tie
+    assert eng._undecided(votes, scores)
+    t: dict[str, float] = {}
+    answers = eng._verify("the blue ball", votes, scores, eng.candidate_views(), grounder, seg, t)
+    assert len(answers) == 2 * eng.cfg.verify_views
+    assert len({a.view for a in answers}) == len(answers)  # unique names: independent simulated errors
+    assert votes[right] >= 1 + eng.cfg.verify_views and votes[right] > votes[wrong], votes
+    assert t["mllm_verify"] >= 0 and "ours_verify_views" in t
+    # a clear vote is not verified
+    assert not eng._undecided(Counter({right: 3, wrong: 1}), {})
+    assert not _engine(world, verify_margin=0)._undecided(Counter({right: 1, wrong: 1}), {})

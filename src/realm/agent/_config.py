@@ -8,7 +8,8 @@ from typing import Literal
 
 @dataclass(frozen=True)
 class QueryConfig:
-    """Every knob of ``realm query``; defaults follow the REALM paper."""
+    """Every knob of ``realm query``; defaults follow the REALM paper, except where a field says
+    otherwise (verification of close votes, sharper local views, refinement of ambiguous Gaussians only)."""
 
     n_cluster: int = 24
     """K-means clusters over the training camera poses (the paper's N_cluster)."""
@@ -22,12 +23,23 @@ class QueryConfig:
     """Vote over several global views; False = one random view only (ablation 'no global stage')."""
     use_local: bool = True
     """Run the local stage (fresh masks from target-seeing views + close-ups, then refinement)."""
+    verify_margin: int = 2
+    """When the winning id leads the runner-up by fewer votes than this, the global stage verifies:
+    close-ups around each leading candidate are asked again and their answers vote too (0: never)."""
+    verify_candidates: int = 3
+    """Candidates (by votes) that get verification close-ups."""
+    verify_views: int = 2
+    """Verification close-ups per candidate."""
     direction_weight: float = 1.0
     """Weight of the viewing direction against the (scene-normalised) camera centre in K-means."""
     render_max_side: int = 640
     """Views are rendered for the MLLM with their longer side at most this many pixels."""
     min_id_pixels: int = 30
     """An id counts as shown in a view when it covers at least this many pixels."""
+    local_scale: float = 2.0
+    """Local views and close-ups are rendered at this multiple of the camera resolution (longer side
+    still at most ``render_max_side``): the 2D masks that refine the 3D mask are then sharper, as when
+    one looks closer."""
     max_local_views: int = 6
     """At most this many cluster representatives that see the target are used locally."""
     n_closeups: int = 2
@@ -44,6 +56,11 @@ class QueryConfig:
     """Local masks and renders in refinement use at most this many pixels on the longer side."""
     init_logit: float = 2.0
     """Coarse-mask Gaussians start at sigmoid(+init_logit), others at sigmoid(-init_logit)."""
+    refine_confidence: float = 0.9
+    """Gaussians whose identity-field probability of being (or not being) the target is at least this
+    keep their coarse value; only the ambiguous rest (mostly where two objects meet) is refined. 1.0:
+    every Gaussian that visibly contributes is refined, as the paper; that lets a few noisy 2D masks
+    undo what the field learnt from every training view (on realm.sim's room it lowered the mIoU)."""
     threshold: float = 0.5
     """Refined per-Gaussian mask values above this are in the 3D mask."""
     min_refine_weight: float = 0.5

@@ -60,6 +60,8 @@ class QueryResult:
     """Seconds per stage; 'mllm_*' are grounder time, 'sam_*' segmenter time, 'ours_*' everything else."""
     config: dict[str, Any] = field(default_factory=dict)
     message: str = ""
+    verify_answers: list[LMSegResult] = field(default_factory=list)
+    """Answers of the verification close-ups (empty when the global vote was clear)."""
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -76,6 +78,7 @@ class QueryResult:
             "local_views": self.local_views,
             "global_answers": [a.summary() for a in self.global_answers],
             "local_answers": [a.summary() for a in self.local_answers],
+            "verify_answers": [a.summary() for a in self.verify_answers],
             "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
             "config": self.config,
         }
@@ -264,6 +267,10 @@ class QueryEngine:
                 asdict(cfg),
                 message="not found: no global view grounded the query",
             )
+        verify: list[LMSegResult] = []
+        if self._undecided(votes, scores):
+            stage("verification close-ups (MLLM)")
+            verify = self._verify(query, votes, scores, cand, grounder, segmenter, t)
         target = max(votes, key=lambda k: (votes[k], scores[k], -k))
         t0 = self._clock()
         coarse = (self.labels == target).cpu().numpy()
@@ -287,6 +294,7 @@ class QueryEngine:
                 t,
                 asdict(cfg),
                 message=message,
+                verify_answers=verify,
             )
 
         if not cfg.use_local or coarse.sum() == 0:
@@ -316,6 +324,8 @@ class QueryEngine:
         if not lcams_list:
             return coarse_result("no local view sees the target; coarse mask kept")
         lcams = Cameras.concat(lcams_list)
+        if cfg.local_scale != 1.0:
+            lcams = lcams.scaled(cfg.local_scale)
         local = self.render_views(lcams, src_idx + [-1] * (len(lcams) - len(src_idx)))
         before = t.get("oracle_gt", 0.0)
         lsim = self._sim_views(local, t)
@@ -357,6 +367,7 @@ class QueryEngine:
                 [lanswers[i].mask for i in keep],
                 [local.id_maps[i] == target for i in keep],
                 timings=t,
+                target_id=target,
             )
         else:
             refined = coarse.copy()
@@ -377,7 +388,84 @@ class QueryEngine:
             [local.cameras.names[i] for i in keep],
             t,
             asdict(cfg),
+            verify_answers=verify,
         )
+
+    def _undecided(self, votes: Counter[int], scores: dict[int, float]) -> bool:
+        """True when the global vote is too close to trust (see ``QueryConfig.verify_margin``)."""
+        m = self.cfg.verify_margin
+        if m <= 0 or not self.cfg.use_global or self.cfg.verify_views <= 0:
+            return False
+        ranked = sorted(votes.values(), reverse=True)
+        return ranked[0] - (ranked[1] if len(ranked) > 1 else 0) < m
+
+    def _verify(
+        self,
+        query: str,
+        votes: Counter[int],
+        scores: dict[int, float],
+        cand: RenderedViews,
+        grounder: Grounder,
+        segmenter: BoxSegmenter,
+        t: dict[str, float],
+    ) -> list[LMSegResult]:
+        """Close-ups around each leading candidate id, asked again; their answers add to ``votes`` and
+        ``scores`` in place. A close-up of a wrong candidate shows the true target when it is nearby
+        (and is answered 'not found' when it is not), one of the right candidate shows it large."""
+        cfg = self.cfg
+        t0 = self._clock()
+        ranked = sorted(votes, key=lambda k: (votes[k], scores[k], -k), reverse=True)[: cfg.verify_candidates]
+        cams = []
+        for c in ranked:
+            sel = torch.as_tensor((self.labels == c).cpu().numpy(), device=self.scene.device)
+            means = self.scene.means[sel].detach().cpu().numpy()
+            if len(means) == 0:
+                continue
+            center = np.median(means, axis=0)
+            extent = (
+                float(np.percentile(np.linalg.norm(means - center, axis=1), 90)) if len(means) > 1 else 0.05
+            )
+            seen = sorted(((int((m == c).sum()), i) for i, m in enumerate(cand.id_maps)), reverse=True)
+            src = [cand.source[i] for n_px, i in seen if n_px >= cfg.min_id_pixels] or [
+                cand.source[seen[0][1]]
+            ]
+            close = closeup_cameras(
+                self.cameras,
+                src,
+                center,
+                max(extent, 1e-3),
+                fill=cfg.closeup_fill,
+                n=cfg.verify_views,
+                up=self._up,
+            )
+            if close is not None:
+                close.names = [f"verify_id{c}_{n}" for n in close.names]  # unique per render
+                cams.append(close)
+        if not cams:
+            return []
+        vc = Cameras.concat(cams)
+        if cfg.local_scale != 1.0:
+            vc = vc.scaled(cfg.local_scale)
+        rv = self.render_views(vc, [-1] * len(vc))
+        before = t.get("oracle_gt", 0.0)
+        sims = self._sim_views(rv, t)
+        t["ours_verify_views"] = self._clock() - t0 - (t.get("oracle_gt", 0.0) - before)
+        ground, wall = ground_views(grounder, rv.images, query, views=sims, concurrency=cfg.concurrency)
+        t["mllm_verify"] = wall
+        t0 = self._clock()
+        answers = [
+            finish_lmseg(
+                rv.cameras.names[i], rv.images[i], rv.id_maps[i], ground[i], segmenter, sim_view=sims[i]
+            )
+            for i in range(len(rv.images))
+        ]
+        t["sam_verify"] = sum(a.timings.get("sam", 0.0) for a in answers)
+        for a in answers:
+            if a.target_id is not None:
+                votes[a.target_id] += 1
+                scores[a.target_id] = scores.get(a.target_id, 0.0) + a.score
+        t["ours_verify_vote"] = self._clock() - t0 - t["sam_verify"]
+        return answers
 
     @staticmethod
     def _finish_timings(t: dict[str, float]) -> None:
@@ -396,12 +484,15 @@ class QueryEngine:
         regions: list[np.ndarray],
         *,
         timings: dict[str, float] | None = None,
+        target_id: int | None = None,
     ) -> np.ndarray:
         """Optimise per-Gaussian mask values so that their rendering matches the local 2D masks (L1).
 
         Views are cropped to a common window around the target (so that one batched render per step
         suffices and only Gaussians that can matter are rasterised); Gaussians that project into the
-        windows take part; all others keep their coarse value.
+        windows take part; all others keep their coarse value, and so do those the identity field is sure
+        about (``QueryConfig.refine_confidence``, given ``target_id``): a few noisy 2D masks then only
+        decide what the field left ambiguous.
         """
 
         cfg = self.cfg
@@ -464,14 +555,18 @@ class QueryEngine:
         base = torch.as_tensor(coarse, device=dev)[cand].float()
         logit = ((base * 2 - 1) * cfg.init_logit).clone().requires_grad_(True)
         opt = torch.optim.Adam([logit], lr=cfg.refine_lr)
-        # geometry is frozen: rasterisation is set up once (sparse blend weights on the CPU, gsplat's
-        # projection and tile lists on CUDA); every step then only blends the mask values
+        # geometry is frozen: the crops' sparse blend weights are computed once (by the reference
+        # rasteriser on the CPU, from gsplat's per-pixel lists on CUDA); a step is one sparse product
         from realm.render._frozen import FrozenRaster
 
-        fr = FrozenRaster.build(sub, crop_cams, backend=self.backend)
+        fr = FrozenRaster.build(sub, crop_cams, backend=self.backend, mode="weights")
         # only Gaussians that visibly contribute take part: Adam would move near-invisible ones
         # (tiny, noisy gradients) as far as visible ones
         frozen = fr.weight_mass() < cfg.min_refine_weight
+        if cfg.refine_confidence < 1.0 and target_id is not None:
+            with torch.no_grad():
+                prob = self.field.classify(self.field.features[cand]).softmax(-1)[:, target_id - 1]
+            frozen |= (prob >= cfg.refine_confidence) | (prob <= 1.0 - cfg.refine_confidence)
         frozen_idx = torch.nonzero(frozen).squeeze(1)  # once: boolean indexing syncs every step
         t_steps = self._clock()
 

@@ -162,9 +162,10 @@ def environment_info(device: torch.device, backend: str) -> dict[str, Any]:
         version = metadata.version("realm-gs")
     except metadata.PackageNotFoundError:
         version = "unknown"
-    commit = None
+    # REALM_GIT_COMMIT names the commit of a copy that has no .git (e.g. a checkout copied to a GPU box)
+    commit = os.environ.get("REALM_GIT_COMMIT") or None
     try:
-        commit = (
+        commit = commit or (
             subprocess.run(
                 ["git", "rev-parse", "--short", "HEAD"],
                 cwd=Path(__file__).resolve().parent,

@@ -55,6 +55,8 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "no-local": {"use_local": False},
     "random-views": {"view_sampling": "random"},
     "kmeans-no-topk": {"topk_ids": False},
+    "no-verify": {"verify_margin": 0},
+    "refine-all": {"refine_confidence": 1.0},
 }
 """Named single-switch ablations of the full method (the paper's Table 4), as QueryConfig overrides."""
 
@@ -63,6 +65,8 @@ ABLATION_TITLES: dict[str, str] = {
     "no-local": "w/o local stage (coarse mask)",
     "random-views": "random views instead of K-means",
     "kmeans-no-topk": "K-means w/o top-K ids",
+    "no-verify": "w/o verification of close votes (realm addition)",
+    "refine-all": "refine every visible Gaussian (the paper's refinement)",
 }
 """Row titles of the named ablations in the report."""
 
@@ -99,8 +103,15 @@ class AccuracyConfig:
     """Also run the single-view baseline (no global vote, no local stage) at every error rate."""
     ablation_p: float = 0.3
     """Error rate at which the ablations run."""
-    ablations: tuple[str, ...] = ("no-global", "no-local", "random-views", "kmeans-no-topk")
-    """Named single-switch ablations (no-global, no-local, random-views, kmeans-no-topk)."""
+    ablations: tuple[str, ...] = (
+        "no-global",
+        "no-local",
+        "random-views",
+        "kmeans-no-topk",
+        "no-verify",
+        "refine-all",
+    )
+    """Named single-switch ablations (see ``realm.bench.ABLATIONS``)."""
     n_cluster_sweep: tuple[int, ...] = (8, 16, 24, 32)
     """Ablation values of QueryConfig.n_cluster (K-means clusters; empty: no sweep)."""
     n_global_sweep: tuple[int, ...] = (1, 4, 8, 12)
