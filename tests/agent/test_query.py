@@ -189,6 +189,7 @@ def test_verification_resolves_a_tied_vote(world):
     assert len({a.view for a in answers}) == len(answers)  # unique names: independent simulated errors
     assert votes[right] >= 1 + eng.cfg.verify_views and votes[right] > votes[wrong], votes
     assert t["mllm_verify"] >= 0 and "ours_verify_views" in t
-    # a clear vote is not verified
+    # a clear vote, or a single candidate, is not verified
+    assert not eng._undecided(Counter({right: 1}), {})
     assert not eng._undecided(Counter({right: 3, wrong: 1}), {})
     assert not _engine(world, verify_margin=0)._undecided(Counter({right: 1, wrong: 1}), {})

@@ -25,7 +25,8 @@ class QueryConfig:
     """Run the local stage (fresh masks from target-seeing views + close-ups, then refinement)."""
     verify_margin: int = 2
     """When the winning id leads the runner-up by fewer votes than this, the global stage verifies:
-    close-ups around each leading candidate are asked again and their answers vote too (0: never)."""
+    close-ups around each leading candidate are asked again and their answers for those candidates
+    vote too (0: never)."""
     verify_candidates: int = 3
     """Candidates (by votes) that get verification close-ups."""
     verify_views: int = 2

@@ -397,7 +397,7 @@ class QueryEngine:
         if m <= 0 or not self.cfg.use_global or self.cfg.verify_views <= 0:
             return False
         ranked = sorted(votes.values(), reverse=True)
-        return ranked[0] - (ranked[1] if len(ranked) > 1 else 0) < m
+        return len(ranked) > 1 and ranked[0] - ranked[1] < m
 
     def _verify(
         self,
@@ -409,9 +409,10 @@ class QueryEngine:
         segmenter: BoxSegmenter,
         t: dict[str, float],
     ) -> list[LMSegResult]:
-        """Close-ups around each leading candidate id, asked again; their answers add to ``votes`` and
-        ``scores`` in place. A close-up of a wrong candidate shows the true target when it is nearby
-        (and is answered 'not found' when it is not), one of the right candidate shows it large."""
+        """Close-ups around each leading candidate id, asked again; their answers for those candidates
+        add to ``votes`` and ``scores`` in place. A close-up of a wrong candidate shows the true target
+        when it is nearby (and is answered 'not found' when it is not), one of the right candidate shows
+        it large."""
         cfg = self.cfg
         t0 = self._clock()
         ranked = sorted(votes, key=lambda k: (votes[k], scores[k], -k), reverse=True)[: cfg.verify_candidates]
@@ -460,8 +461,10 @@ class QueryEngine:
             for i in range(len(rv.images))
         ]
         t["sam_verify"] = sum(a.timings.get("sam", 0.0) for a in answers)
+        # verification decides among the candidates: an id a close-up's mask names that no global view
+        # voted for is more likely the field's reading of an unfamiliar viewpoint than a new target
         for a in answers:
-            if a.target_id is not None:
+            if a.target_id in ranked:
                 votes[a.target_id] += 1
                 scores[a.target_id] = scores.get(a.target_id, 0.0) + a.score
         t["ours_verify_vote"] = self._clock() - t0 - t["sam_verify"]
