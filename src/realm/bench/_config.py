@@ -112,15 +112,15 @@ class AccuracyConfig:
         "refine-all",
     )
     """Named single-switch ablations (see ``realm.bench.ABLATIONS``)."""
-    n_cluster_sweep: tuple[int, ...] = (8, 16, 24, 32)
+    n_cluster_sweep: tuple[int, ...] = (8, 16)
     """Ablation values of QueryConfig.n_cluster (K-means clusters; empty: no sweep)."""
-    n_global_sweep: tuple[int, ...] = (1, 4, 8, 12)
+    n_global_sweep: tuple[int, ...] = (1, 4)
     """Ablation values of QueryConfig.n_global (global views voted over; empty: no sweep)."""
-    steps_sweep: tuple[int, ...] = (0, 10, 50, 100)
+    steps_sweep: tuple[int, ...] = (0, 10)
     """Ablation values of QueryConfig.steps (local refinement steps; empty: no sweep)."""
     kinds: tuple[Literal["explicit", "implicit"], ...] = ("explicit", "implicit")
     """Query kinds run (the scenes' prompts.json holds both)."""
-    queries_per_kind: int = 0
+    queries_per_kind: int = 1
     """At most this many queries per object and kind, in prompts.json order (0: all)."""
     train_steps: int = 1500
     """Identity-field training steps per scene."""
