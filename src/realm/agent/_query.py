@@ -305,20 +305,9 @@ class QueryEngine:
         t0 = self._clock()
         seen = [(int((m == target).sum()), i) for i, m in enumerate(cand.id_maps)]
         seen = [i for c, i in sorted(seen, reverse=True) if c >= cfg.min_id_pixels][: cfg.max_local_views]
-        means = self.scene.means[torch.as_tensor(coarse, device=self.scene.device)].detach().cpu().numpy()
-        center = np.median(means, axis=0)
-        extent = float(np.percentile(np.linalg.norm(means - center, axis=1), 90)) if len(means) > 1 else 0.05
         src_idx = [cand.source[i] for i in seen]
         lcams_list = [self.cameras[src_idx]] if src_idx else []
-        close = closeup_cameras(
-            self.cameras,
-            src_idx,
-            center,
-            max(extent, 1e-3),
-            fill=cfg.closeup_fill,
-            n=cfg.n_closeups,
-            up=self._up,
-        )
+        close = self._closeups_around(coarse, src_idx, cfg.n_closeups)
         if close is not None:
             lcams_list.append(close)
         if not lcams_list:
@@ -391,6 +380,18 @@ class QueryEngine:
             verify_answers=verify,
         )
 
+    def _closeups_around(self, mask3d: np.ndarray, source: list[int], n: int) -> Cameras | None:
+        """``n`` close-ups (from the ``source`` training cameras) of the Gaussians in ``mask3d``: aimed at
+        their median centre, sized by the 90th percentile of their distances to it."""
+        means = self.scene.means[torch.as_tensor(mask3d, device=self.scene.device)].detach().cpu().numpy()
+        if len(means) == 0:
+            return None
+        center = np.median(means, axis=0)
+        extent = float(np.percentile(np.linalg.norm(means - center, axis=1), 90)) if len(means) > 1 else 0.05
+        return closeup_cameras(
+            self.cameras, source, center, max(extent, 1e-3), fill=self.cfg.closeup_fill, n=n, up=self._up
+        )
+
     def _undecided(self, votes: Counter[int], scores: dict[int, float]) -> bool:
         """True when the global vote is too close to trust (see ``QueryConfig.verify_margin``)."""
         m = self.cfg.verify_margin
@@ -418,27 +419,11 @@ class QueryEngine:
         ranked = sorted(votes, key=lambda k: (votes[k], scores[k], -k), reverse=True)[: cfg.verify_candidates]
         cams = []
         for c in ranked:
-            sel = torch.as_tensor((self.labels == c).cpu().numpy(), device=self.scene.device)
-            means = self.scene.means[sel].detach().cpu().numpy()
-            if len(means) == 0:
-                continue
-            center = np.median(means, axis=0)
-            extent = (
-                float(np.percentile(np.linalg.norm(means - center, axis=1), 90)) if len(means) > 1 else 0.05
-            )
             seen = sorted(((int((m == c).sum()), i) for i, m in enumerate(cand.id_maps)), reverse=True)
             src = [cand.source[i] for n_px, i in seen if n_px >= cfg.min_id_pixels] or [
                 cand.source[seen[0][1]]
             ]
-            close = closeup_cameras(
-                self.cameras,
-                src,
-                center,
-                max(extent, 1e-3),
-                fill=cfg.closeup_fill,
-                n=cfg.verify_views,
-                up=self._up,
-            )
+            close = self._closeups_around((self.labels == c).cpu().numpy(), src, cfg.verify_views)
             if close is not None:
                 close.names = [f"verify_id{c}_{n}" for n in close.names]  # unique per render
                 cams.append(close)

@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from realm.errors import ConfigError
-from realm.render._api import _camera_tensors, common_size, resolve_backend
+from realm.render._api import common_size, resolve_backend
 from realm.scene import Cameras, GaussianScene
 
 
@@ -74,23 +74,9 @@ class FrozenRaster:
             state = {"weights": [blend_weights_gsplat(geo, cameras, near=near, min_weight=min_weight)]}
             return cls("gsplat-weights", width, height, geo.num_gaussians, state)
         if name == "gsplat":
-            from gsplat import rasterization
+            from realm.render._weights import gsplat_setup
 
-            viewmats, Ks = _camera_tensors(cameras, dev, geo.means.dtype)
-            _, _, meta = rasterization(
-                geo.means,
-                geo.quats,
-                geo.scales,
-                geo.opacities,
-                geo.means.new_zeros(geo.num_gaussians, 1),
-                viewmats,
-                Ks,
-                width,
-                height,
-                near_plane=near,
-                packed=False,
-                render_mode="RGB",
-            )
+            meta = gsplat_setup(geo, cameras, near=near)
             keys = ("means2d", "conics", "opacities", "isect_offsets", "flatten_ids", "tile_size")
             state = {k: meta[k] for k in keys}
         else:

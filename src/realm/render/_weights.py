@@ -205,6 +205,34 @@ def pair_weights(
 
 
 @torch.no_grad()
+def gsplat_setup(scene: GaussianScene, cameras: Cameras, *, near: float = 0.01) -> dict:
+    """gsplat's projection, culling and tile sorting of ``scene`` for ``cameras`` (one size, CUDA),
+    without compositing anything but one dummy channel: the ``meta`` of ``gsplat.rasterization``
+    (means2d, conics, opacities, isect_offsets, flatten_ids, tile_size, ...)."""
+    from gsplat import rasterization
+
+    from realm.render._api import _camera_tensors, common_size
+
+    width, height = common_size(cameras)
+    viewmats, ks = _camera_tensors(cameras, scene.device, scene.means.dtype)
+    _, _, meta = rasterization(
+        scene.means,
+        scene.quats,
+        scene.scales,
+        scene.opacities,
+        scene.means.new_zeros(scene.num_gaussians, 1),
+        viewmats,
+        ks,
+        width,
+        height,
+        near_plane=near,
+        packed=False,
+        render_mode="RGB",
+    )
+    return meta
+
+
+@torch.no_grad()
 def blend_weights_gsplat(
     scene: GaussianScene,
     cameras: Cameras,
@@ -221,28 +249,14 @@ def blend_weights_gsplat(
     :class:`BlendWeights` of width W and height C*H (view c's rows are ``c*H .. c*H+H-1``), so rendering
     all views is a single sparse product.
     """
-    from gsplat import rasterization
     from gsplat.cuda._wrapper import rasterize_to_indices_in_range
 
-    from realm.render._api import _camera_tensors, common_size
+    from realm.render._api import common_size
 
     width, height = common_size(cameras)
-    dev, n, c = scene.device, scene.num_gaussians, len(cameras)
-    viewmats, ks = _camera_tensors(cameras, dev, scene.means.dtype)
-    _, _, meta = rasterization(
-        scene.means,
-        scene.quats,
-        scene.scales,
-        scene.opacities,
-        scene.means.new_zeros(n, 1),
-        viewmats,
-        ks,
-        width,
-        height,
-        near_plane=near,
-        packed=False,
-        render_mode="RGB",
-    )
+    n, c = scene.num_gaussians, len(cameras)
+    dev = scene.device
+    meta = gsplat_setup(scene, cameras, near=near)
     means2d, conics = meta["means2d"].contiguous(), meta["conics"].contiguous()  # (C, N, 2), (C, N, 3)
     opac = meta["opacities"].contiguous()  # (C, N)
     offsets, flat, ts = meta["isect_offsets"], meta["flatten_ids"], meta["tile_size"]
