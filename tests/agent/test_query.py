@@ -182,7 +182,7 @@ def test_verification_resolves_a_tied_vote(world):
     right = int(np.bincount(labels[gid == 4]).argmax())  # the field's id of the blue ball
     wrong = int(np.bincount(labels[gid == 7]).argmax())  # ... and of the cyan one
     votes, scores = Counter({right: 1, wrong: 1}), {right: 0.5, wrong: 1.0}  # the wrong id wins the tie
-    assert eng._undecided(votes, scores)
+    assert eng._undecided(votes)
     t: dict[str, float] = {}
     answers = eng._verify("the blue ball", votes, scores, eng.candidate_views(), grounder, seg, t)
     assert len(answers) == 2 * eng.cfg.verify_views
@@ -190,6 +190,6 @@ def test_verification_resolves_a_tied_vote(world):
     assert votes[right] >= 1 + eng.cfg.verify_views and votes[right] > votes[wrong], votes
     assert t["mllm_verify"] >= 0 and "ours_verify_views" in t
     # a clear vote, or a single candidate, is not verified
-    assert not eng._undecided(Counter({right: 1}), {})
-    assert not eng._undecided(Counter({right: 3, wrong: 1}), {})
-    assert not _engine(world, verify_margin=0)._undecided(Counter({right: 1, wrong: 1}), {})
+    assert not eng._undecided(Counter({right: 1}))
+    assert not eng._undecided(Counter({right: 3, wrong: 1}))
+    assert not _engine(world, verify_margin=0)._undecided(Counter({right: 1, wrong: 1}))

@@ -268,7 +268,7 @@ class QueryEngine:
                 message="not found: no global view grounded the query",
             )
         verify: list[LMSegResult] = []
-        if self._undecided(votes, scores):
+        if self._undecided(votes):
             stage("verification close-ups (MLLM)")
             verify = self._verify(query, votes, scores, cand, grounder, segmenter, t)
         target = max(votes, key=lambda k: (votes[k], scores[k], -k))
@@ -392,7 +392,7 @@ class QueryEngine:
             self.cameras, source, center, max(extent, 1e-3), fill=self.cfg.closeup_fill, n=n, up=self._up
         )
 
-    def _undecided(self, votes: Counter[int], scores: dict[int, float]) -> bool:
+    def _undecided(self, votes: Counter[int]) -> bool:
         """True when the global vote is too close to trust (see ``QueryConfig.verify_margin``)."""
         m = self.cfg.verify_margin
         if m <= 0 or not self.cfg.use_global or self.cfg.verify_views <= 0:

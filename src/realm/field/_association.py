@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from realm.field._config import AssociationConfig
+from realm.render._projection import project_points as _project
 from realm.scene import Cameras, GaussianScene
 
 
@@ -43,19 +44,10 @@ class Association:
 
 
 def project_points(means: torch.Tensor, cameras: Cameras) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pinhole projection of (N, 3) world points: returns uv (C, N, 2) pixels and z (C, N)."""
+    """Pinhole projection of (N, 3) world points: returns uv (C, N, 2) pixels and z (C, N) (the
+    renderer's :func:`realm.render._projection.project_points` with the cameras' own tensors)."""
     dev = means.device
-    w2c = cameras.viewmats(dev)  # (C, 4, 4)
-    pc = torch.einsum("cij,nj->cni", w2c[:, :3, :3], means) + w2c[:, None, :3, 3]
-    z = pc[..., 2]
-    zs = z.clamp_min(1e-9)
-    fx, fy, cx, cy = (
-        torch.as_tensor(getattr(cameras, a), dtype=torch.float32, device=dev)
-        for a in ("fx", "fy", "cx", "cy")
-    )
-    u = fx[:, None] * pc[..., 0] / zs + cx[:, None]
-    v = fy[:, None] * pc[..., 1] / zs + cy[:, None]
-    return torch.stack([u, v], -1), z
+    return _project(means, cameras.viewmats(dev).to(means.dtype), cameras.Ks(dev).to(means.dtype))
 
 
 @torch.no_grad()
