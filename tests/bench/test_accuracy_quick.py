@@ -24,6 +24,7 @@ from realm.bench._accuracy import (
     load_saved_run,
     run_fingerprint,
 )
+from realm.errors import ConfigError
 from realm.sim._scene_gen import SMALL_CATEGORIES
 
 TINY = dataclasses.replace(AccuracyConfig.quick(), train_steps=150)
@@ -157,3 +158,29 @@ def test_cached_oracle_returns_the_oracles_maps(bench):
     assert np.array_equal(first, oracle.id_maps(cams[[0, 1, 2]]))
     assert again.dtype == np.int32 and len(cached._maps) == 3
     assert cached.gaussian_ids is oracle.gaussian_ids
+
+
+def test_worker_processes_give_the_same_results(bench, tmp_path):
+    """``jobs=2``: each scene in its own spawned process; a scene's numbers equal the in-process run's."""
+    import shutil
+
+    out, res = bench
+    # the standard scene and field are copied (not its runs, which the workers must recompute)
+    for sub in ("scenes", "fields"):
+        shutil.copytree(out / sub / "standard", tmp_path / sub / "standard")
+    cfg = dataclasses.replace(
+        TINY, scenes=("standard", "easy"), error_rates=(0.3,), baseline=False, ablations=(), jobs=2
+    )
+    got = run_accuracy(cfg, tmp_path, device="cpu", progress=False)
+    assert got.reused_runs == [] and list(got.scenes) == ["standard", "easy"]
+    assert got.scenes["standard"].reused_field and not got.scenes["easy"].reused_field
+    assert got.timings_s["workers"] > 0 and got.timings_s["queries"] > 0
+    (key,) = got.runs
+    mine, theirs = got.runs[key].scenes["standard"], res.runs[key].scenes["standard"]
+    assert [q["miou"] for q in mine.queries] == [q["miou"] for q in theirs.queries]
+    assert [q["target_id"] for q in mine.queries] == [q["target_id"] for q in theirs.queries]
+    assert got.runs[key].scenes["easy"].n_queries > 0
+    assert (tmp_path / "runs" / "easy").is_dir()
+    assert "summed over 2 worker processes" in (tmp_path / "report.md").read_text()
+    with pytest.raises(ConfigError, match="jobs=0"):
+        dataclasses.replace(TINY, jobs=0)

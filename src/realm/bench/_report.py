@@ -190,7 +190,14 @@ def render_markdown(result, plots: dict[str, str]) -> str:
         + (f" (git {env['git_commit']})" if env.get("git_commit") else ""),
         f"- platform: {env['platform']}; render backend: `{env['render_backend']}`",
         f"- runtime: total {t.get('total', 0):.0f} s (scenes + fields {t.get('scenes', 0):.0f} s, "
-        f"queries {t.get('queries', 0):.0f} s); {len(result.runs)} distinct runs"
+        f"queries {t.get('queries', 0):.0f} s"
+        + (
+            f", summed over {min(result.config.jobs, len(result.scenes))} worker processes that ran at once "
+            f"for {t['workers']:.0f} s"
+            if "workers" in t
+            else ""
+        )
+        + f"); {len(result.runs)} distinct runs"
         + (
             f"; {len(getattr(result, 'reused_runs', []))} of {len(result.runs) * len(result.scenes)} scene runs reused from "
             "`runs/` (their times are from the call that made them)"
