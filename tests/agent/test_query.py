@@ -193,3 +193,70 @@ def test_verification_resolves_a_tied_vote(world):
     assert not eng._undecided(Counter({right: 1}))
     assert not eng._undecided(Counter({right: 3, wrong: 1}))
     assert not _engine(world, verify_margin=0)._undecided(Counter({right: 1, wrong: 1}))
+
+
+def test_fallback_views_find_what_no_global_view_grounds(world):
+    """When every global view's answer is unusable, the next representatives are asked before the
+    query ends as not found (fallback_views = 0: it ends there)."""
+    import time
+
+    from realm.sim import SimulatedGrounder
+
+    *_, instances, prompts = world
+    seg = make_simulated_segmenter("sim")
+
+    class Blinded(SimulatedGrounder):
+        blind: frozenset[str] = frozenset()
+
+        def ground(self, image, query, *, view=None):
+            if view is not None and view.key in self.blind:
+                return self._not_found("", "no usable reply (blinded by the test)", time.perf_counter())
+            return super().ground(image, query, view=view)
+
+    grounder = Blinded(instances, prompts, p=0.0, seed=0)
+    ref = _engine(world, n_global=4).run("the blue ball", grounder, seg)
+    assert ref.found and len(ref.global_views) == 4
+    grounder.blind = frozenset(ref.global_views)
+    gone = _engine(world, n_global=4, fallback_views=0).run("the blue ball", grounder, seg)
+    assert not gone.found and "no global view grounded" in gone.message
+    eng = _engine(world, n_global=4, fallback_views=5)
+    r = eng.run("the blue ball", grounder, seg)
+    assert r.found and r.target_id == ref.target_id, r.votes
+    assert r.global_views[:4] == ref.global_views and len(r.global_views) == 4 + 5
+    assert len(set(r.global_views)) == 9 and len(r.global_answers) == 9
+    assert r.timings["mllm_fallback"] >= 0 and "ours_fallback_views" in r.timings
+    assert _iou2d(world, eng, r.mask3d, 4) > 0.7
+    # a query no view at all can ground still ends as not found, after the fallback views
+    grounder.blind = frozenset(eng.candidate_views().cameras.names)
+    r = eng.run("the blue ball", grounder, seg)
+    assert not r.found and len(r.global_views) == 9
+
+
+def test_band_around_the_masks_stops_tight_masks_eroding_the_object(world):
+    """Local masks one pixel too tight: with every pixel in the L1 the refinement switches edge
+    Gaussians off and the rendered IoU drops; with the ignored band it keeps the coarse object."""
+    from scipy.ndimage import binary_erosion
+
+    *_, oracle, field, instances, prompts = world
+    target_gt = 4  # the blue ball
+    base = _engine(world)
+    labels = base.labels.numpy()
+    target = int(np.bincount(labels[world[1] == target_gt]).argmax())
+    coarse = labels == target
+    cand = base.candidate_views()
+    seen = [i for i, m in enumerate(cand.id_maps) if (m == target).sum() >= 30][:6]
+    cams = cand.cameras[seen]
+    gt = oracle.id_maps(cams) == target_gt
+    tight = [binary_erosion(g, iterations=1) for g in gt]
+    regions = [cand.id_maps[i] == target for i in seen]
+    assert len(seen) >= 3
+    res = {}
+    for band in (0, 2):
+        eng = _engine(world, refine_ignore_px=band, refine_confidence=1.0)
+        res[band] = eng.refine(coarse, cams, tight, regions, target_id=target)
+    c_iou = _iou2d(world, base, coarse, target_gt)
+    iou = {b: _iou2d(world, base, m, target_gt) for b, m in res.items()}
+    off = {b: int((coarse & ~m).sum()) for b, m in res.items()}
+    print("edge Gaussians off", off, "rendered IoU", iou, "coarse", c_iou)
+    assert off[0] > 2 * max(off[2], 1) and iou[0] < c_iou - 0.02, (off, iou, c_iou)
+    assert iou[2] > iou[0] + 0.02 and iou[2] >= c_iou - 0.02, (iou, c_iou)

@@ -9,7 +9,8 @@ from typing import Literal
 @dataclass(frozen=True)
 class QueryConfig:
     """Every knob of ``realm query``; defaults follow the REALM paper, except where a field says
-    otherwise (verification of close votes, sharper local views, refinement of ambiguous Gaussians only)."""
+    otherwise (verification of close votes, fallback views, sharper local views, refinement of ambiguous
+    Gaussians only, a band around the local masks that the refinement loss ignores)."""
 
     n_cluster: int = 24
     """K-means clusters over the training camera poses (the paper's N_cluster)."""
@@ -21,6 +22,10 @@ class QueryConfig:
     """Keep the representatives whose id maps show the most distinct ids (False: keep them in cluster order)."""
     use_global: bool = True
     """Vote over several global views; False = one random view only (ablation 'no global stage')."""
+    fallback_views: int = 8
+    """When no global view grounds the query, this many further cluster representatives (the next by
+    distinct ids) are asked before the query ends as not found (0: never; realm addition: an object that
+    only a few representatives show, or whose few answers were unusable, is still found)."""
     use_local: bool = True
     """Run the local stage (fresh masks from target-seeing views + close-ups, then refinement)."""
     verify_margin: int = 2
@@ -53,6 +58,10 @@ class QueryConfig:
     """Local refinement steps (Adam on the per-Gaussian mask values, L1 loss)."""
     refine_lr: float = 0.1
     """Adam learning rate of the refinement (on mask logits)."""
+    refine_ignore_px: int = 2
+    """Background pixels within this many pixels (at the refinement resolution) of a local 2D mask do not
+    count in the refinement loss (0: every pixel counts, as the paper; realm addition: tight 2D masks then
+    cannot erode the object's edge)."""
     refine_max_side: int = 320
     """Local masks and renders in refinement use at most this many pixels on the longer side."""
     init_logit: float = 2.0

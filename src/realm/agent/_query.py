@@ -224,29 +224,23 @@ class QueryEngine:
         else:
             qseed = int(hashlib.sha256(f"{cfg.seed}:{query}".encode()).hexdigest()[:8], 16)
             pos = [int(np.random.default_rng(qseed).integers(len(cand.images)))]
-        gcams = cand.cameras[pos]
-        gimgs = [cand.images[p] for p in pos]
-        gids = [cand.id_maps[p] for p in pos]
-        sim_views = self._sim_views(RenderedViews(gcams, gimgs, gids, [cand.source[p] for p in pos]), t)
-        t["ours_global_views"] = self._clock() - t0 - t.get("oracle_gt", 0.0)
-
-        stage("global grounding (MLLM)")
-        groundings, wall = ground_views(grounder, gimgs, query, views=sim_views, concurrency=cfg.concurrency)
-        t["mllm_global"] = wall
-        stage("global masks")
+        answers, gcams = self._ask_global(query, cand, pos, grounder, segmenter, t, "global", t0, stage)
+        if not any(a.target_id is not None for a in answers) and cfg.use_global and cfg.fallback_views > 0:
+            more = self._fallback_positions(cand, pos)
+            if more:
+                extra, fcams = self._ask_global(
+                    query, cand, more, grounder, segmenter, t, "fallback", self._clock(), stage
+                )
+                answers += extra
+                gcams = Cameras.concat([gcams, fcams])
         t0 = self._clock()
-        answers = [
-            finish_lmseg(gcams.names[i], gimgs[i], gids[i], groundings[i], segmenter, sim_view=sim_views[i])
-            for i in range(len(gimgs))
-        ]
-        t["sam_global"] = sum(a.timings.get("sam", 0.0) for a in answers)
         votes: Counter[int] = Counter()
         scores: dict[int, float] = {}
         for a in answers:
             if a.target_id is not None:
                 votes[a.target_id] += 1
                 scores[a.target_id] = scores.get(a.target_id, 0.0) + a.score
-        t["ours_vote"] = self._clock() - t0 - t["sam_global"]
+        t["ours_vote"] = t.get("ours_vote", 0.0) + self._clock() - t0
         empty = np.zeros(n, bool)
         if not votes:
             t["total"] = self._clock() - t_all
@@ -379,6 +373,50 @@ class QueryEngine:
             asdict(cfg),
             verify_answers=verify,
         )
+
+    def _ask_global(
+        self,
+        query: str,
+        cand: RenderedViews,
+        pos: list[int],
+        grounder: Grounder,
+        segmenter: BoxSegmenter,
+        t: dict[str, float],
+        key: str,
+        t0: float,
+        stage: Callable[[str], None],
+    ) -> tuple[list[LMSegResult], Cameras]:
+        """LMSeg on the candidate views at ``pos`` (timings ``ours_{key}_views``, ``mllm_{key}``,
+        ``sam_{key}``; ``t0``: when this stage's own work began)."""
+        gcams = cand.cameras[pos]
+        gimgs = [cand.images[p] for p in pos]
+        gids = [cand.id_maps[p] for p in pos]
+        oracle_before = t.get("oracle_gt", 0.0)
+        sim_views = self._sim_views(RenderedViews(gcams, gimgs, gids, [cand.source[p] for p in pos]), t)
+        t[f"ours_{key}_views"] = self._clock() - t0 - (t.get("oracle_gt", 0.0) - oracle_before)
+        stage(f"{key} grounding (MLLM)")
+        groundings, wall = ground_views(
+            grounder, gimgs, query, views=sim_views, concurrency=self.cfg.concurrency
+        )
+        t[f"mllm_{key}"] = wall
+        stage(f"{key} masks")
+        t0 = self._clock()
+        answers = [
+            finish_lmseg(gcams.names[i], gimgs[i], gids[i], groundings[i], segmenter, sim_view=sim_views[i])
+            for i in range(len(gimgs))
+        ]
+        t[f"sam_{key}"] = sum(a.timings.get("sam", 0.0) for a in answers)
+        t["ours_vote"] = t.get("ours_vote", 0.0) + self._clock() - t0 - t[f"sam_{key}"]
+        return answers, gcams
+
+    def _fallback_positions(self, cand: RenderedViews, asked: list[int]) -> list[int]:
+        """Up to ``fallback_views`` candidate positions not in ``asked``, the next by distinct ids."""
+        cfg = self.cfg
+        if cfg.topk_ids:
+            order = top_by_distinct_ids(cand.id_maps, len(cand.images), min_pixels=cfg.min_id_pixels)
+        else:
+            order = list(range(len(cand.images)))
+        return [p for p in order if p not in set(asked)][: cfg.fallback_views]
 
     def _closeups_around(self, mask3d: np.ndarray, source: list[int], n: int) -> Cameras | None:
         """``n`` close-ups (from the ``source`` training cameras) of the Gaussians in ``mask3d``: aimed at
@@ -561,8 +599,18 @@ class QueryEngine:
         def forward() -> torch.Tensor:
             return fr.render(torch.sigmoid(logit)[:, None])[..., 0]
 
+        # L1 to the local 2D masks; background pixels in a band of refine_ignore_px around each mask
+        # do not count: a mask a pixel too tight (as SAM's and the simulated segmenter's can be) would
+        # otherwise switch off the object's edge Gaussians, while a mask a pixel too wide cannot switch
+        # on the confidently-background Gaussians there (they are frozen), so errors would only erode
+        care = torch.ones_like(target)
+        if cfg.refine_ignore_px > 0:
+            r_px = cfg.refine_ignore_px
+            grown = torch.nn.functional.max_pool2d(target[:, None], 2 * r_px + 1, 1, r_px)[:, 0]
+            care = 1.0 - (grown - target)  # (C, ch, cw): 0 on the band, 1 elsewhere
+        norm = care.sum().clamp_min(1.0)
         for _ in range(cfg.steps):
-            loss = (forward() - target).abs().mean()
+            loss = (care * (forward() - target).abs()).sum() / norm
             opt.zero_grad(set_to_none=True)
             loss.backward()
             logit.grad.index_fill_(0, frozen_idx, 0.0)

@@ -56,7 +56,9 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "random-views": {"view_sampling": "random"},
     "kmeans-no-topk": {"topk_ids": False},
     "no-verify": {"verify_margin": 0},
-    "refine-all": {"refine_confidence": 1.0},
+    "no-band": {"refine_ignore_px": 0},
+    "no-fallback": {"fallback_views": 0},
+    "refine-all": {"refine_confidence": 1.0, "refine_ignore_px": 0},
 }
 """Named single-switch ablations of the full method (the paper's Table 4), as QueryConfig overrides."""
 
@@ -66,7 +68,9 @@ ABLATION_TITLES: dict[str, str] = {
     "random-views": "random views instead of K-means",
     "kmeans-no-topk": "K-means w/o top-K ids",
     "no-verify": "w/o verification of close votes (realm addition)",
-    "refine-all": "refine every visible Gaussian (the paper's refinement)",
+    "no-band": "L1 on every pixel, no band around the masks (realm addition)",
+    "no-fallback": "no fallback views when no global view grounds (realm addition)",
+    "refine-all": "the paper's refinement (every visible Gaussian, every pixel)",
 }
 """Row titles of the named ablations in the report."""
 
@@ -109,6 +113,8 @@ class AccuracyConfig:
         "random-views",
         "kmeans-no-topk",
         "no-verify",
+        "no-fallback",
+        "no-band",
         "refine-all",
     )
     """Named single-switch ablations (see ``realm.bench.ABLATIONS``)."""
@@ -116,8 +122,10 @@ class AccuracyConfig:
     """Ablation values of QueryConfig.n_cluster (K-means clusters; empty: no sweep)."""
     n_global_sweep: tuple[int, ...] = (1, 4)
     """Ablation values of QueryConfig.n_global (global views voted over; empty: no sweep)."""
-    steps_sweep: tuple[int, ...] = (0, 10)
-    """Ablation values of QueryConfig.steps (local refinement steps; empty: no sweep)."""
+    steps_sweep: tuple[int, ...] = (10, 25)
+    """Ablation values of QueryConfig.steps (local refinement steps; empty: no sweep). Adam moves a mask
+    logit by about ``refine_lr`` per step from +-``init_logit``, so with the defaults (0.1, 2.0) fewer
+    than about 20 steps cannot flip any Gaussian: 10 steps give the coarse mask."""
     kinds: tuple[Literal["explicit", "implicit"], ...] = ("explicit", "implicit")
     """Query kinds run (the scenes' prompts.json holds both)."""
     queries_per_kind: int = 1

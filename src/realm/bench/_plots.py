@@ -9,14 +9,21 @@ from realm._util import atomic_path
 
 STAGES: tuple[str, ...] = (
     "ours_global_views",
+    "ours_fallback_views",
+    "ours_verify_views",
     "ours_vote",
+    "ours_verify_vote",
     "ours_coarse",
     "ours_local_views",
     "ours_local_filter",
     "ours_refine",
     "mllm_global",
+    "mllm_fallback",
+    "mllm_verify",
     "mllm_local",
     "sam_global",
+    "sam_fallback",
+    "sam_verify",
     "sam_local",
     "oracle_gt",
 )
