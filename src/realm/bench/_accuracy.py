@@ -161,8 +161,10 @@ def environment_info(device: torch.device, backend: str) -> dict[str, Any]:
         pass
     try:
         version = metadata.version("realm-gs")
-    except metadata.PackageNotFoundError:
-        version = "unknown"
+    except metadata.PackageNotFoundError:  # imported from a source tree (PYTHONPATH), not installed
+        import realm
+
+        version = realm.__version__
     # REALM_GIT_COMMIT names the commit of a copy that has no .git (e.g. a checkout copied to a GPU box)
     commit = os.environ.get("REALM_GIT_COMMIT") or None
     try:

@@ -94,15 +94,17 @@ def plot_stage_times(
     import matplotlib
 
     titles = list(bars)
-    fig = _figure(7.6, 1.2 + 0.42 * max(len(titles), 1))
+    present = [s for s in STAGES if any(float(bars[t].get(s, 0.0)) > 0 for t in titles)]
+    # tall enough for the bars and for the legend (one entry per stage present)
+    fig = _figure(7.6, 1.2 + max(0.42 * max(len(titles), 1), 0.17 * len(present)))
     ax = fig.add_subplot(1, 1, 1)
     cmap = matplotlib.colormaps["tab20"]
     left = [0.0] * len(titles)
     ys = list(range(len(titles)))[::-1]
     for s_i, stage in enumerate(STAGES):
-        widths = [float(bars[t].get(stage, 0.0)) for t in titles]
-        if not any(w > 0 for w in widths):
+        if stage not in present:
             continue
+        widths = [float(bars[t].get(stage, 0.0)) for t in titles]
         hatch = {"ours": "", "mllm": "//", "sam": "..", "oracle": "xx"}[stage.split("_")[0]]
         ax.barh(
             ys, widths, left=left, color=cmap(s_i % 20), hatch=hatch, edgecolor="white", lw=0.5, label=stage
