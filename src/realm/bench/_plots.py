@@ -95,9 +95,12 @@ def plot_stage_times(
 
     titles = list(bars)
     present = [s for s in STAGES if any(float(bars[t].get(s, 0.0)) > 0 for t in titles)]
-    # tall enough for the bars and for the legend (one entry per stage present)
-    fig = _figure(7.6, 1.2 + max(0.42 * max(len(titles), 1), 0.17 * len(present)))
-    ax = fig.add_subplot(1, 1, 1)
+    # the legend goes below the bars, four entries a row
+    legend_rows = -(-len(present) // 4)
+    bars_h, legend_h = 1.3 + 0.36 * max(len(titles), 1), 0.3 + 0.2 * legend_rows
+    fig = _figure(10.0, bars_h + legend_h)
+    grid = fig.add_gridspec(2, 1, height_ratios=[bars_h, legend_h])
+    ax, lax = fig.add_subplot(grid[0]), fig.add_subplot(grid[1])
     cmap = matplotlib.colormaps["tab20"]
     left = [0.0] * len(titles)
     ys = list(range(len(titles)))[::-1]
@@ -114,5 +117,6 @@ def plot_stage_times(
     ax.set_xlabel("seconds per query (mean)")
     ax.set_title(title + "\n(mllm_* / sam_* are the SIMULATED models' time)", fontsize=9)
     ax.grid(True, axis="x", alpha=0.3)
-    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    lax.axis("off")
+    lax.legend(*ax.get_legend_handles_labels(), fontsize=7, loc="center", ncol=4, frameon=False)
     return _save(fig, Path(path))
