@@ -65,7 +65,14 @@ def eval_cmd(
         )
     kinds = ("explicit", "implicit") if kind == "all" else (kind,)
     with con.status("evaluating") as st:
-        run = evaluate(s, ds, kinds=kinds, on_query=lambda k, n, q: st.update(f"query {k + 1}/{n}: {q}"))
+
+        def on_query(k: int, n: int, q: str) -> None:
+            if con.is_terminal:
+                st.update(f"query {k + 1}/{n}: {q}")
+            else:  # a log file or pipe sees no spinner: one line per query instead
+                con.print(f"query {k + 1}/{n}: {q}", highlight=False, markup=False)
+
+        run = evaluate(s, ds, kinds=kinds, on_query=on_query)
     write_eval(
         run,
         out,
