@@ -66,7 +66,8 @@ def test_query_writes_mask_ply_overlays_and_result(world, capsys):
         assert set(a) >= {"view", "found", "box_xyxy", "label", "rationale", "id", "score"}
     t = r["timings_s"]
     assert t["ours_total"] > 0 and t["mllm_total"] >= 0
-    assert abs(t["total"] - t["ours_total"] - t["mllm_total"] - t["sam_total"] - t.get("oracle_gt", 0)) < 1e-6
+    # result.json rounds each timing to 0.1 ms
+    assert abs(t["total"] - t["ours_total"] - t["mllm_total"] - t["sam_total"] - t.get("oracle_gt", 0)) < 5e-4
     assert r["models"]["simulated"] is True
 
 
