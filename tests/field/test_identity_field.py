@@ -152,6 +152,26 @@ def test_training_is_deterministic_and_resumable(world, tmp_path):
     torch.testing.assert_close(c.features, a.features)
 
 
+def test_training_is_bitwise_reproducible_on_several_threads(world):
+    """Two trainings with the same seed give the same field when torch uses two CPU threads (the
+    neighbour regulariser's gather must not accumulate its gradient in a thread-dependent order)."""
+    scene, _, train, _, _, _, masks, weights = world
+    ids, k, _ = compact_ids(masks[:4])
+    cfg = TrainConfig(steps=12, seed=5, reg_every=1, reg_samples=8192)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        runs = [
+            train_field(scene, train[[0, 1, 2, 3]], ids, k, cfg=cfg, progress=False, weights=weights[:4])
+            for _ in range(3)
+        ]
+    finally:
+        torch.set_num_threads(threads)
+    for r in runs[1:]:
+        assert torch.equal(r.features, runs[0].features)
+        assert torch.equal(r.weight, runs[0].weight)
+
+
 def test_metrics_by_hand():
     p = np.array([[1, 1, 0], [2, 2, 0]])
     g = np.array([[1, 1, 1], [2, 0, 0]])

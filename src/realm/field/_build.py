@@ -125,13 +125,14 @@ def build_field(
     t0 = time.perf_counter()
     weights = None
     train_on_weights = train.renderer == "weights" or (train.renderer == "auto" and dev.type != "cuda")
-    # sparse blend weights need the reference rasteriser: cheap on the CPU at training resolution, too
-    # slow for 500k+ Gaussians x 150 views on CUDA, where association gets the same per-mask weight
-    # masses from one gsplat backward pass per view and training renders every step
+    # sparse blend weights: from the reference rasteriser on the CPU (cheap at training resolution),
+    # from gsplat's per-pixel lists on CUDA ('weights' there is opt-in: exact and reproducible run to
+    # run, but it holds every view's weights in GPU memory; 'auto' on CUDA gets the per-mask weight
+    # masses from one gsplat backward pass per view and blends features with gsplat every step)
     if train_on_weights:
-        from realm.render._weights import blend_weights
+        from realm.render._weights import view_blend_weights
 
-        weights = blend_weights(scene, small)
+        weights = view_blend_weights(scene, small, backend=backend)
         log(f"blend weights of {len(small)} views: {sum(w.nnz for w in weights) / 1e6:.1f}M non-zeros")
     t["weights"] = time.perf_counter() - t0
 

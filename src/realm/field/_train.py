@@ -81,9 +81,9 @@ def train_field(
     mode = cfg.renderer if cfg.renderer != "auto" else ("frozen" if dev.type == "cuda" else "weights")
     rasters: dict[int, Any] = {}  # 'frozen': per view, rasterisation set up once (geometry is frozen)
     if mode == "weights" and weights is None:
-        from realm.render._weights import blend_weights
+        from realm.render._weights import view_blend_weights
 
-        weights = blend_weights(scene, cams)
+        weights = view_blend_weights(scene, cams, backend=backend)
     if not usable:
         raise ValueError("no view has any labelled pixel")
 
@@ -174,8 +174,13 @@ def train_field(
             loss = loss / len(pick)
             if cfg.reg_weight > 0 and knn.shape[1] > 0 and step % cfg.reg_every == 0:
                 s = torch.randint(n, (min(cfg.reg_samples, n),), generator=gen).to(dev)
-                logp = F.log_softmax(classifier(features[s]), -1)  # (S, K)
-                logq = F.log_softmax(classifier(features[knn[s]]), -1)  # (S, k, K)
+                # index_select, not features[idx]: advanced indexing's backward (index_put_ with
+                # accumulate) sums duplicate indices in a thread-dependent order on the CPU, so two
+                # runs would differ; index_select's (index_add_) does not
+                nb = knn[s]  # (S, k)
+                logp = F.log_softmax(classifier(features.index_select(0, s)), -1)  # (S, K)
+                f_nb = features.index_select(0, nb.reshape(-1)).reshape(*nb.shape, -1)  # (S, k, D)
+                logq = F.log_softmax(classifier(f_nb), -1)  # (S, k, K)
                 kl = (logp.exp()[:, None] * (logp[:, None] - logq)).sum(-1)  # (S, k)
                 if far is not None:
                     kl = kl.masked_fill(far[s], 0.0)
