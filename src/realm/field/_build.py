@@ -126,9 +126,9 @@ def build_field(
     weights = None
     train_on_weights = train.renderer == "weights" or (train.renderer == "auto" and dev.type != "cuda")
     # sparse blend weights: from the reference rasteriser on the CPU (cheap at training resolution),
-    # from gsplat's per-pixel lists on CUDA ('weights' there is opt-in: exact and reproducible run to
-    # run, but it holds every view's weights in GPU memory; 'auto' on CUDA gets the per-mask weight
-    # masses from one gsplat backward pass per view and blends features with gsplat every step)
+    # from gsplat's per-pixel lists on CUDA ('weights' there is opt-in: it holds every view's weights in
+    # GPU memory; 'auto' on CUDA gets the per-mask weight masses from one gsplat backward pass per view
+    # and blends features with gsplat every step)
     if train_on_weights:
         from realm.render._weights import view_blend_weights
 

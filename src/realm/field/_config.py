@@ -73,9 +73,10 @@ class TrainConfig:
     """'weights': precompute each view's sparse blend weights once, then every step is a sparse matrix
     product (exact, far faster on the CPU); 'frozen': per view, set rasterisation up once and then only
     blend the features each step (gsplat's rasteriser on CUDA); 'render': rasterise every step.
-    'auto': weights on the CPU, frozen on CUDA. On CUDA 'weights' (from gsplat's per-pixel lists) gives
-    the same field on every run (gsplat's backward pass accumulates with atomic adds, so 'frozen' and
-    'render' differ slightly run to run) at the cost of every view's weights in GPU memory."""
+    'auto': weights on the CPU, frozen on CUDA. On CUDA 'weights' takes the weights from gsplat's
+    per-pixel lists and holds every view's weights in GPU memory. On the CPU a build is bitwise
+    reproducible; on CUDA 'frozen' is not (gsplat's backward pass accumulates with atomic adds), and
+    'weights' there is not verified to be (CUDA's index_add_ is atomic too)."""
     feature_dim: int = 16
     """Dimension of each Gaussian's identity feature."""
     steps: int = 1500

@@ -238,8 +238,7 @@ def view_blend_weights(
 ) -> list[BlendWeights]:
     """Blend weights of every camera, one :class:`BlendWeights` (H, W) per view: from gsplat's per-pixel
     lists on CUDA (:func:`blend_weights_gsplat`, fast), else from the reference rasteriser
-    (:func:`blend_weights`). Either way a render is then a sparse product, which (unlike gsplat's
-    backward pass with its atomic adds) gives the same numbers on every run."""
+    (:func:`blend_weights`). Either way a render is then a sparse product (forward and backward)."""
     from realm.render._api import resolve_backend
 
     geo = scene.detached()
