@@ -74,9 +74,11 @@ class TrainConfig:
     product (exact, far faster on the CPU); 'frozen': per view, set rasterisation up once and then only
     blend the features each step (gsplat's rasteriser on CUDA); 'render': rasterise every step.
     'auto': weights on the CPU, frozen on CUDA. On CUDA 'weights' takes the weights from gsplat's
-    per-pixel lists and holds every view's weights in GPU memory. On the CPU a build is bitwise
-    reproducible; on CUDA 'frozen' is not (gsplat's backward pass accumulates with atomic adds), and
-    'weights' there is not verified to be (CUDA's index_add_ is atomic too)."""
+    per-pixel lists and holds every view's weights in GPU memory (11.4 GB against 0.4 GB for 'frozen' on
+    a 44k-Gaussian, 120-view scene, no faster). On the CPU a build is bitwise reproducible; on CUDA
+    neither 'frozen' nor 'weights' is (measured on an H100: two builds differ by up to 0.005-0.007 in
+    features, with the same held-out IoU to four digits; atomic adds in gsplat, index_add_, sparse
+    products)."""
     feature_dim: int = 16
     """Dimension of each Gaussian's identity feature."""
     steps: int = 1500
