@@ -38,6 +38,15 @@ class RenderedViews:
     source: list[int]
     """Index of each view in the training cameras (-1 for synthesised close-ups)."""
 
+    def subset(self, pos: list[int]) -> RenderedViews:
+        """The views at positions ``pos``."""
+        return RenderedViews(
+            self.cameras[pos],
+            [self.images[p] for p in pos],
+            [self.id_maps[p] for p in pos],
+            [self.source[p] for p in pos],
+        )
+
 
 @dataclass
 class QueryResult:
@@ -224,15 +233,18 @@ class QueryEngine:
         else:
             qseed = int(hashlib.sha256(f"{cfg.seed}:{query}".encode()).hexdigest()[:8], 16)
             pos = [int(np.random.default_rng(qseed).integers(len(cand.images)))]
-        answers, gcams = self._ask_global(query, cand, pos, grounder, segmenter, t, "global", t0, stage)
+        asked = cand.subset(pos)
+        answers, t_ids = self._lmseg_views(query, asked, grounder, segmenter, t, "global", t0, stage)
+        gcams = asked.cameras
         if not any(a.target_id is not None for a in answers) and cfg.use_global and cfg.fallback_views > 0:
             more = self._fallback_positions(cand, pos)
             if more:
-                extra, fcams = self._ask_global(
-                    query, cand, more, grounder, segmenter, t, "fallback", self._clock(), stage
+                fb = cand.subset(more)
+                extra, t_fb = self._lmseg_views(
+                    query, fb, grounder, segmenter, t, "fallback", self._clock(), stage
                 )
-                answers += extra
-                gcams = Cameras.concat([gcams, fcams])
+                answers, t_ids = answers + extra, t_ids + t_fb
+                gcams = Cameras.concat([gcams, fb.cameras])
         t0 = self._clock()
         votes: Counter[int] = Counter()
         scores: dict[int, float] = {}
@@ -240,7 +252,7 @@ class QueryEngine:
             if a.target_id is not None:
                 votes[a.target_id] += 1
                 scores[a.target_id] = scores.get(a.target_id, 0.0) + a.score
-        t["ours_vote"] = t.get("ours_vote", 0.0) + self._clock() - t0
+        t["ours_vote"] = t_ids + self._clock() - t0
         empty = np.zeros(n, bool)
         if not votes:
             t["total"] = self._clock() - t_all
@@ -310,26 +322,8 @@ class QueryEngine:
         if cfg.local_scale != 1.0:
             lcams = lcams.scaled(cfg.local_scale)
         local = self.render_views(lcams, src_idx + [-1] * (len(lcams) - len(src_idx)))
-        before = t.get("oracle_gt", 0.0)
-        lsim = self._sim_views(local, t)
-        t["ours_local_views"] = self._clock() - t0 - (t["oracle_gt"] - before if "oracle_gt" in t else 0.0)
-        stage("local grounding (MLLM)")
-        lground, wall = ground_views(grounder, local.images, query, views=lsim, concurrency=cfg.concurrency)
-        t["mllm_local"] = wall
-        stage("local masks")
+        lanswers, t_ids = self._lmseg_views(query, local, grounder, segmenter, t, "local", t0, stage)
         t0 = self._clock()
-        lanswers = [
-            finish_lmseg(
-                local.cameras.names[i],
-                local.images[i],
-                local.id_maps[i],
-                lground[i],
-                segmenter,
-                sim_view=lsim[i],
-            )
-            for i in range(len(local.images))
-        ]
-        t["sam_local"] = sum(a.timings.get("sam", 0.0) for a in lanswers)
         keep = []
         for i, a in enumerate(lanswers):
             if a.mask is None:
@@ -339,7 +333,7 @@ class QueryEngine:
             union = float((a.mask | region).sum()) or 1.0
             if a.target_id == target or inter / union >= cfg.min_local_iou:
                 keep.append(i)
-        t["ours_local_filter"] = self._clock() - t0 - t["sam_local"]
+        t["ours_local_filter"] = t_ids + self._clock() - t0
 
         stage("refinement")
         t0 = self._clock()
@@ -374,40 +368,39 @@ class QueryEngine:
             verify_answers=verify,
         )
 
-    def _ask_global(
+    def _lmseg_views(
         self,
         query: str,
-        cand: RenderedViews,
-        pos: list[int],
+        rv: RenderedViews,
         grounder: Grounder,
         segmenter: BoxSegmenter,
         t: dict[str, float],
         key: str,
         t0: float,
-        stage: Callable[[str], None],
-    ) -> tuple[list[LMSegResult], Cameras]:
-        """LMSeg on the candidate views at ``pos`` (timings ``ours_{key}_views``, ``mllm_{key}``,
-        ``sam_{key}``; ``t0``: when this stage's own work began)."""
-        gcams = cand.cameras[pos]
-        gimgs = [cand.images[p] for p in pos]
-        gids = [cand.id_maps[p] for p in pos]
-        oracle_before = t.get("oracle_gt", 0.0)
-        sim_views = self._sim_views(RenderedViews(gcams, gimgs, gids, [cand.source[p] for p in pos]), t)
-        t[f"ours_{key}_views"] = self._clock() - t0 - (t.get("oracle_gt", 0.0) - oracle_before)
+        stage: Callable[[str], None] = lambda s: None,
+    ) -> tuple[list[LMSegResult], float]:
+        """LMSeg on the rendered views ``rv``: grounding in parallel, then the segmenter and the id
+        intersection per view. Sets the timings ``ours_{key}_views`` (since ``t0``, ground-truth oracle
+        excluded), ``mllm_{key}`` and ``sam_{key}``; returns the answers and the seconds of our own work
+        after the grounder (the id intersections), which the caller books with its vote or filter."""
+        before = t.get("oracle_gt", 0.0)
+        sims = self._sim_views(rv, t)
+        t[f"ours_{key}_views"] = self._clock() - t0 - (t.get("oracle_gt", 0.0) - before)
         stage(f"{key} grounding (MLLM)")
         groundings, wall = ground_views(
-            grounder, gimgs, query, views=sim_views, concurrency=self.cfg.concurrency
+            grounder, rv.images, query, views=sims, concurrency=self.cfg.concurrency
         )
         t[f"mllm_{key}"] = wall
         stage(f"{key} masks")
-        t0 = self._clock()
+        t1 = self._clock()
         answers = [
-            finish_lmseg(gcams.names[i], gimgs[i], gids[i], groundings[i], segmenter, sim_view=sim_views[i])
-            for i in range(len(gimgs))
+            finish_lmseg(
+                rv.cameras.names[i], rv.images[i], rv.id_maps[i], groundings[i], segmenter, sim_view=sims[i]
+            )
+            for i in range(len(rv.images))
         ]
         t[f"sam_{key}"] = sum(a.timings.get("sam", 0.0) for a in answers)
-        t["ours_vote"] = t.get("ours_vote", 0.0) + self._clock() - t0 - t[f"sam_{key}"]
-        return answers, gcams
+        return answers, self._clock() - t1 - t[f"sam_{key}"]
 
     def _fallback_positions(self, cand: RenderedViews, asked: list[int]) -> list[int]:
         """Up to ``fallback_views`` candidate positions not in ``asked``, the next by distinct ids."""
@@ -416,7 +409,8 @@ class QueryEngine:
             order = top_by_distinct_ids(cand.id_maps, len(cand.images), min_pixels=cfg.min_id_pixels)
         else:
             order = list(range(len(cand.images)))
-        return [p for p in order if p not in set(asked)][: cfg.fallback_views]
+        skip = set(asked)
+        return [p for p in order if p not in skip][: cfg.fallback_views]
 
     def _closeups_around(self, mask3d: np.ndarray, source: list[int], n: int) -> Cameras | None:
         """``n`` close-ups (from the ``source`` training cameras) of the Gaussians in ``mask3d``: aimed at
@@ -471,26 +465,15 @@ class QueryEngine:
         if cfg.local_scale != 1.0:
             vc = vc.scaled(cfg.local_scale)
         rv = self.render_views(vc, [-1] * len(vc))
-        before = t.get("oracle_gt", 0.0)
-        sims = self._sim_views(rv, t)
-        t["ours_verify_views"] = self._clock() - t0 - (t.get("oracle_gt", 0.0) - before)
-        ground, wall = ground_views(grounder, rv.images, query, views=sims, concurrency=cfg.concurrency)
-        t["mllm_verify"] = wall
+        answers, t_ids = self._lmseg_views(query, rv, grounder, segmenter, t, "verify", t0)
         t0 = self._clock()
-        answers = [
-            finish_lmseg(
-                rv.cameras.names[i], rv.images[i], rv.id_maps[i], ground[i], segmenter, sim_view=sims[i]
-            )
-            for i in range(len(rv.images))
-        ]
-        t["sam_verify"] = sum(a.timings.get("sam", 0.0) for a in answers)
         # verification decides among the candidates: an id a close-up's mask names that no global view
         # voted for is more likely the field's reading of an unfamiliar viewpoint than a new target
         for a in answers:
             if a.target_id in ranked:
                 votes[a.target_id] += 1
                 scores[a.target_id] = scores.get(a.target_id, 0.0) + a.score
-        t["ours_verify_vote"] = self._clock() - t0 - t["sam_verify"]
+        t["ours_verify_vote"] = t_ids + self._clock() - t0
         return answers
 
     @staticmethod
