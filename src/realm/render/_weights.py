@@ -247,6 +247,7 @@ def view_blend_weights(
     return blend_weights(geo, cameras, min_weight=min_weight)
 
 
+@torch.no_grad()
 def blend_weights_gsplat(
     scene: GaussianScene,
     cameras: Cameras,
