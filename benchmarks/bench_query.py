@@ -266,12 +266,15 @@ def run_device(args: argparse.Namespace, dev: torch.device, sizes: dict[str, Any
         _sync(dev)
         wall = time.perf_counter() - t
         tm = dict(res.timings)
-        assert len(oracle.calls) <= 3, oracle.calls  # global, verification (close votes), local
-        tm["sim_oracle_global"] = oracle.calls[0] if oracle.calls else 0.0
-        if len(oracle.calls) > 1:
-            tm["sim_oracle_local"] = oracle.calls[-1]
-        if len(oracle.calls) > 2:
-            tm["sim_oracle_verify"] = oracle.calls[1]
+        # one oracle call per LMSeg stage: global first, local last (when the query got there), and
+        # in between fallback views (nothing grounded) and verification close-ups (a close vote)
+        calls = list(oracle.calls)
+        assert len(calls) <= 4, calls
+        tm["sim_oracle_global"] = calls.pop(0) if calls else 0.0
+        if "ours_local_views" in tm and calls:
+            tm["sim_oracle_local"] = calls.pop()
+        if calls:
+            tm["sim_oracle_other"] = sum(calls)
         tm["sim_oracle"] = sum(oracle.calls)
         # QueryEngine already keeps its oracle time ('oracle_gt') out of ours_total; this check is kept
         tm["ours_total_excl_oracle"] = tm["total"] - tm["mllm_total"] - tm["sam_total"] - tm["sim_oracle"]

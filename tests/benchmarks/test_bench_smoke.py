@@ -116,7 +116,7 @@ def test_bench_query_quick(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
             t["sim_oracle"], rel=0.5, abs=0.05
         )
         assert t["sim_oracle"] == pytest.approx(
-            t["sim_oracle_global"] + t.get("sim_oracle_local", 0.0) + t.get("sim_oracle_verify", 0.0)
+            t["sim_oracle_global"] + t.get("sim_oracle_local", 0.0) + t.get("sim_oracle_other", 0.0)
         )
     # the cold query pays for K-means and the candidate renders; a warm one only for its own views
     cold_g = r["cold"]["timings"]["ours_global_views"]  # the engine keeps oracle time out of ours_*

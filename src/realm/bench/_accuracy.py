@@ -641,6 +641,121 @@ def _run_in_workers(
     timings["workers"] = time.perf_counter() - t0
 
 
+def _run_in_process(
+    cfg: AccuracyConfig,
+    out: Path,
+    the_plan: Plan,
+    env: dict[str, Any],
+    bar: _Bar,
+    scenes: dict[str, SceneInfo],
+    per_run: dict[str, dict[str, SceneRun]],
+    reused: list[str],
+    timings: dict[str, float],
+    *,
+    device: str,
+    backend: str,
+) -> None:
+    """Prepare every scene of ``cfg`` and run (or reuse from OUT/runs/) each of its runs in this process,
+    filling ``scenes``, ``per_run``, ``reused`` and ``timings`` ('scenes', 'queries')."""
+    from realm.agent._session import open_session, read_ground_truth
+    from realm.eval._runner import evaluate
+    from realm.sim import make_simulated_grounder
+
+    t_scenes = bar.add("scenes", 2 * len(cfg.scenes))
+    t0 = time.perf_counter()
+    for k, name in enumerate(cfg.scenes):
+        scenes[name] = prepare_scene(
+            name,
+            cfg,
+            out,
+            device=device,
+            backend=backend,
+            log=bar.log,
+            on_step=lambda label, k=k: bar.update(t_scenes, description=label),
+        )
+        bar.update(t_scenes, completed=2 * (k + 1))
+    bar.update(t_scenes, description="scenes ready")
+    timings["scenes"] = time.perf_counter() - t0
+
+    datasets = {n: load_dataset(scenes[n], cfg, out) for n in cfg.scenes}
+    total = len(the_plan.runs) * sum(count_queries(ds, cfg.kinds) for ds in datasets.values())
+    t_q = bar.add("queries", total)
+    done = 0
+    t0 = time.perf_counter()
+    for name in cfg.scenes:
+        info = scenes[name]
+        ds = datasets[name]
+        instances = json.loads((Path(info.scene_dir) / "instances.json").read_text())
+        name_to_gt = {i["name"]: int(i["id"]) for i in instances}
+        f2gt = field_to_gt(info.field_dir, info.scene_dir)
+        covered = set(f2gt.values())
+        info.objects_without_field_id = sorted(
+            i["name"] for i in instances if i["kind"] == "object" and i["id"] not in covered
+        )
+        record = _field_record(Path(info.scene_dir), cfg)
+        session = None
+        grounders: dict[float, Any] = {}
+        for r_i, spec in enumerate(the_plan.runs):
+            tag = f"[{name} {r_i + 1}/{len(the_plan.runs)}] {spec.key}"
+            fp = run_fingerprint(cfg, spec, info, record, env.get("git_commit"))
+            path = _run_path(out, name, spec.key)
+            res = load_saved_run(path, fp) if cfg.reuse_runs else None
+            if res is not None:
+                per_run[spec.key][name] = res
+                reused.append(f"{name}:{spec.key}")
+                done += res.n_queries
+                bar.update(t_q, completed=done)
+                bar.log(f"{tag}: reusing {path} (same fingerprint)")
+                continue
+            if session is None:
+                session = open_session(
+                    info.scene_dir,
+                    info.field_dir,
+                    mllm=f"sim:p={spec.p},seed={cfg.seed}",
+                    sam=f"sim:seed={cfg.seed}",
+                    cfg=cfg.query,
+                    device=device,
+                    backend=backend,
+                )
+                if session.engine.oracle is None:  # pragma: no cover - the specs above are simulated
+                    raise ConfigError(f"{info.scene_dir}: the accuracy benchmark needs the simulated models")
+                session.engine.oracle = CachedOracle(session.engine.oracle, max_views=cfg.oracle_cache_views)
+                gt_instances, gt_prompts, _ = read_ground_truth(Path(info.scene_dir))
+            if spec.p not in grounders:
+                grounders[spec.p] = make_simulated_grounder(
+                    f"sim:p={spec.p},seed={cfg.seed}", instances=gt_instances, prompts=gt_prompts
+                )
+            # one engine per scene: candidate views (K-means, renders, id maps) are cached per
+            # view-choice configuration and shared by every run and error rate
+            session.engine.cfg = spec.query_config(cfg.query)
+            run_session = dataclasses.replace(session, grounder=grounders[spec.p])
+            base = done
+
+            def on_query(k: int, n: int, text: str, base=base, spec=spec, name=name) -> None:
+                bar.update(t_q, completed=base + k, description=f"{name} | {spec.key} | {text[:40]}")
+
+            ts = time.perf_counter()
+            ev = evaluate(run_session, ds, kinds=cfg.kinds, on_query=on_query)
+            res = score_run(
+                ev,
+                wall_s=time.perf_counter() - ts,
+                f2gt=f2gt,
+                name_to_gt=name_to_gt,
+                correct_iou=cfg.correct_iou,
+            )
+            write_json_atomic(path, {"fingerprint": fp, "result": asdict(res)})
+            per_run[spec.key][name] = res
+            done += res.n_queries
+            bar.update(t_q, completed=done)
+            bar.log(
+                f"{tag}: mIoU {100 * res.miou:.1f} mBIoU {100 * res.mbiou:.1f} (coarse "
+                f"{100 * res.coarse_miou:.1f}), right object {100 * res.right_object_rate:.0f}% of "
+                f"{res.n_queries} queries, {res.wall_s:.1f} s"
+            )
+    bar.update(t_q, description="queries done")
+    timings["queries"] = time.perf_counter() - t0
+
+
 def run_accuracy(
     cfg: AccuracyConfig,
     out: str | Path,
@@ -654,10 +769,6 @@ def run_accuracy(
     """Run the accuracy suite of ``cfg`` into ``out`` and (with ``write``) write results.json,
     report.md and the plots there. ``console``: a rich Console for progress and log lines (None: a new
     one when ``progress``, else silent)."""
-    from realm.agent._session import open_session, read_ground_truth
-    from realm.eval._runner import evaluate
-    from realm.sim import make_simulated_grounder
-
     if console is None and progress:
         from rich.console import Console
 
@@ -681,103 +792,9 @@ def run_accuracy(
                 cfg, out, n_workers, bar, scenes, per_run, reused, timings, device=device, backend=backend
             )
         else:
-            t_scenes = bar.add("scenes", 2 * len(cfg.scenes))
-            t0 = time.perf_counter()
-            for k, name in enumerate(cfg.scenes):
-                scenes[name] = prepare_scene(
-                    name,
-                    cfg,
-                    out,
-                    device=device,
-                    backend=backend,
-                    log=bar.log,
-                    on_step=lambda label, k=k: bar.update(t_scenes, description=label),
-                )
-                bar.update(t_scenes, completed=2 * (k + 1))
-            bar.update(t_scenes, description="scenes ready")
-            timings["scenes"] = time.perf_counter() - t0
-
-            datasets = {n: load_dataset(scenes[n], cfg, out) for n in cfg.scenes}
-            total = len(the_plan.runs) * sum(count_queries(ds, cfg.kinds) for ds in datasets.values())
-            t_q = bar.add("queries", total)
-            done = 0
-            t0 = time.perf_counter()
-            for name in cfg.scenes:
-                info = scenes[name]
-                ds = datasets[name]
-                instances = json.loads((Path(info.scene_dir) / "instances.json").read_text())
-                name_to_gt = {i["name"]: int(i["id"]) for i in instances}
-                f2gt = field_to_gt(info.field_dir, info.scene_dir)
-                covered = set(f2gt.values())
-                info.objects_without_field_id = sorted(
-                    i["name"] for i in instances if i["kind"] == "object" and i["id"] not in covered
-                )
-                record = _field_record(Path(info.scene_dir), cfg)
-                session = None
-                grounders: dict[float, Any] = {}
-                for r_i, spec in enumerate(the_plan.runs):
-                    tag = f"[{name} {r_i + 1}/{len(the_plan.runs)}] {spec.key}"
-                    fp = run_fingerprint(cfg, spec, info, record, env.get("git_commit"))
-                    path = _run_path(out, name, spec.key)
-                    res = load_saved_run(path, fp) if cfg.reuse_runs else None
-                    if res is not None:
-                        per_run[spec.key][name] = res
-                        reused.append(f"{name}:{spec.key}")
-                        done += res.n_queries
-                        bar.update(t_q, completed=done)
-                        bar.log(f"{tag}: reusing {path} (same fingerprint)")
-                        continue
-                    if session is None:
-                        session = open_session(
-                            info.scene_dir,
-                            info.field_dir,
-                            mllm=f"sim:p={spec.p},seed={cfg.seed}",
-                            sam=f"sim:seed={cfg.seed}",
-                            cfg=cfg.query,
-                            device=device,
-                            backend=backend,
-                        )
-                        if session.engine.oracle is None:  # pragma: no cover - the specs above are simulated
-                            raise ConfigError(
-                                f"{info.scene_dir}: the accuracy benchmark needs the simulated models"
-                            )
-                        session.engine.oracle = CachedOracle(
-                            session.engine.oracle, max_views=cfg.oracle_cache_views
-                        )
-                        gt_instances, gt_prompts, _ = read_ground_truth(Path(info.scene_dir))
-                    if spec.p not in grounders:
-                        grounders[spec.p] = make_simulated_grounder(
-                            f"sim:p={spec.p},seed={cfg.seed}", instances=gt_instances, prompts=gt_prompts
-                        )
-                    # one engine per scene: candidate views (K-means, renders, id maps) are cached per
-                    # view-choice configuration and shared by every run and error rate
-                    session.engine.cfg = spec.query_config(cfg.query)
-                    run_session = dataclasses.replace(session, grounder=grounders[spec.p])
-                    base = done
-
-                    def on_query(k: int, n: int, text: str, base=base, spec=spec, name=name) -> None:
-                        bar.update(t_q, completed=base + k, description=f"{name} | {spec.key} | {text[:40]}")
-
-                    ts = time.perf_counter()
-                    ev = evaluate(run_session, ds, kinds=cfg.kinds, on_query=on_query)
-                    res = score_run(
-                        ev,
-                        wall_s=time.perf_counter() - ts,
-                        f2gt=f2gt,
-                        name_to_gt=name_to_gt,
-                        correct_iou=cfg.correct_iou,
-                    )
-                    write_json_atomic(path, {"fingerprint": fp, "result": asdict(res)})
-                    per_run[spec.key][name] = res
-                    done += res.n_queries
-                    bar.update(t_q, completed=done)
-                    bar.log(
-                        f"{tag}: mIoU {100 * res.miou:.1f} mBIoU {100 * res.mbiou:.1f} (coarse "
-                        f"{100 * res.coarse_miou:.1f}), right object {100 * res.right_object_rate:.0f}% of "
-                        f"{res.n_queries} queries, {res.wall_s:.1f} s"
-                    )
-            bar.update(t_q, description="queries done")
-            timings["queries"] = time.perf_counter() - t0
+            _run_in_process(
+                cfg, out, the_plan, env, bar, scenes, per_run, reused, timings, device=device, backend=backend
+            )
     timings["total"] = time.perf_counter() - t_all
     runs = {spec.key: combine(spec, per_run[spec.key]) for spec in the_plan.runs}
     result = AccuracyResult(
