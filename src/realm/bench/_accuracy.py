@@ -578,6 +578,18 @@ class _Bar:
             self.console.print(msg, highlight=False, markup=False)
 
 
+@dataclass
+class _Tally:
+    """What running the scenes fills in, in this process or collected from worker processes."""
+
+    scenes: dict[str, SceneInfo]
+    per_run: dict[str, dict[str, SceneRun]]
+    """Run key -> scene -> that scene's result."""
+    reused: list[str] = field(default_factory=list)
+    """'scene:run key' of the runs loaded from OUT/runs/."""
+    timings: dict[str, float] = field(default_factory=dict)
+
+
 def _scene_worker(cfg: AccuracyConfig, name: str, out: str, device: str, backend: str, threads: int):
     """One worker process of ``AccuracyConfig.jobs``: scene ``name``'s share of the suite (no report)."""
     torch.set_num_threads(threads)
@@ -596,17 +608,14 @@ def _run_in_workers(
     out: Path,
     n_workers: int,
     bar: _Bar,
-    scenes: dict[str, SceneInfo],
-    per_run: dict[str, dict[str, SceneRun]],
-    reused: list[str],
-    timings: dict[str, float],
+    tally: _Tally,
     *,
     device: str,
     backend: str,
 ) -> None:
     """Run each scene in its own process (``n_workers`` at once, spawned so CUDA works in each) and
-    collect their results into ``scenes``, ``per_run``, ``reused`` and ``timings`` (the workers' scene
-    and query times are summed; 'workers' is the wall time of the parallel phase)."""
+    collect their results into ``tally`` (the workers' scene and query times are summed; 'workers' is
+    the wall time of the parallel phase)."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -617,6 +626,7 @@ def _run_in_workers(
     )
     t0 = time.perf_counter()
     results = {}
+    scenes, per_run, reused, timings = tally.scenes, tally.per_run, tally.reused, tally.timings
     pool = ProcessPoolExecutor(n_workers, mp_context=multiprocessing.get_context("spawn"))
     try:
         futures = {
@@ -647,19 +657,18 @@ def _run_in_process(
     the_plan: Plan,
     env: dict[str, Any],
     bar: _Bar,
-    scenes: dict[str, SceneInfo],
-    per_run: dict[str, dict[str, SceneRun]],
-    reused: list[str],
-    timings: dict[str, float],
+    tally: _Tally,
     *,
     device: str,
     backend: str,
 ) -> None:
     """Prepare every scene of ``cfg`` and run (or reuse from OUT/runs/) each of its runs in this process,
-    filling ``scenes``, ``per_run``, ``reused`` and ``timings`` ('scenes', 'queries')."""
+    filling ``tally`` (timings 'scenes' and 'queries')."""
     from realm.agent._session import open_session, read_ground_truth
     from realm.eval._runner import evaluate
     from realm.sim import make_simulated_grounder
+
+    scenes, per_run, reused, timings = tally.scenes, tally.per_run, tally.reused, tally.timings
 
     t_scenes = bar.add("scenes", 2 * len(cfg.scenes))
     t0 = time.perf_counter()
@@ -779,26 +788,20 @@ def run_accuracy(
     t_all = time.perf_counter()
     the_plan = plan(cfg)
     env = environment_info(dev, backend)
-    scenes: dict[str, SceneInfo] = {}
-    per_run: dict[str, dict[str, SceneRun]] = {r.key: {} for r in the_plan.runs}
-    reused: list[str] = []
-    timings: dict[str, float] = {}
+    tally = _Tally({}, {r.key: {} for r in the_plan.runs})
     with _Bar(progress, console) as bar:
         bar.log(f"realm bench accuracy -> {out}")
         bar.log(SIMULATED_NOTE)
         n_workers = min(cfg.jobs, len(cfg.scenes))
         if n_workers > 1:
-            _run_in_workers(
-                cfg, out, n_workers, bar, scenes, per_run, reused, timings, device=device, backend=backend
-            )
+            _run_in_workers(cfg, out, n_workers, bar, tally, device=device, backend=backend)
         else:
-            _run_in_process(
-                cfg, out, the_plan, env, bar, scenes, per_run, reused, timings, device=device, backend=backend
-            )
+            _run_in_process(cfg, out, the_plan, env, bar, tally, device=device, backend=backend)
+    timings = tally.timings
     timings["total"] = time.perf_counter() - t_all
-    runs = {spec.key: combine(spec, per_run[spec.key]) for spec in the_plan.runs}
+    runs = {spec.key: combine(spec, tally.per_run[spec.key]) for spec in the_plan.runs}
     result = AccuracyResult(
-        cfg, the_plan, scenes, runs, env, {k: round(v, 3) for k, v in timings.items()}, reused
+        cfg, the_plan, tally.scenes, runs, env, {k: round(v, 3) for k, v in timings.items()}, tally.reused
     )
     if write:
         from realm.bench._report import write_report
