@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "eval": ("realm.cli._eval", "eval_cmd", "run and score every query of a dataset"),
     "bench": ("realm.cli._bench", "COMMANDS", "benchmark suites: accuracy"),
     "edit": ("realm.cli._edit", "COMMANDS", "edit the grounded object: remove, replace, style"),
+    "view": ("realm.cli._view", "view", "interactive web viewer: ask, see, pick, edit, save"),
 }
 
 

@@ -1,0 +1,65 @@
+"""The viewer's only contact with the query agent: open it once, run a sentence, summarise the answer."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Answer:
+    """A query's answer as the panel shows it."""
+
+    query: str
+    found: bool
+    mask3d: np.ndarray
+    """(N,) bool Gaussians of the answer (all False when not found)."""
+    target_id: int | None
+    label: str
+    """The grounder's label of the object (from the view that agreed with the vote)."""
+    explanation: str
+    """The grounder's rationale in that view."""
+    votes: dict[int, int]
+    """Per-id votes of the views."""
+    message: str
+    """Why nothing was found (empty when found)."""
+    seconds: float
+    simulated: bool
+    """True when the 2D models are simulated evaluation tools."""
+
+
+def open_agent(path: str | Path, field: str | Path, **specs: Any):
+    """Open the scene, the identity field and the 2D models named by ``specs`` (mllm, model, sam,
+    api_key_env, device, backend) for queries."""
+    from realm.agent._session import open_session
+
+    return open_session(path, field, **specs)
+
+
+def ask(agent, query: str, on_stage: Callable[[str], None] | None = None) -> Answer:
+    """Run ``query`` through the global-to-local agent opened by :func:`open_agent`."""
+    t0 = time.perf_counter()
+    r = agent.engine.run(query, agent.grounder, agent.segmenter, on_stage=on_stage)
+    label = explanation = ""
+    agreeing = [a for a in r.global_answers + r.local_answers if r.found and a.target_id == r.target_id]
+    for a in agreeing or r.global_answers:
+        if a.grounding.label or a.grounding.explanation:
+            label, explanation = a.grounding.label or "", a.grounding.explanation or ""
+            break
+    return Answer(
+        query=query,
+        found=bool(r.found),
+        mask3d=np.asarray(r.mask3d, bool),
+        target_id=r.target_id,
+        label=label,
+        explanation=explanation,
+        votes={int(k): int(v) for k, v in r.votes.items()},
+        message=r.message,
+        seconds=time.perf_counter() - t0,
+        simulated=bool(agent.simulated),
+    )

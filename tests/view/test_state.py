@@ -1,0 +1,145 @@
+"""The viewer's GUI-free layer: the selection state machine, previewed edits, saving, and the render
+callback's camera conversion (no browser)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from realm.errors import ConfigError
+from realm.scene import Cameras, GaussianScene, read_ply
+from realm.scene._cameras import look_at
+from realm.view import ViewerState, camera_from_view, render_frame
+from realm.view._render import AdaptiveResolution, RenderConfig, frame_size, view_of_camera
+
+
+def _scene(n_per: int = 60, seed: int = 0) -> GaussianScene:
+    """Three coloured blobs (segments 1, 2, 3) along x, in front of a camera at y = -3."""
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.tensor([[-0.8, 0.0, 0.0], [0.0, 0.0, 0.0], [0.8, 0.0, 0.0]])
+    means = torch.cat([c + 0.12 * torch.randn(n_per, 3, generator=g) for c in centres])
+    n = len(means)
+    sh = torch.zeros(n, 4, 3)
+    sh[:, 0] = torch.randn(n, 3, generator=g)
+    return GaussianScene(
+        means=means,
+        quats=torch.randn(n, 4, generator=g),
+        log_scales=torch.full((n, 3), float(np.log(0.06))),
+        opacity_logits=torch.full((n,), 4.0),
+        sh=sh,
+        attributes={"instance_id": torch.arange(1, 4).repeat_interleave(n_per).int()},
+    )
+
+
+def _camera(w: int = 64, h: int = 48) -> Cameras:
+    return Cameras(
+        world_to_cam=look_at(np.array([0.0, -3.0, 0.0]), np.zeros(3))[None],
+        fx=60.0, fy=60.0, cx=w / 2, cy=h / 2, width=w, height=h,
+    )  # fmt: skip
+
+
+@pytest.fixture
+def state():
+    s = _scene()
+    return ViewerState(s, s.attributes["instance_id"].long())
+
+
+def test_click_selects_shift_click_adds_second_click_removes(state):
+    seg = state.segments
+    state.click(2)
+    assert torch.equal(state.selection, seg == 2)
+    state.click(3, add=True)
+    assert torch.equal(state.selection, (seg == 2) | (seg == 3))
+    assert state.selected_segments() == [2, 3]
+    state.click(2)  # a second click on a selected segment removes it
+    assert torch.equal(state.selection, seg == 3)
+    state.click(1)  # a plain click replaces
+    assert torch.equal(state.selection, seg == 1)
+    v = state.version
+    state.click(0, add=True)  # shift-click on nothing keeps the selection
+    assert torch.equal(state.selection, seg == 1) and state.version == v
+    state.click(0)  # a plain click on nothing clears it
+    assert not state.selection.any() and state.version > v
+
+
+def test_preview_changes_nothing_until_save_and_keeps_untouched_gaussians_bit_identical(state, tmp_path):
+    orig = state.original
+    before = {k: getattr(orig, k).clone() for k in ("means", "sh", "opacity_logits")}
+    with pytest.raises(ConfigError, match="nothing is selected"):
+        state.preview_remove()
+    state.click(2)
+    state.preview_remove()
+    state.click(3)
+    state.preview_recolour((1.0, 0.0, 0.0))
+    scene, sel, segs = state.display()
+    assert len(scene) == len(orig) - 60 and int(sel.sum()) == 60 and not (segs == 2).any()
+    for k, t in before.items():  # the original scene is not modified by previews
+        assert torch.equal(getattr(orig, k), t)
+    state.click(2)  # segment 2 is gone in the preview: removing it again is an error, not a crash
+    with pytest.raises(ConfigError, match="already removed"):
+        state.preview_remove()
+    assert len(state.edits) == 2
+    outputs = state.save(tmp_path / "edit", cameras=_camera(), views=1, resolution=32)
+    edited = read_ply(outputs.ply)
+    keep = (state.segments != 2).numpy()
+    seg1 = (state.segments[state.segments != 2] == 1).numpy()
+    for k in ("means", "sh", "opacity_logits", "quats", "log_scales"):
+        a, b = getattr(edited, k).numpy(), getattr(orig, k).numpy()[keep]
+        assert np.array_equal(a[seg1], b[seg1]), k  # untouched rows bit-identical, in order
+    assert not np.array_equal(edited.sh.numpy()[~seg1], orig.sh.numpy()[keep][~seg1])  # recoloured
+    rec = json.loads(outputs.record.read_text())
+    assert rec["operation"] == "remove+style" and rec["removed_count"] == 60 and rec["modified_count"] == 60
+    assert len(rec["steps"]) == 2
+    state.undo()
+    assert len(state.edits) == 1 and len(state.display()[0]) == len(orig) - 60
+    state.discard()
+    assert state.preview is None and len(state.display()[0]) == len(orig)
+    with pytest.raises(ConfigError, match="no edit to save"):
+        state.save(tmp_path / "again", cameras=None)
+
+
+def test_style_text_and_export_selection(state, tmp_path):
+    state.click(1)
+    with pytest.raises(ConfigError, match="names no known colour"):
+        state.preview_style("make it fancy")
+    assert state.edits == []  # a failed preview leaves the state as it was
+    state.preview_style("make it gold")
+    assert state.preview.record["steps"][0]["spec"]["words"] == ["gold"]
+    path = state.export_selection(tmp_path / "sel.ply")
+    part = read_ply(path)
+    assert torch.equal(part.means, state.original.means[state.segments == 1])
+
+
+def test_camera_round_trip_and_render_modes():
+    cam = _camera()
+    wxyz, pos, fov, aspect = view_of_camera(cam, 0)
+    back = camera_from_view(wxyz, pos, fov, 64, 48)
+    assert np.allclose(back.world_to_cam, cam.world_to_cam, atol=1e-9)
+    assert np.allclose([back.fy[0], back.cx[0], back.cy[0]], [60.0, 32.0, 24.0]) and aspect == 64 / 48
+    s = _scene()
+    seg = s.attributes["instance_id"].long()
+    sel = seg == 2
+    plain = render_frame(s, cam, mode="rgb").image
+    tinted = render_frame(s, cam, mode="selection", selection=sel).image
+    ids = render_frame(s, cam, mode="identity", segments=seg).ids
+    assert plain.shape == (48, 64, 3) and ids.shape == (48, 64)
+    changed = np.abs(tinted.astype(int) - plain.astype(int)).sum(-1) > 30
+    assert changed.any() and (ids[changed] == 2).mean() > 0.95  # the tint lies on segment 2 only
+    assert (ids[ids > 0] != 2).any()
+    depth = render_frame(s, cam, mode="depth").image
+    assert depth.std() > 0
+
+
+def test_adaptive_resolution_meets_the_budget():
+    cfg = RenderConfig(max_side=640, min_side=64, frame_budget_s=0.1)
+    a = AdaptiveResolution(cfg)
+    for _ in range(30):  # a renderer whose time grows with pixels: 1e-6 s per pixel
+        side = a.moving_side(640)
+        w, h = frame_size(4 / 3, side)
+        a.update(side, w * h * 1e-6)
+    w, h = frame_size(4 / 3, a.moving_side(640))
+    assert 0.08 < w * h * 1e-6 < 0.12
+    assert frame_size(0.5, 100) == (50, 100)
