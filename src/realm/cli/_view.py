@@ -8,6 +8,7 @@ from typing import Annotated
 
 import tyro
 
+from realm.agent._config import QueryConfig
 from realm.view._render import RenderConfig
 
 
@@ -24,6 +25,7 @@ def view(
     host: str = "127.0.0.1",
     out: Path = Path("view_out"),
     render: RenderConfig = RenderConfig(),
+    cfg: QueryConfig = QueryConfig(),
     device: str = "auto",
     backend: str = "auto",
 ) -> int:
@@ -42,6 +44,7 @@ def view(
         host: interface to bind; 127.0.0.1 keeps the viewer on this machine.
         out: folder for saved edits and exported selections (never the scene folder).
         render: how frames are drawn.
+        cfg: the query agent's options.
         device: torch device (auto, cpu, cuda).
         backend: render backend (auto, torch, gsplat).
     """
@@ -61,6 +64,7 @@ def view(
         sam=sam,
         api_key_env=api_key_env,
         cfg=ViewerConfig(host=host, port=port, out=out, render=render),
+        query_cfg=cfg,
         device=device,
         backend=backend,
     )

@@ -65,8 +65,8 @@ class ClientRenderer(threading.Thread):
         self.stopped = threading.Event()
         self.last_camera_update = 0.0
         self.last_frame: Frame | None = None
-        self.log: list[tuple[float, int, bool]] = []
-        """(time.monotonic() when sent, longest side, moving) per frame sent, last 256."""
+        self.log: list[tuple[float, int, bool, int]] = []
+        """(time.monotonic() when sent, longest side, moving, state version) per frame sent, last 256."""
         self._drawn: tuple | None = None
         client.camera.on_update(lambda _cam: self.poke(camera=True))
 
@@ -109,7 +109,7 @@ class ClientRenderer(threading.Thread):
             if moving:
                 self.adaptive.update(side, frame.seconds)
             self.last_frame, self._drawn = frame, key
-            self.log = [*self.log[-255:], (time.monotonic(), side, moving)]
+            self.log = [*self.log[-255:], (time.monotonic(), side, moving, key[2])]
 
 
 class Viewer:
@@ -121,6 +121,7 @@ class Viewer:
         mllm: grounder spec for queries (sim[:...], http(s)://..., qwen:DIR); None: no queries.
         model, sam, api_key_env: as for ``realm query``.
         cfg: server options.
+        query_cfg: the agent's :class:`realm.agent.QueryConfig` (None: its defaults).
         device, backend: torch device and render backend.
     """
 
@@ -134,6 +135,7 @@ class Viewer:
         sam: str | None = None,
         api_key_env: str = "OPENAI_API_KEY",
         cfg: ViewerConfig = ViewerConfig(),
+        query_cfg: Any = None,
         device: str = "auto",
         backend: str = "auto",
     ):
@@ -181,6 +183,8 @@ class Viewer:
                 path=path, field=field, mllm=mllm, model=model, sam=sam, api_key_env=api_key_env,
                 device=str(self.device), backend=backend,
             )  # fmt: skip
+            if query_cfg is not None:
+                self.agent_specs["cfg"] = query_cfg
         self._agent: Any = None
         self._agent_lock = threading.Lock()
         self.renderers: dict[int, ClientRenderer] = {}

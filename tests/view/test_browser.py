@@ -1,0 +1,236 @@
+"""``realm view`` in a real browser: headless Chromium (Debian's ``chromium`` package) driven by
+Playwright's Python API, against a viewer serving a small synthetic scene.
+
+The 2D models are SIMULATED (realm.sim, docs/SIMULATED_MODELS.md): evaluation tools reading the
+scene's ground truth; at p = 0 the grounder names the queried object whenever it is visible. The
+identity field is read from the ground-truth ids too (one-hot features), so the test trains nothing.
+Screenshots go to ``$REALM_TEST_ARTIFACTS/view`` when that is set, else to the test's tmp folder.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+CHROMIUM = os.environ.get("REALM_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+VIEWPORT = {"width": 1000, "height": 600}
+
+pytest.importorskip("viser")
+sync_api = pytest.importorskip("playwright.sync_api")
+if shutil.which(CHROMIUM) is None and not Path(CHROMIUM).is_file():
+    pytest.skip(f"no Chromium at {CHROMIUM} (apt-get install chromium)", allow_module_level=True)
+
+
+def _ground_truth_field(scene_dir: Path, out: Path) -> Path:
+    from realm.field import IdentityField
+
+    gt = torch.from_numpy(np.load(scene_dir / "gaussian_ids.npy").astype(np.int64))
+    k = int(gt.max())
+    feats = torch.nn.functional.one_hot(gt - 1, k).float()
+    IdentityField(feats, 8.0 * torch.eye(k), torch.zeros(k), provenance={"source": "ground truth"}).save(out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def artifacts(tmp_path_factory) -> Path:
+    root = os.environ.get("REALM_TEST_ARTIFACTS")
+    out = Path(root) / "view" if root else tmp_path_factory.mktemp("view_artifacts")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    from realm.sim import SynthConfig, generate_scene, write_scene
+
+    root = tmp_path_factory.mktemp("view")
+    scene = root / "scene"
+    cfg = SynthConfig.preset("small", seed=1, num_objects=4, num_train_views=8, num_test_views=1)
+    write_scene(generate_scene(cfg), scene, device="cpu", render_backend="torch", progress=False)
+    field = _ground_truth_field(scene, root / "field")
+    return root, scene, field
+
+
+@pytest.fixture(scope="module")
+def session(world):
+    from realm.agent import QueryConfig
+    from realm.view import RenderConfig, Viewer, ViewerConfig
+
+    root, scene, field = world
+    qcfg = QueryConfig(
+        n_cluster=8, n_global=3, fallback_views=3, use_local=False, steps=5, render_max_side=128
+    )
+    v = Viewer(
+        scene,
+        field=field,
+        mllm="sim:p=0",
+        cfg=ViewerConfig(port=0, out=root / "out", render=RenderConfig(max_side=320)),
+        query_cfg=qcfg,
+        device="cpu",
+        backend="torch",
+    )
+    v.warm_up()
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport=VIEWPORT)
+        page.goto(v.url)
+        yield v, page, scene
+        browser.close()
+    v.close()
+
+
+def _renderer(v, timeout: float = 60.0):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if v.renderers:
+            return next(iter(v.renderers.values()))
+        time.sleep(0.05)
+    raise AssertionError("no browser tab connected")
+
+
+def _wait_still(r, *, after: float, version: int | None = None, timeout: float = 60.0) -> float:
+    """Wait for a full-size frame sent after ``after`` (and of state ``version``); its send time."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        for t, _side, moving, ver in reversed(r.log):
+            if t > after and not moving and (version is None or ver >= version):
+                time.sleep(0.4)  # let the browser decode and draw it
+                return t
+        time.sleep(0.02)
+    raise AssertionError(f"no still frame within {timeout} s (log {r.log[-3:]})")
+
+
+def _shot(page, path: Path) -> np.ndarray:
+    from PIL import Image
+
+    png = page.screenshot(path=str(path))
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(np.int16)
+
+
+def _gt_map(v, scene_dir: Path, frame, size: tuple[int, int]) -> np.ndarray:
+    """Ground-truth instance id per screenshot pixel, for the camera the frame was drawn from."""
+    from realm._util import resize_nearest
+    from realm.render import render_id_map
+
+    gt = torch.from_numpy(np.load(scene_dir / "gaussian_ids.npy").astype(np.int64))
+    ids = render_id_map(v.scene, frame.camera, gt, background=0, backend="torch")[0].numpy()
+    return resize_nearest(ids, size[0], size[1])
+
+
+def _panel_left(page) -> int:
+    box = page.get_by_role("button", name="ground").bounding_box()
+    return int(box["x"]) - 24
+
+
+def test_query_click_and_remove_preview_in_the_browser(session, artifacts):
+    from scipy.ndimage import binary_dilation, binary_erosion, distance_transform_edt
+
+    v, page, scene_dir = session
+    r = _renderer(v)
+    t_first = _wait_still(r, after=0.0)
+    page.wait_for_selector("canvas")
+    for btn in page.locator(".mantine-Notification-closeButton").all():  # "software WebGL" notice
+        btn.click()
+    page.get_by_role("checkbox").first.uncheck(force=True)  # hide the frustums: compare pixels only
+    page.get_by_role("button", name="go to view").click()  # already there: the same frame stays
+    time.sleep(0.5)
+    before = _shot(page, artifacts / "01_first_frame.png")
+    h, w = before.shape[:2]
+    left = _panel_left(page)
+    assert before[:, :left].std() > 10, "the canvas is blank"
+    frame = r.last_frame
+    gt = _gt_map(v, scene_dir, frame, (w, h))
+
+    # still-frame latency after a camera stop (orbit drag with the mouse)
+    page.mouse.move(200, 300)
+    page.mouse.down()
+    for k in range(6):
+        page.mouse.move(200 + 6 * k, 300)
+        time.sleep(0.05)
+    page.mouse.up()
+    t_still = _wait_still(r, after=time.monotonic())
+    latency = t_still - r.last_camera_update
+    assert r.log[-1][1] == 320 and any(m for _t, _s, m, _v in r.log), r.log[-6:]
+    page.get_by_role("button", name="go to view").click()
+    t = _wait_still(r, after=t_still)
+
+    # the query: the object the simulated grounder will name, as visible as possible left of the panel
+    prompts = json.loads((scene_dir / "prompts.json").read_text())
+    inst = {i["name"]: i["id"] for i in json.loads((scene_dir / "instances.json").read_text())}
+    visible = {n: int((gt[:, :left] == inst[n]).sum()) for n in prompts}
+    target = max(visible, key=visible.get)
+    assert visible[target] > 200, visible
+    page.locator("xpath=//*[text()='query']/following::input[1]").fill(prompts[target]["explicit"][0])
+    t_click = time.perf_counter()
+    page.get_by_role("button", name="ground").click()
+    page.get_by_text("Votes per view").wait_for(timeout=120_000)
+    round_trip = time.perf_counter() - t_click
+    ans = v.gui.answer
+    assert ans.found and ans.target_id == inst[target] and ans.label
+    t = _wait_still(r, after=t, version=v.state.version)
+    answered = _shot(page, artifacts / "02_answered.png")
+    changed = np.abs(answered - before).sum(-1) > 60
+    changed[:, left:] = False
+    obj = gt == inst[target]
+    obj[:, left:] = False
+    near = binary_dilation(obj, iterations=4)
+    assert changed.sum() > 100
+    assert changed[near].sum() / changed.sum() > 0.9, "overlay pixels outside the answer's object"
+    core = binary_erosion(obj, iterations=3)
+    assert changed[core].mean() > 0.6, "the answer's object is not overlaid"
+
+    # click another object: it alone is selected
+    others = [n for n in prompts if n != target and visible[n] > 150]
+    assert others, visible
+    other = max(others, key=visible.get)
+    m = gt == inst[other]
+    m[:, left:] = False
+    d = distance_transform_edt(m)
+    y, x = np.unravel_index(int(d.argmax()), d.shape)
+    page.mouse.click(float(x), float(y))
+    t0 = time.monotonic()
+    while v.state.selected_segments() != [inst[other]] and time.monotonic() - t0 < 30:
+        time.sleep(0.05)
+    assert v.state.selected_segments() == [inst[other]]
+    gtg = torch.from_numpy(np.load(scene_dir / "gaussian_ids.npy").astype(np.int64))
+    assert torch.equal(v.state.selection, gtg == inst[other])
+    t = _wait_still(r, after=t, version=v.state.version)
+    selected = _shot(page, artifacts / "03_selected.png")
+
+    # removal preview: the object's pixels change, the rest of the picture does not
+    page.get_by_role("button", name="remove").click()
+    t0 = time.monotonic()
+    while not v.state.edits and time.monotonic() - t0 < 30:
+        time.sleep(0.05)
+    assert [e.op for e in v.state.edits] == ["remove"]
+    _wait_still(r, after=t, version=v.state.version)
+    removed = _shot(page, artifacts / "04_remove_preview.png")
+    diff = np.abs(removed - selected).sum(-1)
+    core = binary_erosion(m, iterations=3)
+    far = ~binary_dilation(m, iterations=12)
+    far[:, left:] = False
+    assert (diff[core] > 60).mean() > 0.8, "the removed object's pixels did not change"
+    assert np.median(diff[far]) < 20
+    assert not list(Path(scene_dir).glob("edit*")), "the viewer wrote into the scene folder"
+    print(
+        f"\nviewer timings: still frame {latency:.2f} s after the camera stopped; query round trip "
+        f"{round_trip:.2f} s (agent {ans.seconds:.2f} s)"
+    )
+    assert latency < 1.0
+    assert round_trip - ans.seconds < 1.5
