@@ -4,6 +4,7 @@ callback's camera conversion (no browser)."""
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -143,3 +144,45 @@ def test_adaptive_resolution_meets_the_budget():
     w, h = frame_size(4 / 3, a.moving_side(640))
     assert 0.08 < w * h * 1e-6 < 0.12
     assert frame_size(0.5, 100) == (50, 100)
+
+
+def test_cli_refuses_to_write_into_the_scene_folder(tmp_path, capsys):
+    pytest.importorskip("viser")
+    from realm.cli import main
+    from realm.scene import write_ply
+
+    write_ply(tmp_path / "scene" / "point_cloud.ply", _scene())
+    assert (
+        main(["view", str(tmp_path / "scene" / "point_cloud.ply"), "--out", str(tmp_path / "scene" / "o")])
+        == 1
+    )
+    err = capsys.readouterr().err
+    assert err.startswith("realm view: error:") and "never writes there" in err
+    assert not (tmp_path / "scene" / "o").exists()
+
+
+def test_viewer_without_field_cameras_or_mllm_reports_errors_in_the_panel(tmp_path):
+    pytest.importorskip("viser")
+    from realm.scene import write_ply
+    from realm.view import Viewer, ViewerConfig
+
+    write_ply(tmp_path / "scene" / "point_cloud.ply", _scene())
+    v = Viewer(
+        tmp_path / "scene" / "point_cloud.ply", cfg=ViewerConfig(port=0, out=tmp_path / "out"), device="cpu"
+    )
+    try:
+        assert v.url.startswith("http://127.0.0.1:") and len(v.cameras) == 0
+        v.gui.safe(lambda _ev: v.gui._state_call(v.state.preview_remove))(None)  # nothing selected
+        assert "error:" in v.gui.status_md.content and "nothing is selected" in v.gui.status_md.content
+        v.gui.start_query("the red blob")  # no --field/--mllm: said in the panel, the server lives on
+        t0 = time.monotonic()
+        while v.gui.query_busy.is_set() and time.monotonic() - t0 < 10:
+            time.sleep(0.02)
+        assert "query failed" in v.gui.answer_md.content and "--field" in v.gui.answer_md.content
+        assert v.pick(_camera(), (0.5, 0.5)) == 2  # the scene's instance ids: the middle blob
+        v.state.click(2)
+        v.gui._on_export(None)
+        assert read_ply(next((tmp_path / "out").glob("selection_*.ply"))).num_gaussians == 60
+    finally:
+        v.close()
+    assert not list((tmp_path / "scene").glob("edit*"))

@@ -169,4 +169,8 @@ def demo(
     ]
     (out / "README.md").write_text("\n".join(lines) + "\n")
     con.print(f"done in {timings['total']:.0f} s: see {out / 'README.md'}")
+    con.print(
+        f"explore it in a browser: realm view {scene_dir} --field {out / 'field'} --mllm sim:p={p},seed={seed} "
+        f"--out {out / 'view'}"
+    )
     return 0

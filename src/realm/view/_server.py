@@ -145,7 +145,7 @@ class Viewer:
         from realm.field import IdentityField
         from realm.scene import load_scene
 
-        loaded = load_scene(path)
+        loaded = load_scene(path, require_cameras=False)
         if loaded.gaussians is None:
             raise ConfigError(f"{path}: holds no 3DGS PLY to view")
         self.root = Path(loaded.root).resolve()
