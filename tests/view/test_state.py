@@ -186,3 +186,23 @@ def test_viewer_without_field_cameras_or_mllm_reports_errors_in_the_panel(tmp_pa
     finally:
         v.close()
     assert not list((tmp_path / "scene").glob("edit*"))
+
+
+def test_identity_mode_from_a_field_and_the_answer_panel_text():
+    from realm.field import IdentityField
+    from realm.view._gui import _answer_md
+    from realm.view._query import Answer
+
+    s = _scene()
+    seg = s.attributes["instance_id"].long()
+    field = IdentityField(torch.nn.functional.one_hot(seg - 1, 3).float(), 5.0 * torch.eye(3), torch.zeros(3))
+    cam = _camera()
+    by_field = render_frame(s, cam, mode="identity", field=field, field_features=field.features).ids
+    by_ids = render_frame(s, cam, mode="identity", segments=seg).ids
+    assert (by_field == by_ids).mean() > 0.97 and set(np.unique(by_field)) == {0, 1, 2, 3}
+    none = Answer("the blue whale", False, np.zeros(3, bool), None, "", "", {}, "no view shows it", 1.0, True)
+    assert _answer_md(none, 1.2).startswith("**Not found.** no view shows it")
+    yes = Answer("the mug", True, np.ones(3, bool), 7, "mug_1", "holds coffee", {7: 3, 2: 1}, "", 1.0, True)
+    text = _answer_md(yes, 1.2)
+    assert "**mug\\_1**: id 7, 3 Gaussians" in text and "holds coffee" in text and "id 7: 3, id 2: 1" in text
+    assert "Simulated" in text
