@@ -183,6 +183,12 @@ def test_viewer_without_field_cameras_or_mllm_reports_errors_in_the_panel(tmp_pa
         v.state.click(2)
         v.gui._on_export(None)
         assert read_ply(next((tmp_path / "out").glob("selection_*.ply"))).num_gaussians == 60
+        v.state.preview_remove()
+        v.gui._on_save(None)
+        rec = json.loads((tmp_path / "out" / "edit_001" / "edit.json").read_text())
+        assert rec["removed_count"] == 60 and rec["target"] == {"kind": "viewer selection"}
+        assert read_ply(tmp_path / "out" / "edit_001" / "edited.ply").num_gaussians == 120
+        assert "saved" in v.gui.status_md.content
     finally:
         v.close()
     assert not list((tmp_path / "scene").glob("edit*"))
