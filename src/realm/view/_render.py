@@ -55,6 +55,14 @@ class RenderConfig:
     """Background colour behind the Gaussians (sRGB in [0, 1])."""
     backend: str = "auto"
     """Render backend: auto (gsplat on CUDA, else torch), torch or gsplat."""
+    cpu_tile_size: int = 8
+    """Tile side of the PyTorch rasteriser (results do not depend on it); 8 draws viewer-sized frames
+    about 1.5x faster on a CPU than its default of 16. Ignored by gsplat."""
+
+    def raster(self):
+        from realm.render import RasterConfig
+
+        return RasterConfig(tile_size=self.cpu_tile_size)
 
 
 # ---------------------------------------------------------------------------------------------- cameras
@@ -137,13 +145,29 @@ def segment_map(
     from realm.render import render, render_id_map
 
     if field is not None and field_features is not None:
-        out = render(scene, camera, features=field_features, rgb=False, depth="none", backend=cfg.backend)
+        out = render(
+            scene,
+            camera,
+            features=field_features,
+            rgb=False,
+            depth="none",
+            backend=cfg.backend,
+            raster=cfg.raster(),
+        )
         ids = field.classify(out.features[0]).argmax(-1) + 1
         ids[out.alpha[0, ..., 0] < cfg.min_alpha] = 0
         return ids.cpu().numpy()
     if segments is None:
         return None
-    ids = render_id_map(scene, camera, segments, min_alpha=cfg.min_alpha, background=0, backend=cfg.backend)
+    ids = render_id_map(
+        scene,
+        camera,
+        segments,
+        min_alpha=cfg.min_alpha,
+        background=0,
+        backend=cfg.backend,
+        raster=cfg.raster(),
+    )
     return ids[0].clamp_min(0).cpu().numpy()
 
 
@@ -191,6 +215,7 @@ def render_frame(
         backgrounds=bg if mode != "depth" else None,
         depth="expected" if mode == "depth" else "none",
         backend=cfg.backend,
+        raster=cfg.raster(),
     )
     alpha = out.alpha[0, ..., 0]
     if mode == "depth":
