@@ -230,7 +230,7 @@ def render_frame(
         on = ((share > 0.5) & (alpha >= cfg.min_alpha)).to(rgb.dtype)[..., None] * cfg.selection_alpha
         col = torch.tensor(cfg.selection_rgb, device=dev, dtype=rgb.dtype)
         rgb = rgb * (1 - on) + col * on
-    img = (rgb.cpu().numpy() * 255 + 0.5).astype(np.uint8)
+    img = (rgb * 255 + 0.5).to(torch.uint8).cpu().numpy()  # quantised on the device: 1/4 of the copy
     return Frame(img, None, camera, time.perf_counter() - t0)
 
 
