@@ -180,6 +180,9 @@ def test_viewer_without_field_cameras_or_mllm_reports_errors_in_the_panel(tmp_pa
             time.sleep(0.02)
         assert "query failed" in v.gui.answer_md.content and "--field" in v.gui.answer_md.content
         assert v.pick(_camera(), (0.5, 0.5)) == 2  # the scene's instance ids: the middle blob
+        box = v.box_mask(_camera(), (0.45, 0.0), (0.55, 1.0))  # a box around the middle blob's centre
+        seg = v.state.segments
+        assert int(box.sum()) > 20 and bool((seg[box] == 2).all())
         v.state.click(2)
         v.gui._on_export(None)
         assert read_ply(next((tmp_path / "out").glob("selection_*.ply"))).num_gaussians == 60
