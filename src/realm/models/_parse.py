@@ -29,11 +29,11 @@ import math
 import re
 from collections import deque
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from realm.models._frames import WH, BoxFrame, frame_extent, from_model_frame, parse_frame
-from realm.models._types import Grounding
+from realm.models._types import GroundedBox, Grounding, MultiGrounding, box_iou_xyxy
 
 MAX_REPLY_CHARS = 20_000
 """Only this many characters of a reply (after any ``<think>`` block) are read."""
@@ -51,6 +51,8 @@ MAX_FIELD_CHARS = 500
 """label / category / explanation are cut to this length."""
 OUT_OF_FRAME_TOLERANCE = 0.02
 """Values beyond the frame's range by more than this fraction are flagged in ``extra["out_of_frame"]``."""
+DUPLICATE_BOX_IOU = 0.95
+"""A multi-target answer's box overlapping an earlier kept one by at least this IoU is a repeat: dropped."""
 
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _QNUM = rf"[\"']?\s*({_NUM})\s*[\"']?"
@@ -137,6 +139,34 @@ def parse_grounding(
         )
 
 
+def parse_multi_grounding(
+    text: Any, *, frame: BoxFrame | str, orig_wh: WH, input_wh: WH, min_side_px: float = 1.0
+) -> MultiGrounding:
+    """Parse a reply to the multi-target prompt into a :class:`MultiGrounding`. Never raises on ``text``.
+
+    Reads everything :func:`parse_grounding` reads, and keeps EVERY valid box instead of the best one:
+    all objects of a list / ``{"objects": [...]}`` answer (or of several JSON objects in prose), every
+    box token, several boxes under one key or in one InternVL ``<box>`` tag. ``{"objects": []}``, ``[]``,
+    a ``"found": false`` object (the single-object shape) or a not-found sentence are a clean absent
+    answer. Boxes are ordered most confident first when the model scored them (so the first box is
+    the one :func:`parse_grounding` picks), else in the model's order; repeats (IoU >=
+    :data:`DUPLICATE_BOX_IOU` with an earlier box) are dropped; invalid boxes beside valid ones are
+    reported in ``extra["rejected"]``. Arguments as for :func:`parse_grounding`.
+    """
+    frame = parse_frame(frame)
+    assert orig_wh[0] > 0 and orig_wh[1] > 0 and input_wh[0] > 0 and input_wh[1] > 0, (orig_wh, input_wh)
+    raw = text if isinstance(text, str) else ("" if text is None else _safe_str(text))
+    ctx = _Ctx(
+        frame, (int(orig_wh[0]), int(orig_wh[1])), (int(input_wh[0]), int(input_wh[1])), min_side_px, raw
+    )
+    try:
+        return _decide_multi(_read(ctx, multi=True), ctx)
+    except Exception as exc:  # the contract is "never raises": report instead
+        return MultiGrounding(
+            (), raw_text=raw, error=_one_line(f"parser failure: {type(exc).__name__}: {exc}")
+        )
+
+
 # ----------------------------------------------------------------------------------------------- top level
 
 
@@ -152,6 +182,8 @@ class _Pick:
     category: str = ""
     explanation: str = ""
     score: float | None = None
+    extra_values: list[list[float]] = field(default_factory=list)
+    """Further boxes given under the same key (multi-target answers only; single ones use ``values``)."""
 
 
 @dataclass
@@ -163,28 +195,54 @@ class _Ctx:
     raw: str
 
 
+@dataclass
+class _Reading:
+    """What a reply holds, before the single- or multi-target decision."""
+
+    picks: list[_Pick] = field(default_factory=list)
+    how: str = ""
+    empty: bool = False
+    """An explicit empty list of objects (``[]``, ``{"objects": []}``): a clean "none"."""
+    explanation: str = ""
+    """The answer's top-level explanation (multi-target answers)."""
+    none_text: str | None = None
+    """A prose not-found sentence."""
+    error: str | None = None
+
+
 def _parse(raw: str, frame: BoxFrame, orig_wh: WH, input_wh: WH, min_side_px: float) -> Grounding:
     ctx = _Ctx(frame, orig_wh, input_wh, min_side_px, raw)
-    text = _strip_think(raw).strip()[:MAX_REPLY_CHARS]
-    if not text:
-        return _fail(ctx, "empty reply")
+    r = _read(ctx, multi=False)
+    if r.error is not None:
+        return _fail(ctx, r.error)
+    if r.none_text is not None:
+        return Grounding(
+            found=False, box_xyxy=None, explanation=r.none_text, raw_text=raw, extra=_base_extra(ctx)
+        )
+    return _decide(r.picks, ctx, r.how)
 
-    for reader in (_from_tokens, _from_structured):
-        got = reader(text, ctx)
-        if got is not None:
-            return got
+
+def _read(ctx: _Ctx, *, multi: bool) -> _Reading:
+    text = _strip_think(ctx.raw).strip()[:MAX_REPLY_CHARS]
+    if not text:
+        return _Reading(error="empty reply")
+    got = _from_tokens(text, ctx)
+    if got is None:
+        got = _from_structured_multi(text, ctx) if multi else _from_structured(text, ctx)
+    if got is not None:
+        return got
     for regex, how in ((_KEY_BOX_RE, "key-regex"), (_POINT_PAIR_RE, "point-pair"), (_BARE_BOX_RE, "numbers")):
+        found = list(regex.finditer(text))[:MAX_OBJECTS] if multi and regex is _KEY_BOX_RE else []
         m = regex.search(text)
         if m is not None:
-            return _decide([_Pick(values=[float(g) for g in m.groups()], has_box=True)], ctx, how)
+            ms = found or [m]
+            return _Reading([_Pick(values=[float(g) for g in x.groups()], has_box=True) for x in ms], how)
 
     if _NOT_FOUND_RE.search(text):
-        return Grounding(
-            found=False, box_xyxy=None, explanation=_field(text), raw_text=raw, extra=_base_extra(ctx)
-        )
+        return _Reading(none_text=_field(text))
     if _REFUSAL_RE.search(text):
-        return _fail(ctx, f"model refused: {_one_line(text)[:120]}")
-    return _fail(ctx, "no box found in reply")
+        return _Reading(error=f"model refused: {_one_line(text)[:120]}")
+    return _Reading(error="no box found in reply")
 
 
 def _strip_think(text: str) -> str:
@@ -194,25 +252,80 @@ def _strip_think(text: str) -> str:
     return text.replace("<think>", "", 1) if text.lstrip().startswith("<think>") else text
 
 
-def _from_structured(text: str, ctx: _Ctx) -> Grounding | None:
-    """First decisive answer from the JSON-like parts of ``text`` (fences first), else None."""
+def _sources(text: str) -> list[str]:
+    """The texts JSON is looked for in, in order: code fences, the unescaped text, the text."""
     sources = [m.group(1) for m in _FENCE_RE.finditer(text)][:4] + [text]
     if '\\"' in text:  # JSON printed with escaped quotes: read the unescaped text first
         sources.insert(0, text.replace('\\"', '"'))
-    for src in sources:
-        for obj, how in _objects_in(src):
-            if isinstance(obj, str):  # double-encoded JSON
-                inner = next(iter(_objects_in(obj.strip())), None)
-                if inner is None:
-                    continue
-                obj, how = inner[0], f"{inner[1]}+double-encoded"
+    return sources
+
+
+def _decoded(src: str) -> Iterator[tuple[Any, str]]:
+    """:func:`_objects_in` with double-encoded JSON strings decoded."""
+    for obj, how in _objects_in(src):
+        if isinstance(obj, str):  # double-encoded JSON
+            inner = next(iter(_objects_in(obj.strip())), None)
+            if inner is None:
+                continue
+            obj, how = inner[0], f"{inner[1]}+double-encoded"
+        yield obj, how
+
+
+def _decisive(picks: list[_Pick]) -> bool:
+    return any(p.has_box or p.found is not None for p in picks)
+
+
+def _from_structured(text: str, ctx: _Ctx) -> _Reading | None:
+    """First decisive answer from the JSON-like parts of ``text`` (fences first), else None."""
+    for src in _sources(text):
+        for obj, how in _decoded(src):
             picks = _picks(obj, ctx.frame, 0)
-            if any(p.has_box or p.found is not None for p in picks):
-                return _decide(picks, ctx, how)
+            if _decisive(picks):
+                return _Reading(picks, how)
     return None
 
 
-def _from_tokens(text: str, ctx: _Ctx) -> Grounding | None:
+def _from_structured_multi(text: str, ctx: _Ctx) -> _Reading | None:
+    """Every decisive object of the first source that has one (or an explicit empty list), else None."""
+    for src in _sources(text):
+        got = _Reading()
+        for obj, how in _decoded(src):
+            picks = _picks(obj, ctx.frame, 0)
+            if _decisive(picks):
+                got.picks.extend(picks)
+            elif not _empty_container(obj, 0):
+                continue
+            else:
+                got.empty = True
+            got.how = got.how or how
+            got.explanation = got.explanation or _top_explanation(obj)
+            if len(got.picks) >= MAX_OBJECTS:
+                break
+        if got.picks or got.empty:
+            got.empty = not got.picks
+            return got
+    return None
+
+
+def _empty_container(obj: Any, depth: int) -> bool:
+    """``[]`` or an object whose objects list (``objects``, ``results``, ...) is empty."""
+    if isinstance(obj, list | tuple):
+        return len(obj) == 0
+    if isinstance(obj, dict) and depth <= 4:
+        return any(
+            _norm_key(k) in _CONTAINER_KEYS and isinstance(v, list | dict) and _empty_container(v, depth + 1)
+            for k, v in obj.items()
+        )
+    return False
+
+
+def _top_explanation(obj: Any) -> str:
+    if not isinstance(obj, dict):
+        return ""
+    return _field(_first({_norm_key(k): v for k, v in obj.items()}, _EXPLANATION_KEYS))
+
+
+def _from_tokens(text: str, ctx: _Ctx) -> _Reading | None:
     boxes = list(_TOKEN_BOX_RE.finditer(text))[:MAX_OBJECTS]
     if not boxes:
         return None
@@ -223,10 +336,12 @@ def _from_tokens(text: str, ctx: _Ctx) -> Grounding | None:
         p = _Pick(has_box=True, label=_field(refs[i] if i < len(refs) else (refs[0] if refs else "")))
         if len(nums) >= 4:
             p.values = [float(v) for v in nums[:4]]
+            if len(nums) % 4 == 0:  # InternVL writes several boxes in one tag: [[..], [..]]
+                p.extra_values = [[float(v) for v in nums[i : i + 4]] for i in range(4, len(nums), 4)]
         else:
             p.box_error = f"box token holds {len(nums)} numbers, expected 4"
         picks.append(p)
-    return _decide(picks, ctx, "box-tokens")
+    return _Reading(picks, "box-tokens")
 
 
 # ----------------------------------------------------------------------------------------- interpretation
@@ -276,6 +391,13 @@ def _pick_from_dict(d: dict, frame: BoxFrame) -> _Pick | None:
                 p.box_error = "the reply says found but gives no box"
         else:
             p.values, p.box_error = _box_values(value, frame)
+            if (
+                isinstance(value, list | tuple)
+                and len(value) >= 2
+                and all(isinstance(v, list | tuple) and _looks_like_box(v) for v in value)
+            ):
+                rest = [_box_values(v, frame)[0] for v in list(value)[1:MAX_OBJECTS]]
+                p.extra_values = [v for v in rest if v is not None]
         return p
     values, err = _corner_dict(d, frame)
     if values is not None or err is not None:
@@ -430,6 +552,58 @@ def _decide(picks: list[_Pick], ctx: _Ctx, how: str) -> Grounding:
         error=err,
         extra=extra,
     )
+
+
+def _decide_multi(r: _Reading, ctx: _Ctx) -> MultiGrounding:
+    """Keep every valid box of one answer (see :func:`parse_multi_grounding`)."""
+    extra = _base_extra(ctx)
+    if r.error is not None:
+        return MultiGrounding((), raw_text=ctx.raw, error=r.error, extra=extra)
+    if r.none_text is not None:
+        return MultiGrounding((), absent=True, explanation=r.none_text, raw_text=ctx.raw, extra=extra)
+    extra["format"] = r.how
+    if r.empty:
+        return MultiGrounding((), absent=True, explanation=r.explanation, raw_text=ctx.raw, extra=extra)
+    boxes: list[GroundedBox] = []
+    rejected: list[str] = []
+    ignored: list[list[float]] = []
+    for p in r.picks:
+        if p.values is None:
+            if p.box_error:
+                rejected.append(p.box_error)
+            continue
+        if p.found is False:
+            ignored.extend([p.values, *p.extra_values])
+            continue
+        for values in [p.values, *p.extra_values]:
+            box, err, flags = _validate(values, ctx)
+            if box is None:
+                rejected.append(err or "invalid box")
+                continue
+            extra_box = {**flags, "model_values": list(values)}
+            boxes.append(GroundedBox(box, p.label, p.category, p.explanation, p.score, extra_box))
+    # most confident first (stable: ties and unscored boxes keep the model's order)
+    boxes.sort(key=lambda b: (b.score is None, -(b.score or 0.0)))
+    kept: list[GroundedBox] = []
+    for b in boxes:
+        if all(box_iou_xyxy(b.box_xyxy, k.box_xyxy) < DUPLICATE_BOX_IOU for k in kept):
+            kept.append(b)
+    if len(kept) < len(boxes):
+        extra["duplicates"] = len(boxes) - len(kept)
+    if rejected:
+        extra["rejected"] = rejected
+    if ignored:
+        extra["ignored_box"] = ignored[0]
+    if kept:
+        return MultiGrounding(
+            tuple(kept[:MAX_OBJECTS]), explanation=r.explanation, raw_text=ctx.raw, extra=extra
+        )
+    not_found = next((p for p in r.picks if p.found is False), None)
+    if not_found is not None and not rejected:
+        why = r.explanation or not_found.explanation
+        return MultiGrounding((), absent=True, explanation=why, raw_text=ctx.raw, extra=extra)
+    error = rejected[0] if rejected else "no box found in reply"
+    return MultiGrounding((), explanation=r.explanation, raw_text=ctx.raw, error=error, extra=extra)
 
 
 def _validate(

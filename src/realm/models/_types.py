@@ -118,3 +118,132 @@ class InstanceMasks:
     """(H, W) int32 id map; 0 = no mask."""
     associated: bool = False
     """True when ids are already consistent across views (skip association)."""
+
+
+# ------------------------------------------------------------------------------------ several targets
+
+
+@dataclass(frozen=True)
+class GroundedBox:
+    """One box of a multi-target answer (XYXY original-image pixels, clipped to the image)."""
+
+    box_xyxy: BoxXYXY
+    """Box in original-image pixels, XYXY."""
+    label: str = ""
+    """Short name of the object (e.g. "red mug")."""
+    category: str = ""
+    """Category word (e.g. "mug")."""
+    explanation: str = ""
+    """The model's short rationale for this object."""
+    score: float | None = None
+    """The model's confidence when it gave one."""
+    extra: dict = field(default_factory=dict)
+    """Per-box details (``model_values``, ``clipped``, ``swapped``, ``out_of_frame``)."""
+
+
+@dataclass(frozen=True)
+class MultiGrounding:
+    """One grounder answer for one image and a query that may mean zero, one or several objects.
+
+    Exactly one of three states: ``boxes`` non-empty (the objects the model boxed, most confident
+    first when the model scored them, else in its order); ``absent`` (a clean "nothing here fits",
+    ``explanation`` saying why); or ``error`` set (the answer is unusable). A single-object
+    :class:`Grounding` maps to it with :meth:`from_grounding` and back with :meth:`first`.
+    """
+
+    boxes: tuple[GroundedBox, ...]
+    """The boxed objects (empty when absent or unusable)."""
+    absent: bool = False
+    """Whether the model says no visible object fits the query (a clean answer, not an error)."""
+    explanation: str = ""
+    """The answer's overall rationale (for an absent answer: why nothing fits)."""
+    raw_text: str = ""
+    """The reply exactly as received."""
+    error: str | None = None
+    """Why the answer is unusable (parse failure, timeout, server error), or None."""
+    latency_s: float = 0.0
+    """Wall-clock seconds spent obtaining this answer."""
+    extra: dict = field(default_factory=dict)
+    """Backend-specific details (frame, format, model name, rejected boxes, ...)."""
+
+    def __post_init__(self) -> None:
+        assert not (self.boxes and (self.absent or self.error is not None)), (self.absent, self.error)
+
+    @property
+    def found(self) -> bool:
+        """Whether at least one object was boxed."""
+        return bool(self.boxes)
+
+    def first(self) -> Grounding:
+        """The answer as a single-object :class:`Grounding` (its first box; not found when there is none)."""
+        if not self.boxes:
+            return Grounding(
+                found=False,
+                box_xyxy=None,
+                explanation=self.explanation,
+                raw_text=self.raw_text,
+                error=self.error,
+                latency_s=self.latency_s,
+                extra=dict(self.extra),
+            )
+        b = self.boxes[0]
+        return Grounding(
+            found=True,
+            box_xyxy=b.box_xyxy,
+            label=b.label,
+            category=b.category,
+            explanation=b.explanation or self.explanation,
+            raw_text=self.raw_text,
+            latency_s=self.latency_s,
+            extra={**self.extra, **b.extra, **({"score": b.score} if b.score is not None else {})},
+        )
+
+    @staticmethod
+    def from_grounding(g: Grounding) -> MultiGrounding:
+        """A single-object answer as a multi-target one (one box, or absent, or the same error)."""
+        if g.found and g.box_xyxy is not None:
+            box = GroundedBox(g.box_xyxy, g.label, g.category, g.explanation, g.extra.get("score"))
+            return MultiGrounding((box,), raw_text=g.raw_text, latency_s=g.latency_s, extra=dict(g.extra))
+        return MultiGrounding(
+            (),
+            absent=g.error is None,
+            explanation=g.explanation,
+            raw_text=g.raw_text,
+            error=g.error,
+            latency_s=g.latency_s,
+            extra=dict(g.extra),
+        )
+
+
+@runtime_checkable
+class MultiGrounder(Protocol):
+    """Anything that boxes every object a query means in an image (or says none is there)."""
+
+    name: str
+
+    def ground_multi(self, image: np.ndarray, query: str) -> MultiGrounding:
+        """image: (H, W, 3) uint8 RGB. Never raises for bad model output (returns ``error`` set)."""
+        ...
+
+
+async def aground_multi_many(
+    grounder: MultiGrounder, images: Sequence[np.ndarray], query: str, *, concurrency: int = 8
+) -> list[MultiGrounding]:
+    """:func:`aground_many` for multi-target answers (``aground_multi`` when the grounder has one)."""
+    sem = asyncio.Semaphore(max(1, concurrency))
+    native = getattr(grounder, "aground_multi", None)
+
+    async def one(img: np.ndarray) -> MultiGrounding:
+        async with sem:
+            if native is not None:
+                return await native(img, query)
+            return await asyncio.to_thread(grounder.ground_multi, img, query)
+
+    return list(await asyncio.gather(*(one(im) for im in images)))
+
+
+def ground_multi_many(
+    grounder: MultiGrounder, images: Sequence[np.ndarray], query: str, *, concurrency: int = 8
+) -> list[MultiGrounding]:
+    """Synchronous wrapper of :func:`aground_multi_many`."""
+    return asyncio.run(aground_multi_many(grounder, images, query, concurrency=concurrency))
