@@ -563,6 +563,10 @@ def _decide_multi(r: _Reading, ctx: _Ctx) -> MultiGrounding:
         return MultiGrounding((), absent=True, explanation=r.none_text, raw_text=ctx.raw, extra=extra)
     extra["format"] = r.how
     if r.empty:
+        if "truncated" in r.how:  # '{"objects": [' cut off: not a confident "none"
+            return MultiGrounding(
+                (), raw_text=ctx.raw, error="reply truncated before any object", extra=extra
+            )
         return MultiGrounding((), absent=True, explanation=r.explanation, raw_text=ctx.raw, extra=extra)
     boxes: list[GroundedBox] = []
     rejected: list[str] = []

@@ -11,13 +11,16 @@ Files (all in the scene folder, see docs/SYNTH.md):
 * ``test_mask/<image stem>/<object name>.png``: per test view, 0/255 uint8 mask ``gt_ids == id`` of
   every queryable object (kind "object") with at least ``min_mask_pixels`` pixels in that view.
 * ``prompts.json``: object name -> ``{"explicit": [...], "implicit": [...]}``.
+* ``queries.json`` (optional; scenes written before it have none): ``{"format_version": 1, "queries":
+  [{"text", "kind", "type", "targets", "category"}, ...]}``, queries about zero, one or several objects
+  (``realm.sim._prompts.make_set_queries``).
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -161,6 +164,8 @@ class GroundTruth:
     """object name -> {"explicit": [...], "implicit": [...]}"""
     config: dict[str, Any]
     """the generator's settings (``synth.json``)"""
+    set_queries: list[dict[str, Any]] = field(default_factory=list)
+    """queries about zero, one or several objects (``queries.json``; empty when the file is absent)"""
 
     @property
     def objects(self) -> list[Instance]:
@@ -218,4 +223,19 @@ def load_ground_truth(root: str | Path) -> GroundTruth:
         split={k: list(v) for k, v in split.items()},
         prompts=_json(root / "prompts.json"),
         config=_json(root / "synth.json") if (root / "synth.json").is_file() else {},
+        set_queries=_set_queries(root / "queries.json"),
     )
+
+
+def _set_queries(path: Path) -> list[dict[str, Any]]:
+    """The queries of ``queries.json`` ([] when absent); SceneFormatError when malformed."""
+    if not path.is_file():
+        return []
+    data = _json(path)
+    queries = data.get("queries") if isinstance(data, dict) else None
+    if not isinstance(queries, list) or not all(
+        isinstance(q, dict) and isinstance(q.get("text"), str) and isinstance(q.get("targets"), list)
+        for q in queries
+    ):
+        raise SceneFormatError(path, 'expected {"queries": [{"text": ..., "targets": [...]}, ...]}')
+    return queries

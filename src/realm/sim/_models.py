@@ -22,7 +22,7 @@ import numpy as np
 from scipy import ndimage
 
 from realm.errors import ConfigError, ModelError
-from realm.models._types import BoxMask, BoxXYXY, Grounding, box_iou_xyxy
+from realm.models._types import BoxMask, BoxXYXY, Grounding, MultiGrounding, box_iou_xyxy
 from realm.sim._masks import disc, seeded_rng
 
 NEEDS_GT_ERROR = "simulated model needs ground truth"
@@ -100,7 +100,9 @@ class SimGrounderConfig:
     malformed_rate: float = 0.03
     """Probability that the raw reply is malformed (truncated JSON or prose without a box)."""
     absent_answer_rate: float = 0.0
-    """Probability of boxing a distractor anyway when the target is not (or barely) visible."""
+    """Probability of boxing a distractor anyway when the target is not (or barely) visible; for a
+    multi-target query, when none of its targets is, which includes every query for an object absent
+    from the scene (e.g. 0.1: one absent query in ten still gets a box)."""
 
     def __post_init__(self) -> None:
         for name in ("malformed_rate", "absent_answer_rate", "min_visible_share"):
@@ -162,6 +164,34 @@ def format_reply(
     return json.dumps(obj)
 
 
+@dataclass(frozen=True)
+class _Visibility:
+    """Pixel areas of one view's ids and which are visible enough to be answered."""
+
+    flat: np.ndarray
+    """(H*W,) int64 ids (negative ids as 0)"""
+    area: np.ndarray
+    """(n,) float64 pixels per id"""
+    visible: np.ndarray
+    """(n,) bool; id 0 never"""
+    n: int
+    W: int
+    H: int
+
+
+def format_multi_reply(items: Sequence[tuple[Sequence[int], str, str, str]], explanation: str) -> str:
+    """The reply the multi-target prompt asks for (``realm.models._prompt.multi_grounding_system_prompt``),
+    frame "pixels": ``{"objects": [{"bbox_2d": [x1, y1, x2, y2], "label", "category", "explanation"}, ...],
+    "explanation": ...}``; items are (integer box, label, category, explanation)."""
+    from realm.models._prompt import box_key
+
+    objects = [
+        {box_key(FRAME): [int(v) for v in box], "label": label, "category": category, "explanation": why}
+        for box, label, category, why in items
+    ]
+    return json.dumps({"objects": objects, "explanation": explanation})
+
+
 def _malform(text: str, *, kind_u: float, cut_u: float) -> tuple[str, str]:
     """A malformed version of ``text``: truncated before its box is complete, or prose without a box.
 
@@ -196,6 +226,7 @@ class SimulatedGrounder:
         p: float = 0.3,
         seed: int = 0,
         cfg: SimGrounderConfig = SimGrounderConfig(),
+        set_queries: Sequence[Mapping[str, Any]] = (),
     ):
         _rate("p", p)
         self.p = float(p)
@@ -239,6 +270,21 @@ class SimulatedGrounder:
                 self._query[q] = ids[0]
         for obj_name in prompts:  # names as aliases, only where they do not clash with a prompt
             self._query.setdefault(normalize_query(obj_name), by_name[str(obj_name)][0])
+        self._sets: dict[str, tuple[int, ...]] = {}
+        for rec in set_queries:
+            text, names = rec.get("text"), rec.get("targets")
+            if not isinstance(text, str) or not normalize_query(text) or not isinstance(names, list | tuple):
+                raise ConfigError(f"set query {rec!r}: needs a 'text' and a 'targets' list of object names")
+            ids = []
+            for name in names:
+                hits = by_name.get(str(name), [])
+                if len(hits) != 1:
+                    raise ConfigError(f"set query {text!r}: target {name!r} matches {len(hits)} instances")
+                ids.append(hits[0])
+            q, key = normalize_query(text), tuple(sorted(set(ids)))
+            if self._sets.get(q, key) != key or (q in self._query and key != (self._query[q],)):
+                raise ConfigError(f"set query {text!r}: the text already means other objects")
+            self._sets[q] = key
 
     # -- queries
 
@@ -246,6 +292,13 @@ class SimulatedGrounder:
         """The instance-table row ``query`` resolves to, or None when it is not in the prompt table."""
         iid = self._query.get(normalize_query(query))
         return None if iid is None else dict(self._inst[iid])
+
+    def targets_of(self, query: str) -> list[dict[str, Any]] | None:
+        """The instance-table rows a query means (set queries first, then single-object prompts), by id;
+        ``[]`` for a query about an absent object; None when the query is in neither table."""
+        q = normalize_query(query)
+        ids = self._sets.get(q, (self._query[q],) if q in self._query else None)
+        return None if ids is None else [dict(self._inst[i]) for i in ids]
 
     def _not_found(self, raw: str, error: str, t0: float, **extra: Any) -> Grounding:
         return Grounding(
@@ -285,22 +338,13 @@ class SimulatedGrounder:
         u_malformed, u_wrong, u_pick, u_absent, u_mal_kind, u_mal_cut = g.random(6)
         z = np.clip(g.standard_normal(4), -cfg.jitter_max_sigmas, cfg.jitter_max_sigmas)
 
-        flat = gt.ravel().astype(np.int64)
-        flat = np.where(flat > 0, flat, 0)
-        n = max(int(flat.max(initial=0)), target) + 1
-        area = np.bincount(flat, minlength=n).astype(np.float64)
-        thr = max(float(cfg.min_visible_px), cfg.min_visible_share * H * W)
-        visible = area >= thr
-        visible[0] = False
+        vis = self._visibility(gt, (target,))
+        area, visible = vis.area, vis.visible
         t_row = self._inst[target]
         t_visible = bool(visible[target])
 
         # Distractors: visible instances of the allowed kinds, other than the target.
-        cand = [
-            i
-            for i in np.flatnonzero(visible).tolist()
-            if i != target and i in self._inst and self._inst[i].get("kind", "object") in cfg.distractor_kinds
-        ]
+        cand = self._distractors(visible, (target,))
         chosen: int | None = None
         outcome: str
         if t_visible:
@@ -311,36 +355,15 @@ class SimulatedGrounder:
         else:
             outcome = "hallucinated" if (cand and u_absent < cfg.absent_answer_rate) else "not_visible"
         if outcome in ("wrong", "hallucinated"):
-            w = np.full(len(cand), cfg.base_weight)
-            same = np.array([self._inst[i].get("category") == t_row.get("category") for i in cand])
-            w += cfg.same_category_weight * same
-            if t_visible:  # pixel centroids (pixel centres at +0.5)
-                yy, xx = np.divmod(np.arange(flat.size), W)
-                cx = np.bincount(flat, weights=xx + 0.5, minlength=n) / np.maximum(area, 1)
-                cy = np.bincount(flat, weights=yy + 0.5, minlength=n) / np.maximum(area, 1)
-                diag = float(np.hypot(H, W))
-                d = np.hypot(cx[cand] - cx[target], cy[cand] - cy[target])
-                w += cfg.neighbour_weight * np.exp(-d / (cfg.neighbour_scale * diag))
-            if w.sum() <= 0:
-                w = np.ones(len(cand))
-            cdf = np.cumsum(w) / w.sum()
-            chosen = cand[min(int(np.searchsorted(cdf, u_pick, side="right")), len(cand) - 1)]
+            chosen = self._draw_distractor(
+                cand, t_row.get("category"), u_pick, vis, target if t_visible else None
+            )
 
         box_int: list[int] | None = None
         if chosen is not None:
             c_row = self._inst[chosen]
-            b = instance_bbox(gt, chosen)
-            assert b is not None
-            bw, bh = b[2] - b[0], b[3] - b[1]
-            scale = np.array([bw, bh, bw, bh]) * cfg.jitter_frac
-            jb = np.array(b) + z * scale
-            x0, x1 = np.clip(np.round(jb[[0, 2]]), 0, W)
-            y0, y1 = np.clip(np.round(jb[[1, 3]]), 0, H)
-            x0, x1 = min(x0, W - 1), max(x1, min(x0, W - 1) + 1)
-            y0, y1 = min(y0, H - 1), max(y1, min(y0, H - 1) + 1)
-            box_int = [int(x0), int(y0), int(x1), int(y1)]
-            label, category = str(c_row.get("name", "")), str(c_row.get("category", ""))
-            explanation = f"The {label} is the {category} that best matches the request."
+            box_int = self._jittered_box(gt, chosen, z)
+            label, category, explanation = self._describe(c_row)
             raw = format_reply(
                 found=True, box_xyxy=box_int, label=label, category=category, explanation=explanation
             )
@@ -375,6 +398,157 @@ class SimulatedGrounder:
     ) -> Grounding:
         """Async :meth:`ground` (computes inline: it is cheap and never waits on I/O)."""
         return self.ground(image, query, view=view)
+
+    # -- several targets
+
+    def ground_multi(
+        self, image: np.ndarray | None, query: str, *, view: SimView | None = None
+    ) -> MultiGrounding:
+        """Box EVERY object ``query`` means in ``view`` (zero, one or several; docs/SIMULATED_MODELS.md).
+
+        Each target gets the single-object error model on its own: visible, it is boxed, or with
+        probability ``p`` a distractor (never another target) is boxed in its place; not visible, it
+        is left out. With no target visible (an absent object, or all targets hidden in this view) the
+        answer is empty ("absent") except with probability ``absent_answer_rate`` one distractor. For
+        a query with one target the boxes are exactly those of :meth:`ground`.
+        """
+        t0 = time.perf_counter()
+        base = {"simulated": True, "model": self.name}
+        if view is None:
+            return MultiGrounding((), error=NEEDS_GT_ERROR, extra={**base, "sim_outcome": "no_view"})
+        gt = view.gt_ids
+        _check_image(image, gt, view.key)
+        q = normalize_query(query)
+        targets = self._sets.get(q, (self._query[q],) if q in self._query else None)
+        if targets is None:
+            error = f"query {query!r} is not in the simulation's prompt or set-query tables"
+            return MultiGrounding((), error=error, extra={**base, "sim_outcome": "unknown_query"})
+        cfg = self.cfg
+        H, W = gt.shape
+        g = seeded_rng(self.seed, "grounder", view.key, q)
+        u_malformed, u_wrong, u_pick, u_absent, u_mal_kind, u_mal_cut = g.random(6)
+        z = np.clip(g.standard_normal(4), -cfg.jitter_max_sigmas, cfg.jitter_max_sigmas)
+        vis = self._visibility(gt, targets)
+        cand = self._distractors(vis.visible, targets)
+        outcomes: dict[int, str] = {}
+        answers: list[tuple[int, np.ndarray]] = []  # (GT id boxed, its edge offsets z)
+        for t in targets:
+            if not vis.visible[t]:
+                outcomes[t] = "not_visible"
+                continue
+            if len(targets) == 1:  # the single-object draws
+                uw, up, zt = u_wrong, u_pick, z
+            else:
+                t_rng = seeded_rng(self.seed, "grounder", view.key, q, f"target={self._inst[t].get('name')}")
+                _, uw, up, *_ = t_rng.random(6)
+                zt = np.clip(t_rng.standard_normal(4), -cfg.jitter_max_sigmas, cfg.jitter_max_sigmas)
+            if cand and uw < self.p:
+                outcomes[t] = "wrong"
+                answers.append((self._draw_distractor(cand, self._inst[t].get("category"), up, vis, t), zt))
+            else:
+                outcomes[t] = "correct"
+                answers.append((t, zt))
+        hallucinated = not answers and bool(cand) and u_absent < cfg.absent_answer_rate
+        if hallucinated:
+            category = self._inst[targets[0]].get("category") if targets else None
+            answers.append((self._draw_distractor(cand, category, u_pick, vis, None), z))
+        items, answered = [], []
+        for chosen, zc in answers:
+            if chosen in answered:  # two targets confused with one distractor: boxed once
+                continue
+            answered.append(chosen)
+            label, category, explanation = self._describe(self._inst[chosen])
+            items.append((self._jittered_box(gt, chosen, zc), label, category, explanation))
+        why = "No object matching the request is clearly visible."
+        raw = format_multi_reply(items, f"{len(items)} object(s) match the request." if items else why)
+        malformed: str | None = None
+        if u_malformed < cfg.malformed_rate:
+            raw, malformed = _malform(raw, kind_u=u_mal_kind, cut_u=u_mal_cut)
+
+        from realm.models._parse import parse_multi_grounding
+
+        parsed = parse_multi_grounding(raw, frame=FRAME, orig_wh=(W, H), input_wh=(W, H))
+        extra = {
+            **parsed.extra,
+            **base,
+            "sim_outcome": "hallucinated" if hallucinated else ("answered" if answers else "none_visible"),
+            "sim_target_outcomes": {int(t): o for t, o in outcomes.items()},
+            "sim_malformed": malformed,
+            "sim_view": view.key,
+            "sim_target_ids": [int(t) for t in targets],
+            "sim_answer_ids": [int(a) for a in answered],
+            "sim_target_visible_px": {int(t): int(vis.area[t]) for t in targets},
+        }
+        return dataclasses.replace(parsed, raw_text=raw, latency_s=time.perf_counter() - t0, extra=extra)
+
+    async def aground_multi(
+        self, image: np.ndarray | None, query: str, *, view: SimView | None = None
+    ) -> MultiGrounding:
+        """Async :meth:`ground_multi` (computes inline)."""
+        return self.ground_multi(image, query, view=view)
+
+    # -- the error model's pieces (shared by both paths, draw for draw)
+
+    def _visibility(self, gt: np.ndarray, targets: Sequence[int]) -> _Visibility:
+        cfg = self.cfg
+        H, W = gt.shape
+        flat = gt.ravel().astype(np.int64)
+        flat = np.where(flat > 0, flat, 0)
+        n = max(int(flat.max(initial=0)), *targets, 0) + 1
+        area = np.bincount(flat, minlength=n).astype(np.float64)
+        thr = max(float(cfg.min_visible_px), cfg.min_visible_share * H * W)
+        visible = area >= thr
+        visible[0] = False
+        return _Visibility(flat, area, visible, n, W, H)
+
+    def _distractors(self, visible: np.ndarray, targets: Sequence[int]) -> list[int]:
+        """Visible instances of the allowed kinds, other than the targets."""
+        kinds = self.cfg.distractor_kinds
+        return [
+            i
+            for i in np.flatnonzero(visible).tolist()
+            if i not in targets and i in self._inst and self._inst[i].get("kind", "object") in kinds
+        ]
+
+    def _draw_distractor(
+        self, cand: list[int], category: Any, u_pick: float, vis: _Visibility, near: int | None
+    ) -> int:
+        """One distractor, drawn by weight (look-alikes of ``category``, neighbours of visible ``near``)."""
+        cfg = self.cfg
+        w = np.full(len(cand), cfg.base_weight)
+        same = np.array([self._inst[i].get("category") == category for i in cand])
+        w += cfg.same_category_weight * same
+        if near is not None:  # pixel centroids (pixel centres at +0.5)
+            flat, area, n, W, H = vis.flat, vis.area, vis.n, vis.W, vis.H
+            yy, xx = np.divmod(np.arange(flat.size), W)
+            cx = np.bincount(flat, weights=xx + 0.5, minlength=n) / np.maximum(area, 1)
+            cy = np.bincount(flat, weights=yy + 0.5, minlength=n) / np.maximum(area, 1)
+            diag = float(np.hypot(H, W))
+            d = np.hypot(cx[cand] - cx[near], cy[cand] - cy[near])
+            w += cfg.neighbour_weight * np.exp(-d / (cfg.neighbour_scale * diag))
+        if w.sum() <= 0:
+            w = np.ones(len(cand))
+        cdf = np.cumsum(w) / w.sum()
+        return cand[min(int(np.searchsorted(cdf, u_pick, side="right")), len(cand) - 1)]
+
+    def _jittered_box(self, gt: np.ndarray, chosen: int, z: np.ndarray) -> list[int]:
+        """The chosen instance's tight box, each edge moved by ``z`` * jitter, in integer pixels."""
+        H, W = gt.shape
+        b = instance_bbox(gt, chosen)
+        assert b is not None
+        bw, bh = b[2] - b[0], b[3] - b[1]
+        scale = np.array([bw, bh, bw, bh]) * self.cfg.jitter_frac
+        jb = np.array(b) + z * scale
+        x0, x1 = np.clip(np.round(jb[[0, 2]]), 0, W)
+        y0, y1 = np.clip(np.round(jb[[1, 3]]), 0, H)
+        x0, x1 = min(x0, W - 1), max(x1, min(x0, W - 1) + 1)
+        y0, y1 = min(y0, H - 1), max(y1, min(y0, H - 1) + 1)
+        return [int(x0), int(y0), int(x1), int(y1)]
+
+    @staticmethod
+    def _describe(row: Mapping[str, Any]) -> tuple[str, str, str]:
+        label, category = str(row.get("name", "")), str(row.get("category", ""))
+        return label, category, f"The {label} is the {category} that best matches the request."
 
     def __repr__(self) -> str:
         return f"SimulatedGrounder({self.name}, {len(self._inst)} instances, {len(self._query)} prompts)"
@@ -581,18 +755,20 @@ def make_simulated_grounder(
     instances: Sequence[Mapping[str, Any]],
     prompts: Mapping[str, Mapping[str, Sequence[str]]],
     cfg: SimGrounderConfig = SimGrounderConfig(),
+    set_queries: Sequence[Mapping[str, Any]] = (),
 ) -> SimulatedGrounder:
     """Build a :class:`SimulatedGrounder` from ``"sim"``, ``"sim:p=0.3"``, ``"sim:p=0.3,seed=1"``.
 
     Any numeric :class:`SimGrounderConfig` field may be set too (``"sim:p=0.2,malformed_rate=0"``);
-    bad specs raise :class:`ConfigError`.
+    bad specs raise :class:`ConfigError`. ``set_queries``: the scene's multi-target / absent-object
+    queries (``GroundTruth.set_queries``) for :meth:`SimulatedGrounder.ground_multi`.
     """
     fields = {"p": float, "seed": int, **_scalar_fields(SimGrounderConfig)}
     kv = _parse_spec(spec, fields, "grounder")
     p = kv.pop("p", 0.3)
     seed = kv.pop("seed", 0)
     cfg = dataclasses.replace(cfg, **kv) if kv else cfg
-    return SimulatedGrounder(instances, prompts, p=p, seed=seed, cfg=cfg)
+    return SimulatedGrounder(instances, prompts, p=p, seed=seed, cfg=cfg, set_queries=set_queries)
 
 
 def make_simulated_segmenter(

@@ -136,3 +136,88 @@ def make_prompts(objects: list[ObjectFacts]) -> dict[str, dict[str, list[str]]]:
             assert q not in seen, f"query {q!r} names both {seen[q]} and {name}"
             seen[q] = name
     return out
+
+
+# ------------------------------------------------------------------------------------ set queries
+
+SET_QUERIES_FORMAT = 1
+"""``format_version`` of ``queries.json``."""
+SET_QUERY_TYPES = ("category", "lookalike", "pair", "absent")
+"""Kinds of set query: every instance of a category, one look-alike pair, "the X and the Y", an object
+that is not in the scene."""
+
+
+def plural(noun: str) -> str:
+    """English plural of a catalogue noun ("mug" -> "mugs", "gift box" -> "gift boxes", "die" -> "dice")."""
+    head, _, last = noun.rpartition(" ")
+    irregular = {"die": "dice"}
+    if last in irregular:
+        word = irregular[last]
+    elif last.endswith(("s", "x", "ch", "sh")):
+        word = last + "es"
+    elif last.endswith("y") and last[-2:-1] not in "aeiou":
+        word = last[:-1] + "ies"
+    else:
+        word = last + "s"
+    return f"{head} {word}" if head else word
+
+
+def make_set_queries(
+    objects: list[ObjectFacts], prompts: dict[str, dict[str, list[str]]]
+) -> list[dict[str, object]]:
+    """Queries about zero, one or several objects, each ``{"text", "kind", "type", "targets", "category"}``.
+
+    ``targets``: the object names the query means (sorted; ``[]`` for an absent object). Types
+    (:data:`SET_QUERY_TYPES`): "category" -- "all the mugs" for every category in the scene (one target
+    when the category is there once); "lookalike" -- "the red mug and the blue mug" for each pair of one
+    category; "pair" -- "the red mug and the green book" for each object and its nearest object of
+    another category (on the same support when there is one), each unordered pair once; "absent" --
+    "the candle" (explicit) and a question by function (implicit) for every catalogue category not in
+    the scene. ``prompts`` (:func:`make_prompts`) gives each object's explicit text; no set-query text is
+    also a single-object prompt.
+    """
+    by_cat: dict[str, list[ObjectFacts]] = {}
+    for o in objects:
+        by_cat.setdefault(o.category, []).append(o)
+    out: list[dict[str, object]] = []
+
+    def add(text: str, kind: str, typ: str, targets: list[str], category: str = "") -> None:
+        out.append(
+            {"text": text, "kind": kind, "type": typ, "targets": sorted(targets), "category": category}
+        )
+
+    for cat in sorted(by_cat):
+        group = sorted(by_cat[cat], key=lambda o: o.name)
+        add(f"all the {plural(CATEGORIES[cat].noun)}", "explicit", "category", [o.name for o in group], cat)
+        for i, a in enumerate(group):
+            for b in group[i + 1 :]:
+                text = f"{prompts[a.name]['explicit'][0]} and {prompts[b.name]['explicit'][0]}"
+                add(text, "explicit", "lookalike", [a.name, b.name], cat)
+    seen: set[frozenset[str]] = set()
+    for o in sorted(objects, key=lambda o: o.name):
+        others = [r for r in objects if r.category != o.category]
+        near = [r for r in others if r.support == o.support] or others
+        if not near:
+            continue
+        r = min(near, key=lambda r: (float(np.linalg.norm(r.center[:2] - o.center[:2])), r.name))
+        if frozenset((o.name, r.name)) in seen:
+            continue
+        seen.add(frozenset((o.name, r.name)))
+        add(
+            f"{prompts[o.name]['explicit'][0]} and {prompts[r.name]['explicit'][0]}",
+            "explicit",
+            "pair",
+            [o.name, r.name],
+        )
+    for cat in sorted(set(CATEGORIES) - set(by_cat)):
+        add(f"the {CATEGORIES[cat].noun}", "explicit", "absent", [], cat)
+        add(KNOWLEDGE[cat].questions[0], "implicit", "absent", [], cat)
+    singles = {" ".join(q.lower().split()) for p in prompts.values() for qs in p.values() for q in qs}
+    texts = [" ".join(str(q["text"]).lower().split()) for q in out]
+    assert len(set(texts)) == len(texts) and not singles & set(texts), "a set query repeats another query"
+    return out
+
+
+def set_queries_json(queries: list[dict[str, object]]) -> dict[str, object]:
+    """The content of ``queries.json``: ``{"format_version": 1, "queries": [...]}``."""
+    return {"format_version": SET_QUERIES_FORMAT, "queries": queries}

@@ -27,7 +27,7 @@ from realm.scene import Cameras, GaussianScene
 from realm.sim import _layout as lay
 from realm.sim._catalog import CATEGORIES, Part, build_parts, draw_spec
 from realm.sim._gt import QUERYABLE_KIND, Instance, render_views, save_png
-from realm.sim._prompts import ObjectFacts, make_prompts
+from realm.sim._prompts import ObjectFacts, make_prompts, make_set_queries, set_queries_json
 from realm.sim._shapes import flat_gaussians
 from realm.sim._textures import shade
 
@@ -200,6 +200,8 @@ class SynthScene:
     """instance ``i`` has id ``i + 1``"""
     prompts: dict[str, dict[str, list[str]]]
     """object name -> {"explicit": [...], "implicit": [...]}"""
+    set_queries: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    """queries about zero, one or several objects (``realm.sim._prompts.make_set_queries``)"""
 
     @property
     def cameras(self) -> Cameras:
@@ -471,7 +473,8 @@ def generate_scene(config: SynthConfig) -> SynthScene:
         for i in instances
         if i.kind == QUERYABLE_KIND
     ]
-    return SynthScene(cfg, gaussians, train, test, instances, make_prompts(facts))
+    prompts = make_prompts(facts)
+    return SynthScene(cfg, gaussians, train, test, instances, prompts, make_set_queries(facts, prompts))
 
 
 # ----------------------------------------------------------------------------------- writing
@@ -525,6 +528,7 @@ def write_scene(
         _write_json(tmp / "split.json", split)
         _write_json(tmp / "instances.json", [i.to_json() for i in synth.instances])
         _write_json(tmp / "prompts.json", synth.prompts)
+        _write_json(tmp / "queries.json", set_queries_json(synth.set_queries))
         _write_json(tmp / "synth.json", _config_json(cfg))
         objects = {i.id: i.name for i in synth.objects}
         scene = synth.gaussians.to(dev)
