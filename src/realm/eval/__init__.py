@@ -29,6 +29,18 @@ from realm.eval._metrics import (
     write_mask,
 )
 from realm.eval._prompts import Query, QueryKind, default_prompts, parse_prompts, read_prompts
+from realm.eval._sets import (
+    IdSetScore,
+    SetQueryScore,
+    SetQueryTable,
+    SetScoreConfig,
+    TargetScore,
+    aggregate_set_queries,
+    match_targets,
+    score_set_query,
+    score_target_ids,
+    target_iou_matrix,
+)
 
 __all__ = [
     "BOTH_EMPTY_SCORE",
@@ -60,4 +72,15 @@ __all__ = [
     "score_view",
     "score_views",
     "write_mask",
+    # queries about zero, one or several objects
+    "IdSetScore",
+    "SetQueryScore",
+    "SetQueryTable",
+    "SetScoreConfig",
+    "TargetScore",
+    "aggregate_set_queries",
+    "match_targets",
+    "score_set_query",
+    "score_target_ids",
+    "target_iou_matrix",
 ]
