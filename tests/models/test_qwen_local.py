@@ -222,3 +222,34 @@ def test_cuda_bf16_grounding_runs(qwen_dir):
     g = QwenVLGrounder(qwen_dir, device="cuda", dtype="auto", max_new_tokens=8)
     assert g.dtype in (torch.bfloat16, torch.float16)
     assert isinstance(g.ground(_image(), "the mug"), Grounding)
+
+
+# --------------------------------------------------------------------------- several targets
+
+
+def test_ground_multi_uses_the_multi_prompt_and_reads_every_box(grounder, monkeypatch):
+    text = grounder.build_prompt("all the mugs", (84, 56), multi=True)
+    assert "EVERY object" in text and "all the mugs" in text
+    assert "EVERY object" not in grounder.build_prompt("all the mugs", (84, 56))
+    reply = (
+        '{"objects": [{"bbox_2d": [21, 14, 63, 42], "label": "red mug", "category": "mug", "explanation": "red"},'
+        ' {"bbox_2d": [0, 0, 28, 28], "label": "blue mug", "category": "mug", "explanation": "blue"}],'
+        ' "explanation": "two mugs"}<|im_end|>'
+    )
+    _force_reply(grounder, monkeypatch, reply)
+    m = grounder.ground_multi(_image(60, 90), "all the mugs")  # sent as 84 x 56
+    assert m.error is None and [b.label for b in m.boxes] == ["red mug", "blue mug"]
+    np.testing.assert_allclose(m.boxes[1].box_xyxy, [0, 0, 28 * 90 / 84, 28 * 60 / 56], atol=1e-6)
+    assert m.extra["model"] == grounder.name and m.explanation == "two mugs"
+    _force_reply(grounder, monkeypatch, '{"objects": [], "explanation": "no knife"}<|im_end|>')
+    m = grounder.ground_multi(_image(), "the knife")
+    assert m.absent and m.explanation == "no knife"
+
+
+def test_ground_multi_generation_failure_is_reported(grounder, monkeypatch):
+    def boom(**kwargs):
+        raise RuntimeError("out of memory")
+
+    monkeypatch.setattr(grounder.model, "generate", boom)
+    m = grounder.ground_multi(_image(), "all the mugs")
+    assert not m.boxes and not m.absent and m.error == "generation failed: RuntimeError: out of memory"

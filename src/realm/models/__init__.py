@@ -11,8 +11,11 @@ from realm.models._frames import to_model_frame as to_model_frame
 from realm.models._openai import OpenAIGrounder as OpenAIGrounder
 from realm.models._openai import OpenAIGrounderConfig as OpenAIGrounderConfig
 from realm.models._parse import parse_grounding as parse_grounding
+from realm.models._parse import parse_multi_grounding as parse_multi_grounding
 from realm.models._prompt import grounding_response_format as grounding_response_format
 from realm.models._prompt import grounding_system_prompt as grounding_system_prompt
+from realm.models._prompt import multi_grounding_response_format as multi_grounding_response_format
+from realm.models._prompt import multi_grounding_system_prompt as multi_grounding_system_prompt
 
 # Local transformers adapters (SAM / SAM 2 segmenter, automatic masks, Qwen2.5-VL grounder).
 from realm.models._qwen_local import QwenImagePatcher as QwenImagePatcher
@@ -33,8 +36,13 @@ from realm.models._sam_amg import sam_instance_masks as sam_instance_masks
 # Shared types of every 2D model adapter.
 from realm.models._types import BoxMask as BoxMask
 from realm.models._types import BoxSegmenter as BoxSegmenter
+from realm.models._types import GroundedBox as GroundedBox
 from realm.models._types import Grounder as Grounder
 from realm.models._types import Grounding as Grounding
 from realm.models._types import InstanceMasks as InstanceMasks
+from realm.models._types import MultiGrounder as MultiGrounder
+from realm.models._types import MultiGrounding as MultiGrounding
 from realm.models._types import aground_many as aground_many
+from realm.models._types import aground_multi_many as aground_multi_many
 from realm.models._types import ground_many as ground_many
+from realm.models._types import ground_multi_many as ground_multi_many

@@ -54,9 +54,16 @@ from realm.models._frames import (
     frame_for_model,
     model_input_size,
 )
-from realm.models._parse import parse_grounding
-from realm.models._prompt import grounding_response_format, grounding_system_prompt, grounding_user_prompt
-from realm.models._types import Grounding
+from realm.models._parse import parse_grounding, parse_multi_grounding
+from realm.models._prompt import (
+    grounding_response_format,
+    grounding_system_prompt,
+    grounding_user_prompt,
+    multi_grounding_response_format,
+    multi_grounding_system_prompt,
+    multi_grounding_user_prompt,
+)
+from realm.models._types import Grounding, MultiGrounding
 
 log = logging.getLogger("realm.models.openai")
 
@@ -188,6 +195,8 @@ class _Request:
     messages: list[dict[str, Any]]
     orig_wh: WH
     input_wh: WH
+    multi: bool = False
+    """Asked with the multi-target prompt (answered as a :class:`MultiGrounding`)."""
 
 
 @dataclass
@@ -314,6 +323,20 @@ class OpenAIGrounder:
         async with sem:
             return await self._aground_unlimited(image, query)
 
+    def ground_multi(self, image: np.ndarray, query: str) -> MultiGrounding:
+        """Box EVERY object ``query`` means (zero, one or several) with the multi-target prompt
+        (:func:`~realm.models._prompt.multi_grounding_system_prompt`); failures as for :meth:`ground`."""
+        with self._thread_sem:
+            return _run_coroutine(self._aground_unlimited(image, query, multi=True))
+
+    async def aground_multi(self, image: np.ndarray, query: str) -> MultiGrounding:
+        """Async :meth:`ground_multi` (shares the ``concurrency`` limit with :meth:`aground`)."""
+        loop = asyncio.get_running_loop()
+        with self._lock:
+            sem = self._loop_sems.setdefault(loop, asyncio.Semaphore(self.config.concurrency))
+        async with sem:
+            return await self._aground_unlimited(image, query, multi=True)
+
     def backoff_delay(self, retry_index: int, retry_after: float | None = None) -> float:
         """Seconds to wait before retry ``retry_index`` (0-based): capped exponential times seeded jitter,
         and at least ``retry_after`` when the server asked for it."""
@@ -325,11 +348,11 @@ class OpenAIGrounder:
 
     # -------------------------------------------------------------------------------------------- core
 
-    async def _aground_unlimited(self, image: np.ndarray, query: str) -> Grounding:
+    async def _aground_unlimited(self, image: np.ndarray, query: str, multi: bool = False) -> Any:
         cfg = self.config
         t0 = time.monotonic()
         st = _ViewState(start=t0, deadline=t0 + cfg.total_timeout_s)
-        req = await asyncio.to_thread(self._prepare, image, query)
+        req = await asyncio.to_thread(self._prepare, image, query, multi)
         async with httpx.AsyncClient(
             timeout=self._timeout(cfg.request_timeout_s), verify=self._verify(), trust_env=True
         ) as client:
@@ -449,7 +472,7 @@ class OpenAIGrounder:
 
     # ------------------------------------------------------------------------------------------ pieces
 
-    def _prepare(self, image: np.ndarray, query: str) -> _Request:
+    def _prepare(self, image: np.ndarray, query: str, multi: bool = False) -> _Request:
         if not (
             isinstance(image, np.ndarray)
             and image.ndim == 3
@@ -468,11 +491,13 @@ class OpenAIGrounder:
         image_part: dict[str, Any] = {"type": "image_url", "image_url": {"url": url}}
         if cfg.image_detail != "none":
             image_part["image_url"]["detail"] = cfg.image_detail
+        system = (multi_grounding_system_prompt if multi else grounding_system_prompt)(self.frame, input_wh)
+        user = (multi_grounding_user_prompt if multi else grounding_user_prompt)(query)
         messages = [
-            {"role": "system", "content": grounding_system_prompt(self.frame, input_wh)},
-            {"role": "user", "content": [image_part, {"type": "text", "text": grounding_user_prompt(query)}]},
+            {"role": "system", "content": system},
+            {"role": "user", "content": [image_part, {"type": "text", "text": user}]},
         ]
-        return _Request(messages, orig_wh, input_wh)
+        return _Request(messages, orig_wh, input_wh, multi)
 
     def _payload(self, req: _Request, with_schema: bool) -> dict[str, Any]:
         cfg = self.config
@@ -484,11 +509,12 @@ class OpenAIGrounder:
             "stream": False,
         }
         if with_schema:
-            payload["response_format"] = grounding_response_format(self.frame)
+            fmt = multi_grounding_response_format if req.multi else grounding_response_format
+            payload["response_format"] = fmt(self.frame)
         return payload
 
-    def _answer(self, req: _Request, st: _ViewState, outcome: _Outcome, with_schema: bool) -> Grounding:
-        g = parse_grounding(
+    def _answer(self, req: _Request, st: _ViewState, outcome: _Outcome, with_schema: bool) -> Any:
+        g = (parse_multi_grounding if req.multi else parse_grounding)(
             outcome.text,
             frame=self.frame,
             orig_wh=req.orig_wh,
@@ -500,9 +526,12 @@ class OpenAIGrounder:
             extra["finish_reason"] = outcome.finish_reason
         return dataclasses.replace(g, latency_s=time.monotonic() - st.start, extra=extra)
 
-    def _failure(self, req: _Request, st: _ViewState, message: str) -> Grounding:
+    def _failure(self, req: _Request, st: _ViewState, message: str) -> Any:
         msg = self._redact(f"{message} (after {st.attempts} attempt{'s' if st.attempts != 1 else ''})")
         log.warning("%s: %s", self.name, msg)
+        if req.multi:
+            extra = {"frame": self.frame.value, **self._extra(req, st)}
+            return MultiGrounding((), error=msg, latency_s=time.monotonic() - st.start, extra=extra)
         return Grounding(
             found=False,
             box_xyxy=None,
@@ -571,6 +600,16 @@ def _check_config(cfg: OpenAIGrounderConfig) -> None:
         raise ConfigError(
             f"OpenAIGrounder: min_pixels={cfg.min_pixels} max_pixels={cfg.max_pixels} need 0 < min <= max"
         )
+
+
+def _run_coroutine(coro: Any) -> Any:
+    """Run ``coro`` to completion from synchronous code (in its own thread when a loop is running here)."""
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return asyncio.run(coro)
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        return pool.submit(asyncio.run, coro).result()
 
 
 def _default_ssl_context() -> ssl.SSLContext:

@@ -26,10 +26,15 @@ from realm._util import resolve_device
 from realm.errors import ConfigError, ModelError
 from realm.models._frames import QWEN_MAX_PIXELS, QWEN_MIN_PIXELS, BoxFrame, smart_resize
 from realm.models._hf import load_local_model, read_optional_json, require_transformers, resolve_dtype
-from realm.models._parse import parse_grounding
-from realm.models._prompt import grounding_system_prompt, grounding_user_prompt
+from realm.models._parse import parse_grounding, parse_multi_grounding
+from realm.models._prompt import (
+    grounding_system_prompt,
+    grounding_user_prompt,
+    multi_grounding_system_prompt,
+    multi_grounding_user_prompt,
+)
 from realm.models._resize import check_rgb_image
-from realm.models._types import Grounding
+from realm.models._types import Grounding, MultiGrounding
 
 QWEN_MODEL_CLASSES: dict[str, tuple[str, BoxFrame]] = {
     "qwen2_5_vl": ("Qwen2_5_VLForConditionalGeneration", BoxFrame.QWEN25),
@@ -222,10 +227,11 @@ class QwenVLGrounder:
         )
 
     # ------------------------------------------------------------------ prompt
-    def build_prompt(self, query: str, input_wh: tuple[int, int]) -> str:
-        """The full chat text (system + user turn with ONE image placeholder + generation prompt)."""
-        system = grounding_system_prompt(self.frame, input_wh)
-        user = grounding_user_prompt(query)
+    def build_prompt(self, query: str, input_wh: tuple[int, int], *, multi: bool = False) -> str:
+        """The full chat text (system + user turn with ONE image placeholder + generation prompt);
+        ``multi``: the multi-target prompt (every matching object, or none)."""
+        system = (multi_grounding_system_prompt if multi else grounding_system_prompt)(self.frame, input_wh)
+        user = (multi_grounding_user_prompt if multi else grounding_user_prompt)(query)
         if self.chat_template is not None:
             messages = [
                 {"role": "system", "content": system},  # a plain string: every Qwen template accepts it
@@ -238,10 +244,12 @@ class QwenVLGrounder:
                 return text
         return _fallback_chat(system, user, self.image_token)
 
-    def encode(self, image: np.ndarray, query: str) -> tuple[dict[str, torch.Tensor], tuple[int, int]]:
+    def encode(
+        self, image: np.ndarray, query: str, *, multi: bool = False
+    ) -> tuple[dict[str, torch.Tensor], tuple[int, int]]:
         """Model inputs for one view and query, and the (width, height) the model sees."""
         pixel_values, grid_thw, input_wh = self.patcher(image)
-        text = self.build_prompt(query, input_wh)
+        text = self.build_prompt(query, input_wh, multi=multi)
         n = self.patcher.num_image_tokens(grid_thw)
         text = text.replace(self.image_token, self.image_token * n, 1)
         enc = self.tokenizer(text, return_tensors="pt", add_special_tokens=False)
@@ -258,9 +266,11 @@ class QwenVLGrounder:
         return inputs, input_wh
 
     # ------------------------------------------------------------------ public
-    def generate_text(self, image: np.ndarray, query: str) -> tuple[str, tuple[int, int], int]:
+    def generate_text(
+        self, image: np.ndarray, query: str, *, multi: bool = False
+    ) -> tuple[str, tuple[int, int], int]:
         """Greedy reply text (special end tokens removed), the input (w, h) and the number of new tokens."""
-        inputs, input_wh = self.encode(image, query)
+        inputs, input_wh = self.encode(image, query, multi=multi)
         pad = self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None else self._stop_ids[0]
         with self._lock, torch.inference_mode():
             out = self.model.generate(
@@ -280,20 +290,29 @@ class QwenVLGrounder:
 
     def ground(self, image: np.ndarray, query: str) -> Grounding:
         """Box ``query`` in ``image`` (H, W, 3) uint8. Never raises for bad model output."""
+        return self._answer(image, query, multi=False)
+
+    def ground_multi(self, image: np.ndarray, query: str) -> MultiGrounding:
+        """Box EVERY object ``query`` means (zero, one or several) with the multi-target prompt; never
+        raises for bad model output."""
+        return self._answer(image, query, multi=True)
+
+    def _answer(self, image: np.ndarray, query: str, *, multi: bool):
         h, w = check_rgb_image(image)
         t0 = time.perf_counter()
         input_wh = self.patcher.input_wh((w, h))
         try:
-            text, input_wh, n_new = self.generate_text(image, query)
+            text, input_wh, n_new = self.generate_text(image, query, multi=multi)
         except Exception as e:  # generation failures (OOM, ...) are reported like a server error
+            error = f"generation failed: {type(e).__name__}: {e}".splitlines()[0]
+            extra = {"model": self.name, "input_wh": input_wh}
+            if multi:
+                return MultiGrounding((), error=error, latency_s=time.perf_counter() - t0, extra=extra)
             return Grounding(
-                found=False,
-                box_xyxy=None,
-                error=f"generation failed: {type(e).__name__}: {e}".splitlines()[0],
-                latency_s=time.perf_counter() - t0,
-                extra={"model": self.name, "input_wh": input_wh},
+                found=False, box_xyxy=None, error=error, latency_s=time.perf_counter() - t0, extra=extra
             )
-        g = parse_grounding(text, frame=self.frame, orig_wh=(w, h), input_wh=input_wh)
+        parse = parse_multi_grounding if multi else parse_grounding
+        g = parse(text, frame=self.frame, orig_wh=(w, h), input_wh=input_wh)
         extra = {
             **g.extra,
             "model": self.name,

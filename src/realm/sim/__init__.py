@@ -14,6 +14,7 @@ from realm.sim._models import SimView as SimView
 from realm.sim._models import make_simulated_grounder as make_simulated_grounder
 from realm.sim._models import make_simulated_segmenter as make_simulated_segmenter
 from realm.sim._preview import write_contact_sheet as write_contact_sheet
+from realm.sim._prompts import make_set_queries as make_set_queries
 from realm.sim._scene_gen import PRESETS as PRESETS
 from realm.sim._scene_gen import SynthConfig as SynthConfig
 from realm.sim._scene_gen import SynthScene as SynthScene
