@@ -14,6 +14,7 @@ from realm.eval import (
     score_set_query,
     score_target_ids,
     target_iou_matrix,
+    target_masks,
 )
 
 
@@ -120,3 +121,11 @@ def test_aggregate():
     assert np.isnan(aggregate_set_queries(scores[2:]).miou)
     with pytest.raises(ConfigError):
         aggregate_set_queries([])
+
+
+def test_target_masks_from_per_view_masks():
+    by_view = {"v0": {"a": A["v0"], "b": B["v0"]}, "v1": {"a": A["v1"], "b": B["v1"], "c": C["v1"]}}
+    gts = target_masks(["a", "c"], by_view)
+    assert set(gts) == {"a", "c"} and set(gts["a"]) == {"v0", "v1"} and set(gts["c"]) == {"v1"}
+    assert target_masks([], by_view) == {}
+    assert score_set_query([A, C], gts).recall == 1.0

@@ -40,6 +40,7 @@ from realm.eval._sets import (
     score_set_query,
     score_target_ids,
     target_iou_matrix,
+    target_masks,
 )
 
 __all__ = [
@@ -83,4 +84,5 @@ __all__ = [
     "score_set_query",
     "score_target_ids",
     "target_iou_matrix",
+    "target_masks",
 ]

@@ -196,6 +196,15 @@ def score_set_query(
     )
 
 
+def target_masks(
+    targets: Iterable[str], masks_by_view: Mapping[str, Mapping[str, MaskLike]]
+) -> dict[str, dict[str, MaskLike]]:
+    """The ground truth of :func:`score_set_query` from per-view object masks: ``{view: {object: mask}}``
+    (e.g. ``GroundTruth.test_masks(view)`` for every test view) -> ``{target: {view: mask}}``, keeping
+    the views where each target has a mask (``targets`` empty: ``{}``, an absent-object query)."""
+    return {t: {v: m[t] for v, m in masks_by_view.items() if t in m} for t in targets}
+
+
 @dataclass(frozen=True)
 class IdSetScore:
     """Target-set precision / recall from instance ids."""
