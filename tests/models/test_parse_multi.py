@@ -95,6 +95,8 @@ def test_first_and_from_grounding_round_trip():
     assert MultiGrounding((), absent=True).first().found is False
     with pytest.raises(AssertionError):
         MultiGrounding((GroundedBox((0, 0, 1, 1)),), absent=True)
+    with pytest.raises(AssertionError):
+        MultiGrounding((), absent=True, error="timeout")
 
 
 @st.composite

@@ -167,7 +167,8 @@ class MultiGrounding:
     """Backend-specific details (frame, format, model name, rejected boxes, ...)."""
 
     def __post_init__(self) -> None:
-        assert not (self.boxes and (self.absent or self.error is not None)), (self.absent, self.error)
+        states = (bool(self.boxes), self.absent, self.error is not None)
+        assert sum(states) <= 1, f"MultiGrounding is boxes, absent or error, not several: {states}"
 
     @property
     def found(self) -> bool:
