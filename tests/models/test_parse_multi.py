@@ -144,3 +144,20 @@ def test_fuzz_multi_never_raises(text, frame):
     for b in m.boxes:
         x0, y0, x1, y1 = b.box_xyxy
         assert all(math.isfinite(v) for v in b.box_xyxy) and 0 <= x0 < x1 <= 320 and 0 <= y0 < y1 <= 240
+
+
+def test_pathological_inputs_are_fast_and_safe_for_multi():
+    import time
+
+    kw = dict(frame="pixels", orig_wh=(64, 48), input_wh=(64, 48))
+    texts = ["[" * 5000, "{" * 5000 + '"a": 1', '{"a": "' + "x" * 100_000, "[1," * 20_000, "<box>" * 10_000]
+    texts += [
+        '{"bbox": [1, 2, 30, 40]} ' * 5000,
+        '{"objects": [' + '{"bbox_2d": [1, 2, 30, 40]},' * 3000 + "]}",
+    ]
+    for text in texts:
+        t0 = time.perf_counter()
+        m = parse_multi_grounding(text, **kw)
+        assert time.perf_counter() - t0 < 2.0, text[:20]
+        assert not (m.error or "").startswith("parser failure"), m.error
+        assert len(m.boxes) <= 64
