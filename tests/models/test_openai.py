@@ -268,8 +268,9 @@ def test_box_conversion_end_to_end_per_frame(server, model, frame_opt, frame, ma
     body = req.json
     assert body["model"] == model and body["temperature"] == 0.0
     assert body["response_format"]["type"] == "json_schema"
-    assert body["messages"][1]["content"][0]["image_url"]["url"].startswith("data:image/png;base64,")
-    assert "glaring" in body["messages"][1]["content"][1]["text"]
+    # the text comes first (prefix caching), then the view as a JPEG (the default encoding)
+    assert "glaring" in body["messages"][1]["content"][0]["text"]
+    assert body["messages"][1]["content"][1]["image_url"]["url"].startswith("data:image/jpeg;base64,")
     assert "Authorization" not in req.headers  # no key in the environment: none sent
 
 

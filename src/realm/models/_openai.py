@@ -28,6 +28,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import concurrent.futures
+import contextvars
 import dataclasses
 import io
 import json
@@ -46,6 +47,7 @@ import numpy as np
 
 from realm._util import rng
 from realm.errors import ConfigError, ModelError
+from realm.models._accounting import record_call
 from realm.models._frames import (
     QWEN_MAX_PIXELS,
     QWEN_MIN_PIXELS,
@@ -108,10 +110,11 @@ class OpenAIGrounderConfig:
     """Seed of the jitter generator."""
     connect_timeout_s: float = 5.0
     """Limit of opening the TCP/TLS connection (seconds; capped by request_timeout_s)."""
-    image_format: Literal["png", "jpeg"] = "png"
-    """Encoding of the sent view (PNG is lossless; JPEG is smaller)."""
+    image_format: Literal["png", "jpeg"] = "jpeg"
+    """Encoding of the sent view (JPEG: a few times smaller than PNG, so faster to send and decode; PNG is
+    lossless)."""
     jpeg_quality: int = 90
-    """JPEG quality when image_format is jpeg."""
+    """JPEG quality (1-95) when image_format is jpeg."""
     image_detail: Literal["high", "low", "auto", "none"] = "high"
     """OpenAI ``image_url.detail`` hint; "none" leaves the field out."""
     min_side_px: float = 1.0
@@ -188,6 +191,8 @@ class _Request:
     messages: list[dict[str, Any]]
     orig_wh: WH
     input_wh: WH
+    image_bytes: int = 0
+    """Encoded size of the sent image."""
 
 
 @dataclass
@@ -199,6 +204,8 @@ class _Outcome:
     text: str = ""
     retry_after: float | None = None
     finish_reason: str | None = None
+    usage: dict[str, int] | None = None
+    """``usage`` of a 200 answer (prompt/completion tokens), when the server reports it."""
 
 
 @dataclass
@@ -211,6 +218,8 @@ class _ViewState:
     retries: int = 0
     schema_dropped: bool = False
     waited_s: float = 0.0
+    issued: float = 0.0
+    """``time.perf_counter()`` when the caller asked (before waiting for a concurrency slot)."""
 
 
 class OpenAIGrounder:
@@ -296,23 +305,26 @@ class OpenAIGrounder:
 
     def ground(self, image: np.ndarray, query: str) -> Grounding:
         """Box the object ``query`` means in ``image`` ((H, W, 3) uint8 RGB); see the module docstring."""
+        issued = time.perf_counter()
         with self._thread_sem:
             try:
                 asyncio.get_running_loop()
             except RuntimeError:
-                return asyncio.run(self._aground_unlimited(image, query))
+                return asyncio.run(self._aground_unlimited(image, query, issued))
             with concurrent.futures.ThreadPoolExecutor(1) as pool:  # called from async code: own thread
-                return pool.submit(asyncio.run, self._aground_unlimited(image, query)).result()
+                coro = self._aground_unlimited(image, query, issued)
+                return pool.submit(contextvars.copy_context().run, asyncio.run, coro).result()
 
     async def aground(self, image: np.ndarray, query: str) -> Grounding:
         """Async :meth:`ground` (at most ``concurrency`` in flight per event loop)."""
+        issued = time.perf_counter()
         loop = asyncio.get_running_loop()
         with self._lock:
             sem = self._loop_sems.get(loop)
             if sem is None:
                 sem = self._loop_sems[loop] = asyncio.Semaphore(self.config.concurrency)
         async with sem:
-            return await self._aground_unlimited(image, query)
+            return await self._aground_unlimited(image, query, issued)
 
     def backoff_delay(self, retry_index: int, retry_after: float | None = None) -> float:
         """Seconds to wait before retry ``retry_index`` (0-based): capped exponential times seeded jitter,
@@ -325,10 +337,12 @@ class OpenAIGrounder:
 
     # -------------------------------------------------------------------------------------------- core
 
-    async def _aground_unlimited(self, image: np.ndarray, query: str) -> Grounding:
+    async def _aground_unlimited(
+        self, image: np.ndarray, query: str, issued: float | None = None
+    ) -> Grounding:
         cfg = self.config
         t0 = time.monotonic()
-        st = _ViewState(start=t0, deadline=t0 + cfg.total_timeout_s)
+        st = _ViewState(start=t0, deadline=t0 + cfg.total_timeout_s, issued=issued or time.perf_counter())
         req = await asyncio.to_thread(self._prepare, image, query)
         async with httpx.AsyncClient(
             timeout=self._timeout(cfg.request_timeout_s), verify=self._verify(), trust_env=True
@@ -425,7 +439,10 @@ class OpenAIGrounder:
             if not content.strip() and isinstance(msg.get("refusal"), str):
                 content = msg["refusal"]
             return _Outcome(
-                "ok", text=self._redact(content), finish_reason=_str_or_none(choice.get("finish_reason"))
+                "ok",
+                text=self._redact(content),
+                finish_reason=_str_or_none(choice.get("finish_reason")),
+                usage=_usage(data.get("usage")),
             )
         if status == 200:
             if isinstance(data, dict) and "error" in data and _MODEL_WORDS.search(message):
@@ -468,11 +485,13 @@ class OpenAIGrounder:
         image_part: dict[str, Any] = {"type": "image_url", "image_url": {"url": url}}
         if cfg.image_detail != "none":
             image_part["image_url"]["detail"] = cfg.image_detail
+        # the text precedes the image: servers with prefix caching (vLLM) reuse the system prompt and the
+        # query's tokens across every view of the same size and query
         messages = [
             {"role": "system", "content": grounding_system_prompt(self.frame, input_wh)},
-            {"role": "user", "content": [image_part, {"type": "text", "text": grounding_user_prompt(query)}]},
+            {"role": "user", "content": [{"type": "text", "text": grounding_user_prompt(query)}, image_part]},
         ]
-        return _Request(messages, orig_wh, input_wh)
+        return _Request(messages, orig_wh, input_wh, image_bytes=_data_url_bytes(url))
 
     def _payload(self, req: _Request, with_schema: bool) -> dict[str, Any]:
         cfg = self.config
@@ -498,11 +517,15 @@ class OpenAIGrounder:
         extra = {**g.extra, **self._extra(req, st), "json_schema": with_schema}
         if outcome.finish_reason is not None:
             extra["finish_reason"] = outcome.finish_reason
+        if outcome.usage is not None:
+            extra["usage"] = dict(outcome.usage)
+        self._account(req, st, ok=True, usage=outcome.usage)
         return dataclasses.replace(g, latency_s=time.monotonic() - st.start, extra=extra)
 
     def _failure(self, req: _Request, st: _ViewState, message: str) -> Grounding:
         msg = self._redact(f"{message} (after {st.attempts} attempt{'s' if st.attempts != 1 else ''})")
         log.warning("%s: %s", self.name, msg)
+        self._account(req, st, ok=False, usage=None)
         return Grounding(
             found=False,
             box_xyxy=None,
@@ -520,6 +543,21 @@ class OpenAIGrounder:
             "orig_wh": list(req.orig_wh),
             "input_wh": list(req.input_wh),
         }
+
+    def _account(self, req: _Request, st: _ViewState, *, ok: bool, usage: dict[str, int] | None) -> None:
+        """Record this view's call into the active :class:`~realm.models._accounting.QueryAccounting`."""
+        usage = usage or {}
+        record_call(
+            "mllm",
+            issued=st.issued,
+            ok=ok,
+            image_wh=tuple(req.input_wh),
+            orig_wh=tuple(req.orig_wh),
+            image_bytes=req.image_bytes,
+            prompt_tokens=usage.get("prompt_tokens"),
+            completion_tokens=usage.get("completion_tokens"),
+            attempts=st.attempts,
+        )
 
     def _headers(self) -> dict[str, str]:
         headers = {"Content-Type": "application/json", "Accept": "application/json"}
@@ -567,6 +605,8 @@ def _check_config(cfg: OpenAIGrounderConfig) -> None:
         raise ConfigError(f"OpenAIGrounder: use_json_schema={cfg.use_json_schema!r} must be auto, on or off")
     if cfg.image_format not in ("png", "jpeg"):
         raise ConfigError(f"OpenAIGrounder: image_format={cfg.image_format!r} must be png or jpeg")
+    if not 1 <= cfg.jpeg_quality <= 95:
+        raise ConfigError(f"OpenAIGrounder: jpeg_quality={cfg.jpeg_quality!r} must be in 1..95")
     if not 0 < cfg.min_pixels <= cfg.max_pixels:
         raise ConfigError(
             f"OpenAIGrounder: min_pixels={cfg.min_pixels} max_pixels={cfg.max_pixels} need 0 < min <= max"
@@ -633,6 +673,20 @@ def _retry_after(headers: httpx.Headers) -> float | None:
         return max(0.0, parsedate_to_datetime(value).timestamp() - time.time())
     except (TypeError, ValueError, IndexError, OverflowError):
         return None
+
+
+def _usage(v: Any) -> dict[str, int] | None:
+    """``prompt_tokens`` / ``completion_tokens`` of an OpenAI ``usage`` object (None when absent or bad)."""
+    if not isinstance(v, dict):
+        return None
+    out = {k: int(v[k]) for k in ("prompt_tokens", "completion_tokens") if isinstance(v.get(k), int)}
+    return out or None
+
+
+def _data_url_bytes(url: str) -> int:
+    """Decoded size of a base64 ``data:`` URL's payload."""
+    b64 = url.partition(",")[2]
+    return len(b64) * 3 // 4 - b64[-2:].count("=")
 
 
 def _str_or_none(v: Any) -> str | None:

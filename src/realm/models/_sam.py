@@ -19,6 +19,7 @@ import torch
 
 from realm._util import resolve_device
 from realm.errors import ConfigError, ModelError
+from realm.models._accounting import record_call
 from realm.models._hf import load_local_model, read_optional_json, resolve_dtype
 from realm.models._resize import IMAGENET_MEAN, IMAGENET_STD, ResizeLongestSide, check_rgb_image
 from realm.models._types import BoxMask, BoxXYXY
@@ -212,6 +213,9 @@ class SamBoxSegmenter:
         masks = (full > self.mask_threshold).cpu().numpy()
         scores = iou[rows, best].cpu().numpy()
         dt = (time.perf_counter() - t0) / len(boxes)
+        h, w = state.transform.orig_hw
+        for _ in range(len(boxes)):  # one SAM call per box prompt, into the active QueryAccounting
+            record_call("sam", issued=t0, orig_wh=(w, h))
         return [BoxMask(mask=masks[i], score=float(scores[i]), latency_s=dt) for i in range(len(boxes))]
 
 
