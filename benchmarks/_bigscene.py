@@ -92,7 +92,7 @@ def resample_gaussians(scene: GaussianScene, target: int, *, seed: int = 0) -> G
 
 
 def build_big_scene(
-    num_gaussians: int,
+    num_gaussians: int | None,
     *,
     num_train: int,
     num_test: int,
@@ -103,7 +103,7 @@ def build_big_scene(
     device: torch.device | str = "cpu",
 ) -> BigScene:
     """The generator's ``preset`` room with ``num_train`` + ``num_test`` cameras of ``width`` x
-    ``height``, resampled to exactly ``num_gaussians`` Gaussians on ``device``."""
+    ``height``, resampled to exactly ``num_gaussians`` Gaussians (None: as generated) on ``device``."""
     from realm.sim import SynthConfig, generate_scene
 
     t0 = time.perf_counter()
@@ -114,6 +114,7 @@ def build_big_scene(
     g = synth.gaussians
     g = g.replace(attributes={"instance_id": g.attributes["instance_id"].to(torch.int64)})
     n0 = g.num_gaussians
+    num_gaussians = n0 if num_gaussians is None else num_gaussians
     scene = resample_gaussians(g.to(device), num_gaussians, seed=seed)
     _sync(scene.device)
     secs = time.perf_counter() - t0

@@ -398,10 +398,15 @@ class LatencyServer:
         self._httpd.serve_forever()
 
     def stop(self) -> None:
+        """Stop a server started with :meth:`start` and close its socket."""
         self._httpd.shutdown()
-        self._httpd.server_close()
+        self.close()
         if self._thread is not None:
             self._thread.join(timeout=5)
+
+    def close(self) -> None:
+        """Close the listening socket (after :meth:`serve_forever` returned)."""
+        self._httpd.server_close()
 
     def __enter__(self) -> LatencyServer:
         return self.start()

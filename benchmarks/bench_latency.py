@@ -1,0 +1,327 @@
+"""End-to-end query latency against a latency-faithful MLLM server: wall time, MLLM calls, rounds per query.
+
+What a user waits for with real models is the number of *sequential* MLLM rounds times the server's
+latency, plus SAM, plus realm's own work between rounds. This script measures exactly that on
+realm.sim's synthetic room (``--preset default``: 10 objects, ~55k Gaussians, 120 training views at
+320x240) with:
+
+* the MLLM: realm.sim's latency server (``benchmarks/latency_server.py``, an EVALUATION TOOL: the
+  simulated grounder at ``--p`` answering from ground truth) started as a separate process on
+  127.0.0.1 with ``--latency`` s per call (1.5), ``--concurrency`` batch slots (16) with queueing,
+  ``--jitter`` (0.1) and ``--tail-rate`` (10 %) of replies ``--tail-factor`` (3x) slower, asked through
+  realm's real :class:`~realm.models.OpenAIGrounder` over HTTP (``ServedSimGrounder`` registers each
+  view's ground truth with the server first: a few ms per view);
+* SAM: realm.sim's simulated segmenter taking ``--sam-latency`` s (0.05) per call;
+* realm: ``QueryEngine.run`` with the default ``QueryConfig`` (as ``realm query``), on an identity field
+  built from ground truth (``bench_query.gt_field``: no training, so the script starts in seconds),
+  candidate views cached before the first timed query (a session's later queries).
+
+Per query it prints the wall time, realm's own time (``ours_total``: everything but the MLLM, SAM and
+the ground-truth renders the simulated models need), the ground-truth renders (evaluation overhead a
+real session does not have; "wall - oracle" leaves them out), the MLLM calls, the sequential MLLM rounds
+(from :class:`realm.models._accounting.QueryAccounting`: calls whose issue-to-answer intervals overlap
+form one round), SAM calls, the tokens the server reported and whether the answer was the target; then
+the medians and the bound ``(rounds x latency + ours_total) x 1.1``.
+
+    python benchmarks/bench_latency.py                      # CPU or CUDA (auto), the defaults above
+    python benchmarks/bench_latency.py --quick              # small scene, 0.2 s per call (smoke test)
+    source .gpu/setup.sh && PYTHONPATH=src:$PYTHONPATH python benchmarks/bench_latency.py   # GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+_HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(_HERE))
+try:
+    import realm  # noqa: F401
+except ImportError:  # not installed (the GPU machine): use the checkout's src/
+    sys.path.insert(0, str(_HERE.parent / "src"))
+
+import torch  # noqa: E402
+
+from _bigscene import (  # noqa: E402
+    BigScene,
+    _sync,
+    build_big_scene,
+    device_name,
+    print_table,
+    render_backend,
+    resolve,
+    write_json,
+)
+
+MODEL = "Qwen/Qwen2.5-VL-7B-Instruct"
+"""The served model name (picks the qwen2.5 box frame: absolute pixels of the image as sent)."""
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="auto", help="'auto' (cuda if available), 'cuda', 'cpu'")
+    ap.add_argument("--backend", default="auto", help="render backend: auto, gsplat, torch")
+    ap.add_argument("--preset", default="default", help="realm.sim preset of the synthetic room")
+    ap.add_argument("--views", type=int, default=None, help="training views (default: the preset's)")
+    ap.add_argument("--queries", type=int, default=10, help="timed queries (explicit prompts, by object)")
+    ap.add_argument("--latency", type=float, default=1.5, help="MLLM service seconds per call")
+    ap.add_argument("--concurrency", type=int, default=16, help="the MLLM server's batch slots")
+    ap.add_argument("--jitter", type=float, default=0.1, help="relative +- jitter of an MLLM call")
+    ap.add_argument("--tail-rate", type=float, default=0.1, help="share of slow MLLM replies")
+    ap.add_argument("--tail-factor", type=float, default=3.0, help="slow replies are this many times slower")
+    ap.add_argument("--sam-latency", type=float, default=0.05, help="simulated SAM seconds per call")
+    ap.add_argument("--p", type=float, default=0.3, help="simulated grounder's wrong-answer probability")
+    ap.add_argument(
+        "--realm-concurrency",
+        type=int,
+        default=None,
+        help="realm's requests in flight (default: QueryConfig's)",
+    )
+    ap.add_argument("--image-format", choices=["jpeg", "png"], default="jpeg", help="encoding of sent views")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true", help="small scene, 24 views, 0.2 s per call, 3 queries")
+    ap.add_argument("--json", type=Path, default=None, help="also write the report as JSON here")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.preset, args.views, args.queries, args.latency = "small", args.views or 24, 3, 0.2
+        args.sam_latency = min(args.sam_latency, 0.01)
+    return args
+
+
+def build_scene(args: argparse.Namespace, dev: torch.device) -> BigScene:
+    """The preset's room as generated (no resampling), ground-truth ids attached."""
+    from realm.sim import SynthConfig
+
+    cfg = SynthConfig.preset(args.preset, seed=args.seed)
+    return build_big_scene(
+        None,
+        num_train=args.views or cfg.num_train_views,
+        num_test=1,
+        width=cfg.width,
+        height=cfg.height,
+        preset=args.preset,
+        seed=args.seed,
+        device=dev,
+    )
+
+
+class ServerProcess:
+    """benchmarks/latency_server.py in a child process; :attr:`url` once it listens."""
+
+    def __init__(self, args: argparse.Namespace, gt_dir: Path):
+        cmd = [
+            sys.executable,
+            str(_HERE / "latency_server.py"),
+            str(gt_dir),
+            *("--port", "0", "--model", MODEL, "--latency", str(args.latency)),
+            *("--concurrency", str(args.concurrency), "--jitter", str(args.jitter)),
+            *("--tail-rate", str(args.tail_rate), "--tail-factor", str(args.tail_factor)),
+            *("--p", str(args.p), "--seed", str(args.seed)),
+        ]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+        line: list[str] = []
+        reader = threading.Thread(target=lambda: line.append(self.proc.stdout.readline()), daemon=True)
+        reader.start()
+        reader.join(timeout=120)
+        if not line or not line[0].startswith("http"):
+            self.close()
+            raise SystemExit(f"bench_latency: the latency server did not start ({line[:1]})")
+        self.url = line[0].strip()
+
+    def stats(self) -> dict[str, Any]:
+        import httpx
+
+        return httpx.get(self.url.removesuffix("/v1") + "/sim/stats", timeout=10).json()
+
+    def close(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+def _queries(big: BigScene, n: int) -> list[tuple[str, int]]:
+    out = []
+    for inst in big.instances:
+        p = big.prompts.get(inst.name)
+        if inst.kind == "object" and p and p.get("explicit"):
+            out.append((p["explicit"][0], int(inst.id)))
+    return [out[i % len(out)] for i in range(n)]
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from bench_query import gt_field
+    from realm.agent import GroundTruthOracle, QueryConfig, QueryEngine
+    from realm.models import OpenAIGrounder
+    from realm.models._accounting import QueryAccounting
+    from realm.sim import make_simulated_segmenter
+    from realm.sim._latency import LatencySegmenter
+    from realm.sim._server import ServedSimGrounder
+
+    dev = resolve(args.device)
+    backend = render_backend(args.backend, dev)
+    big = build_scene(args, dev)
+    field = gt_field(big, noise=0.05, scale=10.0, seed=args.seed)
+    cfg = QueryConfig(seed=args.seed)
+    if args.realm_concurrency:
+        cfg = QueryConfig(seed=args.seed, concurrency=args.realm_concurrency)
+    with tempfile.TemporaryDirectory() as tmp:
+        gt_dir = Path(tmp)
+        (gt_dir / "instances.json").write_text(json.dumps([i.to_json() for i in big.instances]))
+        (gt_dir / "prompts.json").write_text(json.dumps(big.prompts))
+        server = ServerProcess(args, gt_dir)
+    try:
+        inner = OpenAIGrounder(server.url, MODEL, concurrency=cfg.concurrency, image_format=args.image_format)
+        inner.check()
+        grounder = ServedSimGrounder(inner, server.url)
+        segmenter = LatencySegmenter(make_simulated_segmenter("sim"), args.sam_latency, seed=args.seed)
+        oracle = GroundTruthOracle(big.scene, big.gt_ids, backend=backend)
+        engine = QueryEngine(big.scene, field, big.train, cfg=cfg, backend=backend, oracle=oracle)
+        t0 = time.perf_counter()
+        engine.candidate_views()
+        _ = engine.labels
+        warm_s = time.perf_counter() - t0
+        rows = []
+        for text, target in _queries(big, args.queries):
+            acc = QueryAccounting()
+            _sync(dev)
+            t0 = time.perf_counter()
+            with acc.activate():
+                res = engine.run(text, grounder, segmenter)
+            _sync(dev)
+            wall = time.perf_counter() - t0
+            s = acc.summary()
+            tm = res.timings
+            rows.append(
+                {
+                    "query": text,
+                    "correct": res.target_id == target,
+                    "wall_s": wall,
+                    "oracle_s": tm.get("oracle_gt", 0.0),
+                    "ours_s": tm["ours_total"],
+                    "mllm_s": tm["mllm_total"],
+                    "sam_s": tm["sam_total"],
+                    "mllm_calls": s["mllm_calls"],
+                    "rounds": s["mllm_rounds"],
+                    "sam_calls": s["sam_calls"],
+                    "prompt_tokens": s["prompt_tokens"],
+                    "completion_tokens": s["completion_tokens"],
+                    "image_sizes": s["image_sizes"],
+                }
+            )
+        stats = server.stats()
+    finally:
+        server.close()
+    return {
+        "device": device_name(dev),
+        "render_backend": backend,
+        "scene": big.source,
+        "train_views": len(big.train),
+        "resolution": [int(big.train.width[0]), int(big.train.height[0])],
+        "server": {
+            "latency_s": args.latency,
+            "concurrency": args.concurrency,
+            "jitter": args.jitter,
+            "tail": f"{args.tail_rate:.0%} x{args.tail_factor:g}",
+            "p": args.p,
+            **stats,
+        },
+        "sam_latency_s": args.sam_latency,
+        "realm_concurrency": cfg.concurrency,
+        "image_format": args.image_format,
+        "candidate_views_s": warm_s,
+        "queries": rows,
+    }
+
+
+def print_report(r: dict[str, Any]) -> None:
+    srv = r["server"]
+    print(
+        f"device: {r['device']} (render backend {r['render_backend']}); scene: {r['scene']}, "
+        f"{r['train_views']} views at {r['resolution'][0]}x{r['resolution'][1]}\n"
+        f"MLLM: simulated grounder (evaluation tool, p={srv['p']:g}) behind the latency server: "
+        f"{srv['latency_s']:g} s per call, {srv['concurrency']} slots, jitter {srv['jitter']:g}, slow tail "
+        f"{srv['tail']}; realm keeps {r['realm_concurrency']} requests in flight, views sent as "
+        f"{r['image_format']}; SAM: simulated, {r['sam_latency_s'] * 1000:g} ms per call. Candidate views "
+        f"rendered and cached before the first query: {r['candidate_views_s']:.2f} s."
+    )
+    rows = []
+    for q in r["queries"]:
+        rows.append(
+            (
+                q["query"],
+                "yes" if q["correct"] else "no",
+                f"{q['wall_s']:.2f}",
+                f"{q['wall_s'] - q['oracle_s']:.2f}",
+                f"{q['ours_s']:.2f}",
+                f"{q['mllm_s']:.2f}",
+                str(q["mllm_calls"]),
+                str(q["rounds"]),
+                str(q["sam_calls"]),
+                str(q["prompt_tokens"]),
+                "/".join(q["image_sizes"]),
+            )
+        )
+    med = {
+        k: statistics.median(q[k] for q in r["queries"]) for k in ("wall_s", "ours_s", "mllm_calls", "rounds")
+    }
+    med["wall_excl"] = statistics.median(q["wall_s"] - q["oracle_s"] for q in r["queries"])
+    rows.append(
+        (
+            "**median**",
+            f"{sum(q['correct'] for q in r['queries'])}/{len(r['queries'])}",
+            f"**{med['wall_s']:.2f}**",
+            f"**{med['wall_excl']:.2f}**",
+            f"{med['ours_s']:.2f}",
+            "",
+            f"{med['mllm_calls']:g}",
+            f"**{med['rounds']:g}**",
+            "",
+            "",
+            "",
+        )
+    )
+    header = (
+        "query",
+        "target",
+        "wall s",
+        "wall - oracle s",
+        "ours s",
+        "MLLM s",
+        "MLLM calls",
+        "rounds",
+        "SAM calls",
+        "prompt tokens",
+        "sent sizes",
+    )
+    print_table(
+        "Per query (wall: end to end; oracle: ground-truth renders for the simulated models)", rows, header
+    )
+    bound = (med["rounds"] * srv["latency_s"] + med["ours_s"]) * 1.1
+    print(
+        f"\nbound (median rounds x {srv['latency_s']:g} s + median ours) x 1.1 = {bound:.2f} s; "
+        f"median wall - oracle = {med['wall_excl']:.2f} s. Server: {srv['requests']} requests, at most "
+        f"{srv['max_in_service']} in service and {srv['max_waiting']} waiting at once."
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    r = run(args)
+    print_report(r)
+    if args.json is not None:
+        write_json(args.json, r)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
