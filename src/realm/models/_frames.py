@@ -15,6 +15,18 @@ Frames (``values`` are the four numbers the model writes, in the model's order):
 - ``"pixels"``: ``[x1, y1, x2, y2]`` absolute pixels of the image as sent (GPT-4o style); the image is
   sent at its original size unless it exceeds the pixel budget, so usually these are original pixels.
 - ``"norm1"``: ``[x1, y1, x2, y2]`` as 0-1 fractions of the width / height.
+
+Pixel budget of a sent view (:func:`model_input_size`; ``min_pixels`` / ``max_pixels`` of
+:class:`~realm.models.OpenAIGrounderConfig`):
+
+- Qwen2.5-VL (``qwen2.5``): :func:`smart_resize`, both sides multiples of 28 (patch 14 x merge 2), the
+  area within ``[min_pixels, max_pixels]``, default ``max_pixels = 1280 * 28 * 28`` (1280 visual tokens,
+  ~1 MP; :func:`qwen_image_tokens` counts them). realm's views are at most ``render_max_side`` (640)
+  pixels long, 640x480 becoming 644x476: 391 tokens. Serve the model with the same budget
+  (``--mm-processor-kwargs '{"max_pixels": ...}'`` in vLLM) so that the server's resize is a no-op and
+  the answer's pixel frame is the one realm sent.
+- every other frame: the view as rendered, or uniformly downscaled to ``max_pixels`` (never upscaled);
+  normalised frames do not depend on the size.
 """
 
 from __future__ import annotations
@@ -117,6 +129,12 @@ def smart_resize(
         h_bar = math.ceil(height * beta / factor) * factor
         w_bar = math.ceil(width * beta / factor) * factor
     return h_bar, w_bar
+
+
+def qwen_image_tokens(input_wh: WH, *, factor: int = QWEN_FACTOR) -> int:
+    """Visual tokens Qwen2(.5)-VL spends on an image of ``input_wh`` (already at its :func:`smart_resize`
+    size): one per ``factor`` x ``factor`` patch, vision start/end tokens not included."""
+    return (int(input_wh[0]) // factor) * (int(input_wh[1]) // factor)
 
 
 def model_input_size(

@@ -4,7 +4,12 @@ OpenAI, Gemini's OpenAI endpoint, ...).
 One request per view: the view is resized for the model's :class:`BoxFrame` (``smart_resize`` for
 Qwen2.5-VL, so its absolute-pixel answers are in a known frame), sent as a base64 data URL after the
 grounding system prompt, optionally with a strict ``response_format`` JSON schema, and the reply is
-read by :func:`realm.models._parse.parse_grounding`.
+read by :func:`realm.models._parse.parse_grounding`. The user turn puts the query's text BEFORE the image,
+so servers with prefix caching (vLLM's ``--enable-prefix-caching``) reuse the system prompt and the
+query across the views of one query; views go as JPEG (``jpeg_quality`` 90) by default, at the pixel
+budget of :mod:`realm.models._frames`. Each view's call is recorded into the active
+:class:`~realm.models._accounting.QueryAccounting` (image size and bytes as sent, attempts, and the
+``usage`` tokens when the server reports them; also in ``Grounding.extra["usage"]``).
 
 Failure policy:
 

@@ -63,11 +63,11 @@ import numpy as np
 
 from realm.errors import ConfigError, ModelError
 from realm.models._frames import (
-    QWEN_FACTOR,
     QWEN_MAX_PIXELS,
     QWEN_MIN_PIXELS,
     BoxFrame,
     frame_for_model,
+    qwen_image_tokens,
     smart_resize,
     to_model_frame,
 )
@@ -446,7 +446,7 @@ class LatencyServer:
     def image_tokens(self, wh: tuple[int, int]) -> int:
         """Qwen2.5-VL's token count of an image of ``wh`` as its processor resizes it."""
         h, w = smart_resize(wh[1], wh[0], min_pixels=self.cfg.min_pixels, max_pixels=self.cfg.max_pixels)
-        return (h // QWEN_FACTOR) * (w // QWEN_FACTOR) + VISION_WRAP_TOKENS
+        return qwen_image_tokens((w, h)) + VISION_WRAP_TOKENS
 
     def text_tokens(self, text: str) -> int:
         return math.ceil(len(text.encode("utf-8")) / self.cfg.chars_per_token)
