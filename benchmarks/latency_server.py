@@ -27,7 +27,7 @@ except ImportError:  # not installed (the GPU machine): use the checkout's src/
     sys.path.insert(0, str(_HERE.parent / "src"))
 
 from realm.errors import RealmError  # noqa: E402
-from realm.sim._server import LatencyConfig, ServerConfig, ground_truth_server  # noqa: E402
+from realm.sim._server import LatencyConfig, LatencyServer, ServerConfig, ground_truth_server  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -54,32 +54,38 @@ def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
+def build_server(args: argparse.Namespace) -> LatencyServer:
+    """The server the options describe (not started); RealmError / OSError / ValueError on bad input."""
+    instances = json.loads((args.scene / "instances.json").read_text())
+    prompts = json.loads((args.scene / "prompts.json").read_text())
+    lat = LatencyConfig(
+        latency_s=args.latency,
+        jitter=args.jitter,
+        tail_rate=args.tail_rate,
+        tail_factor=args.tail_factor,
+        concurrency=args.concurrency,
+        seed=args.seed,
+    )
+    cfg = ServerConfig(
+        model=args.model,
+        host=args.host,
+        port=args.port,
+        latency=lat,
+        max_pixels=args.max_pixels,
+        max_model_len=args.max_model_len,
+        limit_images=args.limit_images,
+    )
+    return ground_truth_server(instances, prompts, cfg, p=args.p, seed=args.seed)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
-        instances = json.loads((args.scene / "instances.json").read_text())
-        prompts = json.loads((args.scene / "prompts.json").read_text())
-        lat = LatencyConfig(
-            latency_s=args.latency,
-            jitter=args.jitter,
-            tail_rate=args.tail_rate,
-            tail_factor=args.tail_factor,
-            concurrency=args.concurrency,
-            seed=args.seed,
-        )
-        cfg = ServerConfig(
-            model=args.model,
-            host=args.host,
-            port=args.port,
-            latency=lat,
-            max_pixels=args.max_pixels,
-            max_model_len=args.max_model_len,
-            limit_images=args.limit_images,
-        )
-        server = ground_truth_server(instances, prompts, cfg, p=args.p, seed=args.seed)
+        server = build_server(args)
     except (OSError, ValueError, RealmError) as e:
         print(f"latency_server: error: {e}", file=sys.stderr)
         return 1
+    lat = server.cfg.latency
     signal.signal(signal.SIGTERM, _interrupt)
     print(server.base_url, flush=True)
     print(

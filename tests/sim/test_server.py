@@ -173,3 +173,27 @@ def test_latency_segmenter_waits_and_records_sam_calls():
     assert all(m.mask[ids == 1].mean() > 0.8 and m.latency_s >= 0.03 for m in out)
     s = acc.summary()
     assert s["sam_calls"] == 3 and s["stages"]["local"]["sam_calls"] == 3
+
+
+def test_launcher_serves_from_a_scene_folder(tmp_path, capsys):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "latency_server.py"
+    spec = importlib.util.spec_from_file_location("_latency_server_launcher", script)
+    launcher = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(launcher)
+    (tmp_path / "instances.json").write_text(json.dumps(INSTANCES))
+    (tmp_path / "prompts.json").write_text(json.dumps(PROMPTS))
+    args = launcher.parse_args([str(tmp_path), "--port", "0", "--latency", "0.01", "--model", MODEL])
+    img, ids, boxes = make_view(5)
+    with launcher.build_server(args) as server:
+        assert server.base_url.startswith("http://127.0.0.1:")
+        assert server.cfg.latency.concurrency == 16 and server.cfg.latency.tail_factor == 3.0
+        served = ServedSimGrounder(OpenAIGrounder(server.base_url, MODEL), server.base_url)
+        served.inner.check()
+        g = served.ground(img, "the blue ball", view=SimView("v5", ids))
+        assert g.error is None and g.extra["usage"]["prompt_tokens"] > 0
+    assert launcher.main([str(tmp_path / "missing")]) == 1
+    assert capsys.readouterr().err.startswith("latency_server: error:")

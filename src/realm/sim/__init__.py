@@ -19,3 +19,9 @@ from realm.sim._scene_gen import SynthConfig as SynthConfig
 from realm.sim._scene_gen import SynthScene as SynthScene
 from realm.sim._scene_gen import generate_scene as generate_scene
 from realm.sim._scene_gen import write_scene as write_scene
+from realm.sim._latency import LatencySegmenter as LatencySegmenter
+from realm.sim._server import LatencyConfig as LatencyConfig
+from realm.sim._server import LatencyServer as LatencyServer
+from realm.sim._server import ServedSimGrounder as ServedSimGrounder
+from realm.sim._server import ServerConfig as ServerConfig
+from realm.sim._server import ground_truth_server as ground_truth_server
