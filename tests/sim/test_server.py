@@ -197,3 +197,24 @@ def test_launcher_serves_from_a_scene_folder(tmp_path, capsys):
         assert g.error is None and g.extra["usage"]["prompt_tokens"] > 0
     assert launcher.main([str(tmp_path / "missing")]) == 1
     assert capsys.readouterr().err.startswith("latency_server: error:")
+
+
+def test_a_call_dropped_by_a_round_deadline_is_recorded_as_cancelled():
+    img, ids, _ = make_view(2)
+    cfg = fast(latency={"latency_s": 0.05, "tail_rate": 1.0, "tail_factor": 40.0})  # every reply 2 s
+    with ground_truth_server(INSTANCES, PROMPTS, cfg, p=0.0) as server:
+        server.registry.add("v", img, ids)
+        grounder = OpenAIGrounder(server.base_url, MODEL)
+        acc = QueryAccounting()
+
+        async def with_deadline():
+            with acc.activate():
+                task = asyncio.ensure_future(grounder.aground(img, "the red mug"))
+                done, _ = await asyncio.wait([task], timeout=0.3)
+                task.cancel()
+                return done
+
+        assert not asyncio.run(with_deadline())
+    s = acc.summary()
+    assert s["mllm_calls"] == 1 and s["mllm_cancelled"] == 1 and s["mllm_failed"] == 0
+    assert 0.25 <= acc.calls[0].seconds < 1.5

@@ -1,5 +1,9 @@
 """realm.models."""
 
+# Per-query accounting of model calls (calls, rounds, images, tokens, stage times).
+from realm.models._accounting import ModelCall as ModelCall
+from realm.models._accounting import QueryAccounting as QueryAccounting
+
 # MLLM grounding: box frames, prompt, tolerant reply parser, OpenAI-compatible HTTP backend, spec factory.
 from realm.models._factory import build_grounder as build_grounder
 from realm.models._frames import BoxFrame as BoxFrame
@@ -38,7 +42,3 @@ from realm.models._types import Grounding as Grounding
 from realm.models._types import InstanceMasks as InstanceMasks
 from realm.models._types import aground_many as aground_many
 from realm.models._types import ground_many as ground_many
-
-# Per-query accounting of model calls (calls, rounds, images, tokens, stage times).
-from realm.models._accounting import ModelCall as ModelCall
-from realm.models._accounting import QueryAccounting as QueryAccounting

@@ -9,6 +9,11 @@ so no adapter signature changes: the caller wraps a query in ``with acc.activate
 follow ``asyncio`` tasks and ``asyncio.to_thread``; code that hands work to a thread pool itself must
 submit ``contextvars.copy_context().run`` (as :meth:`OpenAIGrounder.ground` does).
 
+Adapters that record their own calls say so with a class attribute ``records_calls = True``
+(:class:`~realm.models.OpenAIGrounder`, :class:`~realm.models.SamBoxSegmenter`,
+:class:`~realm.sim.LatencySegmenter`, :class:`~realm.sim.ServedSimGrounder`); for any other model the
+caller records the call itself with :func:`record_call`.
+
 Rounds are derived from the calls' times, not declared: each MLLM call covers ``[issued_s, done_s]``
 (issued = when the caller asked for it, before any client-side queueing), and the calls whose
 intervals overlap, directly or through other calls, form one *sequential round*. A stage that sends
@@ -60,6 +65,9 @@ class ModelCall:
     """Completion tokens the server reported in ``usage`` (None when it reported none)."""
     attempts: int = 1
     """HTTP attempts (1 + retries)."""
+    cancelled: bool = False
+    """The caller dropped the call before its answer came (e.g. a round deadline); it may or may not
+    have reached the server. ``done_s`` is when it was dropped."""
 
     @property
     def seconds(self) -> float:
@@ -178,7 +186,8 @@ class QueryAccounting:
             }
         return {
             "mllm_calls": len(mllm),
-            "mllm_failed": sum(not c.ok for c in mllm),
+            "mllm_failed": sum(not c.ok and not c.cancelled for c in mllm),
+            "mllm_cancelled": sum(c.cancelled for c in mllm),
             "mllm_rounds": len(call_rounds(mllm)),
             "images": len(sizes),
             "image_sizes": sorted({f"{w}x{h}" for w, h in sizes}),

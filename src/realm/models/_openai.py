@@ -236,6 +236,9 @@ class OpenAIGrounder:
     ``max_pixels``, ``temperature``, ``use_json_schema``, ``concurrency``, ...).
     """
 
+    records_calls = True
+    """Each answered view is recorded into the active QueryAccounting (see realm.models._accounting)."""
+
     def __init__(self, base_url: str, model: str, **options: Any):
         if "use_json_schema" in options and isinstance(options["use_json_schema"], bool):
             options["use_json_schema"] = "on" if options["use_json_schema"] else "off"
@@ -328,8 +331,12 @@ class OpenAIGrounder:
             sem = self._loop_sems.get(loop)
             if sem is None:
                 sem = self._loop_sems[loop] = asyncio.Semaphore(self.config.concurrency)
-        async with sem:
-            return await self._aground_unlimited(image, query, issued)
+        try:
+            async with sem:
+                return await self._aground_unlimited(image, query, issued)
+        except asyncio.CancelledError:  # dropped by the caller (a round deadline): still a call made
+            record_call("mllm", issued=issued, ok=False, cancelled=True)
+            raise
 
     def backoff_delay(self, retry_index: int, retry_after: float | None = None) -> float:
         """Seconds to wait before retry ``retry_index`` (0-based): capped exponential times seeded jitter,

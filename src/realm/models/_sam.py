@@ -193,6 +193,9 @@ class SamBoxSegmenter:
         return logits, iou
 
     # ------------------------------------------------------------------ public
+    records_calls = True
+    """Each box prompt is recorded into the active QueryAccounting (see realm.models._accounting)."""
+
     def segment(self, image: np.ndarray, box_xyxy: BoxXYXY, *, image_key: str | None = None) -> BoxMask:
         """Mask (H, W) bool in original pixels for one XYXY box prompt (pixels of ``image``)."""
         return self.segment_boxes(image, [box_xyxy], image_key=image_key)[0]

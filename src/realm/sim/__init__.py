@@ -3,6 +3,7 @@
 from realm.sim._gt import GroundTruth as GroundTruth
 from realm.sim._gt import Instance as Instance
 from realm.sim._gt import load_ground_truth as load_ground_truth
+from realm.sim._latency import LatencySegmenter as LatencySegmenter
 from realm.sim._masks import SimMaskConfig as SimMaskConfig
 from realm.sim._masks import SimulatedMaskSource as SimulatedMaskSource
 from realm.sim._masks import simulate_instance_masks as simulate_instance_masks
@@ -19,7 +20,6 @@ from realm.sim._scene_gen import SynthConfig as SynthConfig
 from realm.sim._scene_gen import SynthScene as SynthScene
 from realm.sim._scene_gen import generate_scene as generate_scene
 from realm.sim._scene_gen import write_scene as write_scene
-from realm.sim._latency import LatencySegmenter as LatencySegmenter
 from realm.sim._server import LatencyConfig as LatencyConfig
 from realm.sim._server import LatencyServer as LatencyServer
 from realm.sim._server import ServedSimGrounder as ServedSimGrounder

@@ -25,6 +25,9 @@ class LatencySegmenter:
     as one (and is still handed the view's ground truth).
     """
 
+    records_calls = True
+    """Each call is recorded into the active QueryAccounting."""
+
     def __init__(self, inner: Any, latency_s: float = 0.05, *, jitter: float = 0.0, seed: int = 0):
         if latency_s < 0 or not 0 <= jitter <= 1:
             raise ConfigError(

@@ -221,6 +221,8 @@ class ViewRegistry:
                     f"truth {gt.shape}"
                 )
             thumb = thumbnail(img)
+        if gt.size and gt.min() >= 0:  # ids in the smallest type (a 640x480 room view: 300 KB, not 1.2 MB)
+            gt = gt.astype(np.min_scalar_type(int(gt.max())), copy=False)
         view = RegisteredView(str(key), gt, thumb)
         with self._lock:
             self._views.pop(view.key, None)
@@ -664,6 +666,9 @@ class ServedSimGrounder:
     ``inner`` about the image, over HTTP like any real model. Registration costs a few milliseconds per
     view and is inside the call's time.
     """
+
+    records_calls = True
+    """``inner`` (an OpenAIGrounder) records each call into the active QueryAccounting."""
 
     def __init__(self, inner: Any, server_url: str):
         import httpx
