@@ -252,8 +252,12 @@ class ViewRegistry:
 
 
 def encode_view(key: str, image: np.ndarray, gt_ids: np.ndarray) -> dict[str, Any]:
-    """The JSON body of ``POST /sim/views`` for one rendered view (thumbnail + zlib'd int32 ids)."""
-    gt = np.ascontiguousarray(np.asarray(gt_ids, dtype="<i4"))
+    """The JSON body of ``POST /sim/views`` for one rendered view (thumbnail + zlib'd ids, in the smallest
+    of uint8 / uint16 / int32 that holds them)."""
+    gt = np.asarray(gt_ids)
+    lo, hi = (int(gt.min()), int(gt.max())) if gt.size else (0, 0)
+    dtype = "u1" if 0 <= lo and hi < 256 else ("<u2" if 0 <= lo and hi < 65536 else "<i4")
+    gt = np.ascontiguousarray(gt.astype(dtype))
     thumb = np.clip(np.round(thumbnail(image)), 0, 255).astype(np.uint8)
     return {
         "key": str(key),
@@ -261,6 +265,7 @@ def encode_view(key: str, image: np.ndarray, gt_ids: np.ndarray) -> dict[str, An
         "height": int(gt.shape[0]),
         "thumbnail": base64.b64encode(thumb.tobytes()).decode("ascii"),
         "gt_ids": base64.b64encode(zlib.compress(gt.tobytes(), 1)).decode("ascii"),
+        "dtype": dtype,
     }
 
 
@@ -268,7 +273,10 @@ def _decode_view(body: Mapping[str, Any]) -> tuple[str, np.ndarray, np.ndarray]:
     try:
         key, w, h = str(body["key"]), int(body["width"]), int(body["height"])
         thumb = np.frombuffer(base64.b64decode(body["thumbnail"]), np.uint8)
-        gt = np.frombuffer(zlib.decompress(base64.b64decode(body["gt_ids"])), "<i4")
+        dtype = str(body.get("dtype", "<i4"))
+        if dtype not in ("u1", "<u2", "<i4"):
+            raise ValueError(f"dtype {dtype!r} is not u1, <u2 or <i4")
+        gt = np.frombuffer(zlib.decompress(base64.b64decode(body["gt_ids"])), dtype)
         return key, thumb.reshape(THUMB_SIDE, THUMB_SIDE, 3).astype(np.float32), gt.reshape(h, w).copy()
     except (KeyError, TypeError, ValueError, binascii.Error, zlib.error) as e:
         raise HTTPFailure(400, f"bad view registration ({type(e).__name__}: {e})") from None
@@ -677,13 +685,19 @@ class ServedSimGrounder:
         self.name = f"simulated-served({inner.name})"
         url = httpx.URL(server_url.rstrip("/"))
         self._views_url = url.copy_with(path="/sim/views")
+        self._ssl: Any = None
+        """One TLS context for every registration (building one per client costs ~50 ms)."""
 
     async def aground(self, image: np.ndarray, query: str, *, view: SimView | None = None) -> Any:
         import httpx
 
         if view is not None:
+            if self._ssl is None:
+                import ssl
+
+                self._ssl = ssl.create_default_context()
             try:
-                async with httpx.AsyncClient(timeout=30.0, trust_env=False) as client:
+                async with httpx.AsyncClient(timeout=30.0, trust_env=False, verify=self._ssl) as client:
                     resp = await client.post(self._views_url, json=encode_view(view.key, image, view.gt_ids))
             except httpx.HTTPError as e:
                 raise ModelError(
