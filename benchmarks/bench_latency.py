@@ -20,7 +20,8 @@ Per query it prints the wall time, realm's own time (``ours_total``: everything 
 the ground-truth renders the simulated models need), the ground-truth renders (evaluation overhead a
 real session does not have; "wall - oracle" leaves them out), the MLLM calls, the sequential MLLM rounds
 (from :class:`realm.models._accounting.QueryAccounting`: calls whose issue-to-answer intervals overlap
-form one round), SAM calls, the tokens the server reported and whether the answer was the target; then
+form one round) with each round's span (issue of its first call to the answer of its last: the slowest
+reply decides it), SAM calls, the tokens the server reported and whether the answer was the target; then
 the medians and the bound ``(rounds x latency + ours_total) x 1.1``.
 
     python benchmarks/bench_latency.py                      # CPU or CUDA (auto), the defaults above
@@ -212,6 +213,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     "sam_s": tm["sam_total"],
                     "mllm_calls": s["mllm_calls"],
                     "rounds": s["mllm_rounds"],
+                    "round_s": s["mllm_round_s"],
                     "sam_calls": s["sam_calls"],
                     "prompt_tokens": s["prompt_tokens"],
                     "completion_tokens": s["completion_tokens"],
@@ -266,6 +268,7 @@ def print_report(r: dict[str, Any]) -> None:
                 f"{q['mllm_s']:.2f}",
                 str(q["mllm_calls"]),
                 str(q["rounds"]),
+                " + ".join(f"{t:.2f}" for t in q["round_s"]),
                 str(q["sam_calls"]),
                 str(q["prompt_tokens"]),
                 "/".join(q["image_sizes"]),
@@ -288,6 +291,7 @@ def print_report(r: dict[str, Any]) -> None:
             "",
             "",
             "",
+            "",
         )
     )
     header = (
@@ -299,6 +303,7 @@ def print_report(r: dict[str, Any]) -> None:
         "MLLM s",
         "MLLM calls",
         "rounds",
+        "round s",
         "SAM calls",
         "prompt tokens",
         "sent sizes",

@@ -76,5 +76,6 @@ def test_context_follows_asyncio_tasks_and_to_thread():
     s = acc.summary()
     assert s["mllm_calls"] == 8 and s["sam_calls"] == 8
     assert s["mllm_rounds"] == 2  # the local stage waited for the global one
+    assert all(0.04 <= t < 1.0 for t in s["mllm_round_s"])  # each round lasts as long as its slowest call
     assert s["stages"]["global"]["mllm_calls"] == 4 and s["stages"]["local"]["sam_calls"] == 4
     assert s["prompt_tokens"] is None  # no server reported usage

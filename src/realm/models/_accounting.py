@@ -165,6 +165,7 @@ class QueryAccounting:
     def summary(self) -> dict[str, Any]:
         """JSON-ready totals: calls, rounds, images and pixels sent, tokens, per-stage seconds."""
         mllm, sam = self.of_kind("mllm"), self.of_kind("sam")
+        rounds = call_rounds(mllm)
         sizes = [c.image_wh for c in mllm if c.image_wh is not None]
         pt = [c.prompt_tokens for c in mllm if c.prompt_tokens is not None]
         ct = [c.completion_tokens for c in mllm if c.completion_tokens is not None]
@@ -188,7 +189,8 @@ class QueryAccounting:
             "mllm_calls": len(mllm),
             "mllm_failed": sum(not c.ok and not c.cancelled for c in mllm),
             "mllm_cancelled": sum(c.cancelled for c in mllm),
-            "mllm_rounds": len(call_rounds(mllm)),
+            "mllm_rounds": len(rounds),
+            "mllm_round_s": [round(max(c.done_s for c in r) - r[0].issued_s, 4) for r in rounds],
             "images": len(sizes),
             "image_sizes": sorted({f"{w}x{h}" for w, h in sizes}),
             "image_pixels": sum(w * h for w, h in sizes),
