@@ -7,6 +7,7 @@ import time
 
 import httpx
 import numpy as np
+import pytest
 
 from realm.models import OpenAIGrounder
 from realm.models._accounting import QueryAccounting
@@ -218,3 +219,26 @@ def test_a_call_dropped_by_a_round_deadline_is_recorded_as_cancelled():
     s = acc.summary()
     assert s["mllm_calls"] == 1 and s["mllm_cancelled"] == 1 and s["mllm_failed"] == 0
     assert 0.25 <= acc.calls[0].seconds < 1.5
+
+
+def test_registry_tells_one_camera_at_two_resolutions_apart_by_size():
+    from PIL import Image
+
+    from realm.sim._server import HTTPFailure, ViewRegistry
+
+    big, big_ids, _ = make_view(7, 640, 480)
+    small = np.asarray(Image.fromarray(big).resize((320, 240), Image.Resampling.BILINEAR))
+    small_ids = big_ids[::2, ::2]
+    other, other_ids, _ = make_view(8, 640, 480)
+    reg = ViewRegistry()
+    reg.add("cam_small", small, small_ids)
+    reg.add("cam_big", big, big_ids)
+    reg.add("other", other, other_ids)
+    sent_big = np.asarray(Image.fromarray(big).resize((644, 476), Image.Resampling.BICUBIC))
+    sent_small = np.asarray(Image.fromarray(small).resize((308, 252), Image.Resampling.BICUBIC))
+    assert reg.identify(sent_big).key == "cam_big"
+    assert reg.identify(sent_small).key == "cam_small"
+    assert reg.identify(other).key == "other"
+    with pytest.raises(HTTPFailure, match="matches no registered view"):
+        reg.identify(np.full_like(big, 255))
+    assert reg.identify(sent_big).gt_ids.dtype == np.uint8  # ids kept in the smallest type
