@@ -45,7 +45,7 @@ def test_ground_multi_sends_the_multi_prompt_and_reads_every_box(server, model, 
     body = server.posts()[-1].json
     assert "EVERY object" in body["messages"][0]["content"]
     assert body["response_format"]["json_schema"]["name"] == "realm_multi_grounding"
-    assert "all the mugs" in body["messages"][1]["content"][1]["text"]
+    assert "all the mugs" in body["messages"][1]["content"][0]["text"]  # the text precedes the image
     assert m.extra["attempts"] == 1 and m.extra["input_wh"] == list(server.posts()[-1].image_size)
     # the single-object path still sends the single-object prompt
     server.default = reply(json.dumps({"found": False, "bbox_2d": None, "explanation": "none"}))
