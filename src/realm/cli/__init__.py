@@ -14,6 +14,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "demo": ("realm.cli._demo", "demo", "build the synthetic scene, ground a query, edit it, write pictures"),
     "info": ("realm.cli._info", "info", "print what a scene path holds"),
     "render": ("realm.cli._render", "render_cmd", "render a view of a scene to PNG"),
+    "train": ("realm.cli._train", "train", "train a 3D Gaussian Splatting scene from a capture"),
     "synth": ("realm.cli._synth", "synth", "write a procedural synthetic scene with ground truth"),
     "field": ("realm.cli._field", "COMMANDS", "identity field: build"),
     "lmseg": ("realm.cli._lmseg", "lmseg", "ground a query in one view (MLLM + SAM + id map)"),
