@@ -1,6 +1,7 @@
 """``realm demo``: the whole pipeline on the built-in synthetic scene, end to end, on any machine.
 
-1. build a procedural synthetic scene (``realm synth``), 2. build its identity field from SIMULATED
+1. render a capture of a procedural synthetic scene (``realm synth``) and train a 3DGS scene from its
+images and cameras (``realm train``, CPU, small), 2. build the trained scene's identity field from SIMULATED
 masks, 3. ground an explicit and an implicit query with the SIMULATED grounder/segmenter (evaluation
 tools that read ground truth and err at rate p), 4. edit the scene with the results (remove, recolour),
 5. write pictures and a summary page ``OUT/README.md``.
@@ -9,6 +10,7 @@ tools that read ground truth and err at rate p), 4. edit the scene with the resu
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 from typing import Literal
@@ -22,6 +24,8 @@ def demo(
     seed: int = 0,
     p: float = 0.3,
     steps: int = 600,
+    train_steps: int = 500,
+    train_data_factor: int = 2,
     device: str = "auto",
     backend: str = "auto",
 ) -> int:
@@ -34,6 +38,8 @@ def demo(
         seed: seed of the scene, the masks and the simulated models.
         p: error rate of the simulated grounder (share of answers naming a wrong object).
         steps: identity-field training steps.
+        train_steps: 3DGS training steps on the synthetic capture.
+        train_data_factor: the 3DGS trains on the capture's images downscaled by this factor.
         device: 'auto', 'cpu' or 'cuda'.
         backend: renderer backend: 'auto', 'torch' or 'gsplat'.
     """
@@ -46,26 +52,41 @@ def demo(
     from realm.field import TrainConfig
     from realm.field._build import build_field
     from realm.sim import SynthConfig, generate_scene, write_scene
+    from realm.train import train_scene
 
     con = Console()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
     timings: dict[str, float] = {}
-    scene_dir = out / "scene"
+    capture_dir, scene_dir = out / "capture", out / "scene"
     cfg = SynthConfig.preset(preset, seed=seed, num_objects=objects)
     t0 = time.perf_counter()
-    marker = scene_dir / "synth.json"
-    if (
-        marker.is_file()
-        and json.loads(marker.read_text()).get("config", {}).get("seed") == seed
-        and (scene_dir / "point_cloud.ply").is_file()
-    ):
-        con.print(f"[1/4] synthetic scene: reusing {scene_dir}")
+    marker = capture_dir / "synth.json"
+    if marker.is_file() and json.loads(marker.read_text()).get("config", {}).get("seed") == seed:
+        con.print(f"[1/4] synthetic capture: reusing {capture_dir}")
     else:
-        con.print(f"[1/4] synthetic scene: {preset} preset, {objects} objects, seed {seed}")
-        write_scene(generate_scene(cfg), scene_dir, device=device, render_backend=backend, overwrite=True)
+        con.print(f"[1/4] synthetic capture: {preset} preset, {objects} objects, seed {seed}")
+        write_scene(generate_scene(cfg), capture_dir, device=device, render_backend=backend, overwrite=True)
     timings["synth"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    done = scene_dir / "train.json"
+    if done.is_file() and json.loads(done.read_text()).get("steps") == train_steps:
+        con.print(f"      3DGS: reusing {scene_dir}")
+    else:
+        tcfg = _demo_train_config(train_steps, train_data_factor, seed)
+        if scene_dir.exists() and not (scene_dir / "cfg.json").is_file():
+            shutil.rmtree(scene_dir)  # an earlier demo's layout
+        con.print(f"      3DGS trained from the capture's images: {train_steps} steps (realm train)")
+        report = train_scene(
+            capture_dir, scene_dir, config=tcfg, device=device, overwrite=True, log=lambda s: None
+        )
+        con.print(
+            f"      {report['num_gaussians']} Gaussians, held-out PSNR {report['psnr']:.2f} dB, "
+            f"SSIM {report['ssim']:.3f}"
+        )
+        transfer_ground_truth(capture_dir, scene_dir)
+    timings["train"] = time.perf_counter() - t0
 
     con.print("[2/4] identity field from SIMULATED masks (evaluation tool, see docs/SIMULATED_MODELS.md)")
     t0 = time.perf_counter()
@@ -137,11 +158,16 @@ def demo(
     lines = [
         "# realm demo",
         "",
-        f"Synthetic scene `{preset}` (seed {seed}, {objects} objects).",
+        f"Synthetic scene `{preset}` (seed {seed}, {objects} objects), trained as 3DGS from its rendered "
+        f"capture ({train_steps} steps, `scene/train.json`).",
         "All 2D models here are SIMULATED evaluation tools that read the synthetic ground truth and err "
         f"at a documented rate (grounder p = {p}); no real MLLM or SAM was used.",
         "",
-        "![scene](scene/images/" + sorted(p_.name for p_ in (scene_dir / "images").glob("*.png"))[0] + ")",
+        "![capture](capture/images/"
+        + sorted(p_.name for p_ in (capture_dir / "images").glob("*.png"))[0]
+        + ")",
+        "",
+        "![trained scene: render | photo on held-out views](scene/test_views.png)",
         "",
     ]
     fq = json.loads((out / "field" / "field.json").read_text()).get("provenance", {}).get("quality")
@@ -170,3 +196,51 @@ def demo(
     (out / "README.md").write_text("\n".join(lines) + "\n")
     con.print(f"done in {timings['total']:.0f} s: see {out / 'README.md'}")
     return 0
+
+
+def _demo_train_config(steps: int, data_factor: int, seed: int):
+    """A short CPU schedule: the simple_trainer schedule compressed to ``steps`` (SH degree 1)."""
+    from realm.train import TrainConfig
+
+    return TrainConfig(
+        steps=steps,
+        eval_steps=(),
+        checkpoint_every=0,
+        seed=seed,
+        data_factor=data_factor,
+        sh_degree=1,
+        sh_degree_interval=max(1, steps // 3),
+        refine_start=max(1, steps // 10),
+        refine_every=max(1, steps // 10),
+        refine_stop=max(2, (steps * 3) // 4),
+        reset_every=10 * steps,
+        cap_max=8_000,
+        log_every=max(1, steps // 50),
+    )
+
+
+GROUND_TRUTH_FILES = ("instances.json", "prompts.json", "split.json", "synth.json")
+"""Files of the synthetic capture's ground truth copied beside the trained scene."""
+GROUND_TRUTH_DIRS = ("gt_ids", "test_mask")
+"""Folders of per-view ground truth (same cameras, so valid for the trained scene) copied too."""
+
+
+def transfer_ground_truth(capture: Path, trained: Path) -> None:
+    """Give the trained scene the synthetic ground truth the SIMULATED evaluation tools read: the per-view
+    files are copied, and each trained Gaussian gets the instance id of the nearest synthetic Gaussian."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from realm._util import save_npy_atomic
+    from realm.scene import load_scene, read_ply
+
+    for name in GROUND_TRUTH_FILES:
+        shutil.copyfile(capture / name, trained / name)
+    for name in GROUND_TRUTH_DIRS:
+        if (capture / name).is_dir():
+            shutil.copytree(capture / name, trained / name, dirs_exist_ok=True)
+    source = read_ply(capture / "point_cloud.ply").means.numpy()
+    ids = np.load(capture / "gaussian_ids.npy")
+    means = load_scene(trained).gaussians.means.numpy()
+    _, nearest = cKDTree(source).query(means, k=1)
+    save_npy_atomic(trained / "gaussian_ids.npy", ids[nearest].astype(np.int32))

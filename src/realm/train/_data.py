@@ -14,7 +14,8 @@ at load:
   or an off-centre principal point: undistorted with OpenCV to a pinhole whose field of view keeps only
   valid pixels (``alpha = 0``) and whose principal point is the image centre. Such captures are marked
   ``resampled``: the trained scene carries copies of the undistorted images.
-* ``data_factor``: area-downscaled after undistortion, intrinsics scaled to match.
+* ``data_factor``: area-downscaled (JPEGs decoded at reduced size) before undistortion, which then runs
+  at the training resolution; intrinsics scaled to match.
 """
 
 from __future__ import annotations
@@ -109,14 +110,13 @@ def load_capture(
     out_cams, out_images, resampled = [], [], False
     for i in range(len(cams)):
         cam = cams[i]
-        img = read_rgb(Path(cams.image_paths[i]), int(cam.width[0]), int(cam.height[0]), background)
-        ih, iw = img.shape[:2]
-        if (iw, ih) != (int(cam.width[0]), int(cam.height[0])):
-            cam = cam.resized_to(iw, ih)
-        img, cam, changed = undistorter(img, cam)
+        w, h = int(cam.width[0]), int(cam.height[0])
+        tw, th = max(1, round(w / data_factor)), max(1, round(h / data_factor))
+        img = read_rgb(Path(cams.image_paths[i]), w, h, background, draft=(tw, th))
+        if img.shape[:2] != (th, tw):
+            img = _resize(img, tw, th)
+        img, cam, changed = undistorter(img, cam.resized_to(tw, th))
         resampled |= changed
-        if data_factor > 1:
-            img, cam = _downscale(img, cam, data_factor)
         out_cams.append(cam)
         out_images.append(torch.from_numpy(np.array(img, dtype=np.uint8, order="C")))
     cameras = Cameras.concat(out_cams)
@@ -138,12 +138,24 @@ def load_capture(
 
 
 # ------------------------------------------------------------------------------------------ image files
-def read_rgb(path: Path, width: int, height: int, background: tuple[float, float, float]) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of an image file (see the module notes for orientation, alpha and 16 bit)."""
+def read_rgb(
+    path: Path,
+    width: int,
+    height: int,
+    background: tuple[float, float, float],
+    *,
+    draft: tuple[int, int] | None = None,
+) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of an image file (see the module notes for orientation, alpha and 16 bit).
+
+    ``draft``: the size wanted in the end; JPEGs are then decoded at the smallest power-of-two reduction
+    that is still at least that big (the image may come back smaller than its camera, same aspect)."""
     from PIL import Image, ImageOps
 
     try:
         im = Image.open(path)
+        if draft is not None and im.format == "JPEG" and im.getexif().get(_EXIF_ORIENTATION, 1) == 1:
+            im.draft("RGB", draft)
         im.load()
     except (OSError, SyntaxError, ValueError) as e:
         raise SceneFormatError(path, f"cannot read the image ({type(e).__name__}: {e})") from None
@@ -183,12 +195,11 @@ def _to_rgb8(im: Any, path: Path, background: tuple[float, float, float]) -> np.
     return np.asarray(im.convert("RGB"), dtype=np.uint8)
 
 
-def _downscale(img: np.ndarray, cam: Cameras, factor: int) -> tuple[np.ndarray, Cameras]:
+def _resize(img: np.ndarray, width: int, height: int) -> np.ndarray:
     import cv2
 
-    h, w = img.shape[:2]
-    nw, nh = max(1, round(w / factor)), max(1, round(h / factor))
-    return cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA), cam.resized_to(nw, nh)
+    smaller = width < img.shape[1]
+    return cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA if smaller else cv2.INTER_LINEAR)
 
 
 # ------------------------------------------------------------------------------------------ undistortion
