@@ -140,7 +140,7 @@ def test_output_folder_is_not_clobbered(tiny_capture: Path, tmp_path: Path, caps
 
 @pytest.mark.parametrize("name", ["fox", "cup_colmap"])
 def test_real_captures_load_and_take_a_few_steps(name: str, data_dir: Path, tmp_path: Path) -> None:
-    cfg = TrainConfig(steps=3, eval_steps=(), data_factor=8, init_num_points=500, sh_degree=0, sheet_views=2)
+    cfg = TrainConfig(steps=3, eval_steps=(), data_factor=16, init_num_points=500, sh_degree=0, sheet_views=2)
     report = train_scene(
         data_dir / name, tmp_path / name, config=cfg, device="cpu", progress=False, log=lambda s: None
     )
