@@ -21,7 +21,7 @@ from realm.train._data import Capture, load_capture
 from realm.train._init import initial_params, scene_scale
 from realm.train._metrics import psnr, ssim
 from realm.train._output import write_contact_sheet, write_iteration, write_report, write_static
-from realm.train._strategy import make_strategy, strategy_post_backward
+from realm.train._strategy import initial_state, make_strategy, strategy_post_backward
 
 _LRS = ("means", "scales", "quats", "opacities", "sh0", "shN")
 """Parameter names, each with its own Adam."""
@@ -228,7 +228,7 @@ def train_scene(
     params = torch.nn.ParameterDict({k: torch.nn.Parameter(init[k].to(dev).contiguous()) for k in _LRS})
     optimizers = _optimizers(params, cfg, scale)
     strategy = make_strategy(cfg, dev)
-    state = strategy.initialize_state(scene_scale=scale)
+    state = initial_state(strategy, params, optimizers, scale)
     start, elapsed, evaluations = 0, 0.0, []
     if ckpt is not None:
         for k, o in optimizers.items():

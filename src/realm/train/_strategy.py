@@ -64,6 +64,19 @@ def make_strategy(cfg: TrainConfig, device: torch.device) -> Any:
     )
 
 
+def initial_state(strategy: Any, params: Any, optimizers: dict, scene_scale: float) -> dict[str, Any]:
+    """The strategy's running state (tensors on the parameters' device), after gsplat's sanity check."""
+    if isinstance(strategy, SimpleDensifier):
+        return strategy.initialize_state(scene_scale=scene_scale)
+    strategy.check_sanity(params, optimizers)
+    if type(strategy).__name__ == "MCMCStrategy":
+        state = strategy.initialize_state()
+    else:
+        state = strategy.initialize_state(scene_scale=scene_scale)
+    dev = params["means"].device
+    return {k: (v.to(dev) if torch.is_tensor(v) else v) for k, v in state.items()}
+
+
 def strategy_post_backward(
     strategy: Any, params: Any, optimizers: dict, state: dict, step: int, info: dict, lr: float
 ):
