@@ -23,6 +23,7 @@ import shutil
 import subprocess
 import time
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,8 @@ import torch
 
 from realm._util import file_sha256, resolve_device, write_json_atomic
 from realm.bench._config import SCENES, AccuracyConfig, Plan, RunSpec, plan
-from realm.errors import ConfigError
+from realm.errors import ConfigError, RealmError
+from realm.exec._executor import Executor, InProcessExecutor, Task
 
 SIMULATED_NOTE = (
     "All 2D models are SIMULATED (realm.sim): evaluation tools that read the synthetic scenes' ground "
@@ -125,10 +127,12 @@ class AccuracyResult:
     runs: dict[str, RunResult]
     environment: dict[str, Any]
     timings_s: dict[str, float]
-    """'scenes' (preparing scenes + fields), 'queries' (every run), 'total'; with ``jobs`` > 1 'scenes' and
-    'queries' are summed over the worker processes and 'workers' is their wall time."""
+    """'scenes' (preparing scenes + fields), 'queries' (every run), 'total'; 'scenes' and 'queries' are
+    summed over the scene tasks, and with an executor other than in-process 'workers' is their wall time."""
     reused_runs: list[str] = field(default_factory=list)
     """'scene:run key' of the scene runs loaded from OUT/runs/ (their times are from the earlier call)."""
+    executor: str = "in-process"
+    """Where the scene tasks ran (``Executor.name``)."""
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -139,6 +143,7 @@ class AccuracyResult:
             "environment": self.environment,
             "timings_s": self.timings_s,
             "reused_runs": self.reused_runs,
+            "executor": self.executor,
             "scenes": {k: asdict(v) for k, v in self.scenes.items()},
             "main_table": [asdict(r) for r in self.plan.main],
             "ablation_table": [asdict(r) for r in self.plan.ablations],
@@ -573,6 +578,14 @@ class _Bar:
         if self.bar is not None:
             self.bar.update(task, **kw)
 
+    def grow(self, task: int, n: int) -> None:
+        """Add ``n`` to the task's total."""
+        if self.bar is not None:
+            self.bar.update(task, total=(self.bar.tasks[task].total or 0) + n)
+
+    def completed(self, task: int) -> float:
+        return self.bar.tasks[task].completed if self.bar is not None else 0.0
+
     def log(self, msg: str) -> None:
         if self.console is not None:
             self.console.print(msg, highlight=False, markup=False)
@@ -590,179 +603,184 @@ class _Tally:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def _scene_worker(cfg: AccuracyConfig, name: str, out: str, device: str, backend: str, threads: int):
-    """One worker process of ``AccuracyConfig.jobs``: scene ``name``'s share of the suite (no report)."""
-    torch.set_num_threads(threads)
-    return run_accuracy(
-        dataclasses.replace(cfg, scenes=(name,), jobs=1),
-        out,
-        device=device,
-        backend=backend,
-        progress=False,
-        write=False,
-    )
-
-
-def _run_in_workers(
+def _run_scene(
     cfg: AccuracyConfig,
+    name: str,
     out: Path,
-    n_workers: int,
+    the_plan: Plan,
+    env: dict[str, Any],
     bar: _Bar,
-    tally: _Tally,
+    progress: tuple[int, int],
     *,
     device: str,
     backend: str,
-) -> None:
-    """Run each scene in its own process (``n_workers`` at once, spawned so CUDA works in each) and
-    collect their results into ``tally`` (the workers' scene and query times are summed; 'workers' is
-    the wall time of the parallel phase)."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+) -> _Tally:
+    """Prepare scene ``name`` of ``cfg`` and run (or reuse from OUT/runs/) each of its runs in this
+    process; ``progress``: the bar's (scenes, queries) tasks. Returns the scene's share of the suite
+    (timings 'scenes' and 'queries')."""
+    from realm.agent._session import open_session, read_ground_truth
+    from realm.eval._runner import evaluate
+    from realm.sim import make_simulated_grounder
 
-    threads = max(1, (os.cpu_count() or 1) // n_workers)
-    task = bar.add(f"scenes in {n_workers} worker processes", len(cfg.scenes))
-    bar.log(
-        f"running {len(cfg.scenes)} scenes in {n_workers} worker processes ({threads} torch threads each)"
-    )
-    t0 = time.perf_counter()
-    results = {}
+    tally = _Tally({}, {r.key: {} for r in the_plan.runs})
     scenes, per_run, reused, timings = tally.scenes, tally.per_run, tally.reused, tally.timings
-    pool = ProcessPoolExecutor(n_workers, mp_context=multiprocessing.get_context("spawn"))
-    try:
-        futures = {
-            pool.submit(_scene_worker, cfg, name, str(out), device, backend, threads): name
-            for name in cfg.scenes
-        }
-        for fut in as_completed(futures):
-            name = futures[fut]
-            results[name] = fut.result()
-            bar.update(task, advance=1)
-            bar.log(f"scene {name}: done in a worker process ({results[name].timings_s['total']:.0f} s)")
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-    for name in cfg.scenes:  # in the configured order, whatever order the workers finished in
-        r = results[name]
-        scenes[name] = r.scenes[name]
-        for key, run in r.runs.items():
-            per_run[key][name] = run.scenes[name]
-        reused.extend(r.reused_runs)
-        for k in ("scenes", "queries"):
-            timings[k] = timings.get(k, 0.0) + r.timings_s.get(k, 0.0)
-    timings["workers"] = time.perf_counter() - t0
+    t_scenes, t_q = progress
+    t0 = time.perf_counter()
+    scenes[name] = prepare_scene(
+        name,
+        cfg,
+        out,
+        device=device,
+        backend=backend,
+        log=bar.log,
+        on_step=lambda label: bar.update(t_scenes, description=label),
+    )
+    bar.update(t_scenes, advance=2)
+    timings["scenes"] = time.perf_counter() - t0
+
+    info = scenes[name]
+    ds = load_dataset(info, cfg, out)
+    bar.grow(t_q, len(the_plan.runs) * count_queries(ds, cfg.kinds))
+    t0 = time.perf_counter()
+    instances = json.loads((Path(info.scene_dir) / "instances.json").read_text())
+    name_to_gt = {i["name"]: int(i["id"]) for i in instances}
+    f2gt = field_to_gt(info.field_dir, info.scene_dir)
+    covered = set(f2gt.values())
+    info.objects_without_field_id = sorted(
+        i["name"] for i in instances if i["kind"] == "object" and i["id"] not in covered
+    )
+    record = _field_record(Path(info.scene_dir), cfg)
+    session = None
+    grounders: dict[float, Any] = {}
+    for r_i, spec in enumerate(the_plan.runs):
+        tag = f"[{name} {r_i + 1}/{len(the_plan.runs)}] {spec.key}"
+        fp = run_fingerprint(cfg, spec, info, record, env.get("git_commit"))
+        path = _run_path(out, name, spec.key)
+        res = load_saved_run(path, fp) if cfg.reuse_runs else None
+        if res is not None:
+            per_run[spec.key][name] = res
+            reused.append(f"{name}:{spec.key}")
+            bar.update(t_q, advance=res.n_queries)
+            bar.log(f"{tag}: reusing {path} (same fingerprint)")
+            continue
+        if session is None:
+            session = open_session(
+                info.scene_dir,
+                info.field_dir,
+                mllm=f"sim:p={spec.p},seed={cfg.seed}",
+                sam=f"sim:seed={cfg.seed}",
+                cfg=cfg.query,
+                device=device,
+                backend=backend,
+            )
+            if session.engine.oracle is None:  # pragma: no cover - the specs above are simulated
+                raise ConfigError(f"{info.scene_dir}: the accuracy benchmark needs the simulated models")
+            session.engine.oracle = CachedOracle(session.engine.oracle, max_views=cfg.oracle_cache_views)
+            gt_instances, gt_prompts, _ = read_ground_truth(Path(info.scene_dir))
+        if spec.p not in grounders:
+            grounders[spec.p] = make_simulated_grounder(
+                f"sim:p={spec.p},seed={cfg.seed}", instances=gt_instances, prompts=gt_prompts
+            )
+        # one engine per scene: candidate views (K-means, renders, id maps) are cached per
+        # view-choice configuration and shared by every run and error rate
+        session.engine.cfg = spec.query_config(cfg.query)
+        run_session = dataclasses.replace(session, grounder=grounders[spec.p])
+        base = bar.completed(t_q)
+
+        def on_query(k: int, n: int, text: str, base=base, spec=spec) -> None:
+            bar.update(t_q, completed=base + k, description=f"{name} | {spec.key} | {text[:40]}")
+
+        ts = time.perf_counter()
+        ev = evaluate(run_session, ds, kinds=cfg.kinds, on_query=on_query)
+        res = score_run(
+            ev,
+            wall_s=time.perf_counter() - ts,
+            f2gt=f2gt,
+            name_to_gt=name_to_gt,
+            correct_iou=cfg.correct_iou,
+        )
+        write_json_atomic(path, {"fingerprint": fp, "result": asdict(res)})
+        per_run[spec.key][name] = res
+        bar.update(t_q, completed=base + res.n_queries)
+        bar.log(
+            f"{tag}: mIoU {100 * res.miou:.1f} mBIoU {100 * res.mbiou:.1f} (coarse "
+            f"{100 * res.coarse_miou:.1f}), right object {100 * res.right_object_rate:.0f}% of "
+            f"{res.n_queries} queries, {res.wall_s:.1f} s"
+        )
+    timings["queries"] = time.perf_counter() - t0
+    return tally
 
 
-def _run_in_process(
+def scene_task(
+    cfg: AccuracyConfig, name: str, out: str, env: dict[str, Any], *, backend: str, device: str
+) -> _Tally:
+    """Scene ``name``'s share of the suite as an executor task on a worker (e.g. a Ray task): no
+    progress bar; its scene, field and runs are cached under OUT, which the worker must see."""
+    bar = _Bar(False, None)
+    return _run_scene(cfg, name, Path(out), plan(cfg), env, bar, (0, 0), device=device, backend=backend)
+
+
+def _run_scenes(
     cfg: AccuracyConfig,
     out: Path,
     the_plan: Plan,
     env: dict[str, Any],
     bar: _Bar,
-    tally: _Tally,
+    executor: Executor,
     *,
     device: str,
     backend: str,
-) -> None:
-    """Prepare every scene of ``cfg`` and run (or reuse from OUT/runs/) each of its runs in this process,
-    filling ``tally`` (timings 'scenes' and 'queries')."""
-    from realm.agent._session import open_session, read_ground_truth
-    from realm.eval._runner import evaluate
-    from realm.sim import make_simulated_grounder
-
-    scenes, per_run, reused, timings = tally.scenes, tally.per_run, tally.reused, tally.timings
-
-    t_scenes = bar.add("scenes", 2 * len(cfg.scenes))
-    t0 = time.perf_counter()
-    for k, name in enumerate(cfg.scenes):
-        scenes[name] = prepare_scene(
+) -> _Tally:
+    """Every scene of ``cfg`` as one task of ``executor``; their shares of the suite merged in the
+    configured order ('scenes' and 'queries' times summed over the tasks; with an executor other than
+    in-process, 'workers' is the wall time of the tasks). A failed scene does not stop the others; it
+    raises (after them) a RealmError naming it, and a rerun resumes from the runs saved in OUT/runs/."""
+    progress = (bar.add("scenes", 2 * len(cfg.scenes)), bar.add("queries", 0))
+    here = isinstance(executor, InProcessExecutor)
+    tasks = [
+        Task(
             name,
-            cfg,
-            out,
+            partial(_run_scene, cfg, name, out, the_plan, env, bar, progress),
+            kwargs={"backend": backend},
             device=device,
-            backend=backend,
-            log=bar.log,
-            on_step=lambda label, k=k: bar.update(t_scenes, description=label),
         )
-        bar.update(t_scenes, completed=2 * (k + 1))
-    bar.update(t_scenes, description="scenes ready")
-    timings["scenes"] = time.perf_counter() - t0
-
-    datasets = {n: load_dataset(scenes[n], cfg, out) for n in cfg.scenes}
-    total = len(the_plan.runs) * sum(count_queries(ds, cfg.kinds) for ds in datasets.values())
-    t_q = bar.add("queries", total)
-    done = 0
+        if here
+        else Task(name, scene_task, (cfg, name, str(out), env), kwargs={"backend": backend}, device=device)
+        for name in cfg.scenes
+    ]
+    if not here:
+        bar.log(f"running {len(tasks)} scenes as tasks of {executor.name}")
     t0 = time.perf_counter()
-    for name in cfg.scenes:
-        info = scenes[name]
-        ds = datasets[name]
-        instances = json.loads((Path(info.scene_dir) / "instances.json").read_text())
-        name_to_gt = {i["name"]: int(i["id"]) for i in instances}
-        f2gt = field_to_gt(info.field_dir, info.scene_dir)
-        covered = set(f2gt.values())
-        info.objects_without_field_id = sorted(
-            i["name"] for i in instances if i["kind"] == "object" and i["id"] not in covered
+    shares: dict[str, _Tally] = {}
+    failed: dict[str, str] = {}
+    for outcome in executor.map(tasks):
+        if outcome.ok:
+            shares[outcome.key] = outcome.result
+            if not here:
+                bar.update(progress[0], advance=2)
+                bar.log(f"scene {outcome.key}: done ({outcome.wall_s:.0f} s)")
+        else:
+            failed[outcome.key] = outcome.error
+            bar.log(f"scene {outcome.key}: FAILED: {outcome.error}")
+    bar.update(progress[0], description="scenes done")
+    if failed:
+        lines = "; ".join(f"{k}: {v}" for k, v in failed.items())
+        raise RealmError(
+            f"{len(failed)} of {len(tasks)} scenes failed ({lines}); the other scenes' runs are saved in "
+            f"{out / RUNS_DIR}, a rerun resumes"
         )
-        record = _field_record(Path(info.scene_dir), cfg)
-        session = None
-        grounders: dict[float, Any] = {}
-        for r_i, spec in enumerate(the_plan.runs):
-            tag = f"[{name} {r_i + 1}/{len(the_plan.runs)}] {spec.key}"
-            fp = run_fingerprint(cfg, spec, info, record, env.get("git_commit"))
-            path = _run_path(out, name, spec.key)
-            res = load_saved_run(path, fp) if cfg.reuse_runs else None
-            if res is not None:
-                per_run[spec.key][name] = res
-                reused.append(f"{name}:{spec.key}")
-                done += res.n_queries
-                bar.update(t_q, completed=done)
-                bar.log(f"{tag}: reusing {path} (same fingerprint)")
-                continue
-            if session is None:
-                session = open_session(
-                    info.scene_dir,
-                    info.field_dir,
-                    mllm=f"sim:p={spec.p},seed={cfg.seed}",
-                    sam=f"sim:seed={cfg.seed}",
-                    cfg=cfg.query,
-                    device=device,
-                    backend=backend,
-                )
-                if session.engine.oracle is None:  # pragma: no cover - the specs above are simulated
-                    raise ConfigError(f"{info.scene_dir}: the accuracy benchmark needs the simulated models")
-                session.engine.oracle = CachedOracle(session.engine.oracle, max_views=cfg.oracle_cache_views)
-                gt_instances, gt_prompts, _ = read_ground_truth(Path(info.scene_dir))
-            if spec.p not in grounders:
-                grounders[spec.p] = make_simulated_grounder(
-                    f"sim:p={spec.p},seed={cfg.seed}", instances=gt_instances, prompts=gt_prompts
-                )
-            # one engine per scene: candidate views (K-means, renders, id maps) are cached per
-            # view-choice configuration and shared by every run and error rate
-            session.engine.cfg = spec.query_config(cfg.query)
-            run_session = dataclasses.replace(session, grounder=grounders[spec.p])
-            base = done
-
-            def on_query(k: int, n: int, text: str, base=base, spec=spec, name=name) -> None:
-                bar.update(t_q, completed=base + k, description=f"{name} | {spec.key} | {text[:40]}")
-
-            ts = time.perf_counter()
-            ev = evaluate(run_session, ds, kinds=cfg.kinds, on_query=on_query)
-            res = score_run(
-                ev,
-                wall_s=time.perf_counter() - ts,
-                f2gt=f2gt,
-                name_to_gt=name_to_gt,
-                correct_iou=cfg.correct_iou,
-            )
-            write_json_atomic(path, {"fingerprint": fp, "result": asdict(res)})
-            per_run[spec.key][name] = res
-            done += res.n_queries
-            bar.update(t_q, completed=done)
-            bar.log(
-                f"{tag}: mIoU {100 * res.miou:.1f} mBIoU {100 * res.mbiou:.1f} (coarse "
-                f"{100 * res.coarse_miou:.1f}), right object {100 * res.right_object_rate:.0f}% of "
-                f"{res.n_queries} queries, {res.wall_s:.1f} s"
-            )
-    bar.update(t_q, description="queries done")
-    timings["queries"] = time.perf_counter() - t0
+    tally = _Tally({}, {r.key: {} for r in the_plan.runs})
+    for name in cfg.scenes:  # in the configured order, whatever order the tasks finished in
+        share = shares[name]
+        tally.scenes[name] = share.scenes[name]
+        for key, runs in share.per_run.items():
+            tally.per_run[key][name] = runs[name]
+        tally.reused.extend(share.reused)
+        for k in ("scenes", "queries"):
+            tally.timings[k] = tally.timings.get(k, 0.0) + share.timings.get(k, 0.0)
+    if not here:
+        tally.timings["workers"] = time.perf_counter() - t0
+    return tally
 
 
 def run_accuracy(
@@ -774,10 +792,12 @@ def run_accuracy(
     progress: bool = True,
     console=None,
     write: bool = True,
+    executor: Executor | None = None,
 ) -> AccuracyResult:
     """Run the accuracy suite of ``cfg`` into ``out`` and (with ``write``) write results.json,
     report.md and the plots there. ``console``: a rich Console for progress and log lines (None: a new
-    one when ``progress``, else silent)."""
+    one when ``progress``, else silent). ``executor``: where the scenes run, one task each (default:
+    in this process; ``realm.exec.RayExecutor`` for Ray); the numbers do not depend on it."""
     if console is None and progress:
         from rich.console import Console
 
@@ -788,20 +808,23 @@ def run_accuracy(
     t_all = time.perf_counter()
     the_plan = plan(cfg)
     env = environment_info(dev, backend)
-    tally = _Tally({}, {r.key: {} for r in the_plan.runs})
+    executor = executor or InProcessExecutor()
     with _Bar(progress, console) as bar:
         bar.log(f"realm bench accuracy -> {out}")
         bar.log(SIMULATED_NOTE)
-        n_workers = min(cfg.jobs, len(cfg.scenes))
-        if n_workers > 1:
-            _run_in_workers(cfg, out, n_workers, bar, tally, device=device, backend=backend)
-        else:
-            _run_in_process(cfg, out, the_plan, env, bar, tally, device=device, backend=backend)
+        tally = _run_scenes(cfg, out, the_plan, env, bar, executor, device=device, backend=backend)
     timings = tally.timings
     timings["total"] = time.perf_counter() - t_all
     runs = {spec.key: combine(spec, tally.per_run[spec.key]) for spec in the_plan.runs}
     result = AccuracyResult(
-        cfg, the_plan, tally.scenes, runs, env, {k: round(v, 3) for k, v in timings.items()}, tally.reused
+        cfg,
+        the_plan,
+        tally.scenes,
+        runs,
+        env,
+        {k: round(v, 3) for k, v in timings.items()},
+        tally.reused,
+        executor.name,
     )
     if write:
         from realm.bench._report import write_report

@@ -141,9 +141,6 @@ class AccuracyConfig:
     query config, queries, realm commit) matches, so an interrupted suite resumes where it stopped."""
     oracle_cache_views: int = 1024
     """Ground-truth id maps kept per scene for the simulated models (each view's rendered once; 0: none)."""
-    jobs: int = 1
-    """Worker processes that run scenes at the same time (1: every scene in this process). Each worker
-    takes one scene (its scene, field and runs under OUT); the results are the same as with 1."""
     query: QueryConfig = QueryConfig()
     """The full method's configuration; baseline and ablations override single fields of it."""
 
@@ -161,8 +158,6 @@ class AccuracyConfig:
             raise ConfigError(f"error rates {rates} must be in [0, 1] (and at least one given)")
         if not self.kinds:
             raise ConfigError("kinds is empty: run at least one query kind")
-        if self.jobs < 1:
-            raise ConfigError(f"jobs={self.jobs} must be >= 1 (worker processes)")
         if self.oracle_cache_views < 0:
             raise ConfigError(f"oracle_cache_views={self.oracle_cache_views} must be >= 0")
         if self.train_views < 0 or self.test_views < 0:

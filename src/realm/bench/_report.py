@@ -192,8 +192,8 @@ def render_markdown(result, plots: dict[str, str]) -> str:
         f"- runtime: total {t.get('total', 0):.0f} s (scenes + fields {t.get('scenes', 0):.0f} s, "
         f"queries {t.get('queries', 0):.0f} s"
         + (
-            f", summed over {min(result.config.jobs, len(result.scenes))} worker processes that ran at once "
-            f"for {t['workers']:.0f} s"
+            f", summed over {len(result.scenes)} scene tasks that ran on "
+            f"{getattr(result, 'executor', 'workers')} for {t['workers']:.0f} s"
             if "workers" in t
             else ""
         )

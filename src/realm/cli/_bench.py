@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
+
+import tyro
 
 from realm.bench._config import AccuracyConfig
+from realm.exec import ExecConfig
 
 
 def accuracy(
@@ -16,11 +20,14 @@ def accuracy(
     backend: str = "auto",
     progress: bool = True,
     threads: int = 0,
+    ex: Annotated[ExecConfig, tyro.conf.OmitArgPrefixes] = ExecConfig(),
 ) -> int:
     """Accuracy suite: seeded synthetic scenes of varied difficulty, identity fields from SIMULATED masks,
     every query with the SIMULATED grounder/segmenter (evaluation tools that read ground truth and err at
     a documented rate, docs/SIMULATED_MODELS.md) at several MLLM error rates; the single-view baseline;
     the paper's ablations. Writes OUT/report.md, OUT/results.json and PNG plots (docs/BENCHMARKS.md).
+    Each scene is one task: in this process, or with --ray [ADDRESS] a Ray task (several at once; the
+    numbers are the same); OUT must be on a file system every Ray node sees.
 
     Args:
         out: output folder (scenes and fields already there with the same config are reused).
@@ -36,13 +43,17 @@ def accuracy(
     from rich.console import Console
 
     from realm.bench._accuracy import run_accuracy
+    from realm.exec import make_executor
 
     if threads > 0:
         torch.set_num_threads(threads)
     if quick:
         cfg = AccuracyConfig.quick().with_overrides_of(cfg)
     con = Console()
-    res = run_accuracy(cfg, out, device=device, backend=backend, progress=progress, console=con)
+    with make_executor(ex) as executor:
+        res = run_accuracy(
+            cfg, out, device=device, backend=backend, progress=progress, console=con, executor=executor
+        )
     for row in res.plan.main:
         r = res.runs[row.run]
         con.print(

@@ -8,13 +8,15 @@ from typing import Annotated, Literal
 import tyro
 
 from realm.agent._config import QueryConfig
+from realm.exec import ExecConfig
+from realm.field._config import AssociationConfig, TrainConfig
 
 
 def eval_cmd(
     path: Annotated[Path, tyro.conf.Positional],
     /,
     *,
-    field: Path,
+    field: Path | None = None,
     mllm: str = "sim",
     model: str | None = None,
     sam: str | None = None,
@@ -25,13 +27,22 @@ def eval_cmd(
     cfg: QueryConfig = QueryConfig(),
     device: str = "auto",
     backend: str = "auto",
+    masks: str = "sim",
+    assoc: AssociationConfig = AssociationConfig(),
+    train: TrainConfig = TrainConfig(),
+    ex: Annotated[ExecConfig, tyro.conf.OmitArgPrefixes] = ExecConfig(),
 ) -> int:
     """Run every query of the dataset at PATH (LERF-Mask or 3D-OVS layout, or a realm synthetic scene),
     score the rendered 3D masks on its test views (mIoU, mBIoU) and write eval.md + eval.json.
 
+    PATH may also be a dataset root (a folder of scene folders, or a .txt list of them): each scene is
+    one task (in this process, or on Ray with --ray [ADDRESS]) that builds the scene's field (unless
+    FIELD/<scene> holds a current one) and runs its queries; OUT gets scenes/<scene>/eval.json and the
+    dataset table dataset.md / dataset.json; a rerun resumes with the scenes not yet done.
+
     Args:
-        path: dataset scene folder (with the 3DGS PLY, cameras, test masks).
-        field: identity field folder.
+        path: dataset scene folder (with the 3DGS PLY, cameras, test masks), or a dataset root.
+        field: identity field folder (a dataset root: the folder of per-scene fields, default OUT/fields).
         mllm: 'sim[:p=..]' (simulated, synthetic scenes only), an OpenAI-compatible base URL, or 'qwen:DIR'.
         model: model name for an HTTP grounder.
         sam: 'sim' or a SAM/SAM2 folder.
@@ -39,13 +50,33 @@ def eval_cmd(
         prompts: prompt file (object -> queries); default: the dataset's prompts.json / object_dict.json.
         kind: which queries to run.
         out: output folder.
+        masks: a dataset root: mask source of the fields it builds (see ``realm field build``).
+        assoc: a dataset root: association of the fields it builds.
+        train: a dataset root: training of the fields it builds.
     """
     from rich.console import Console
 
     from realm.agent._session import open_session
+    from realm.errors import ConfigError
     from realm.eval._datasets import read_dataset
     from realm.eval._runner import evaluate, write_eval
+    from realm.exec import EvalSpec, FieldSpec, is_dataset_root
 
+    kinds = ("explicit", "implicit") if kind == "all" else (kind,)
+    if is_dataset_root(path):
+        from realm.cli._dataset import eval_dataset
+
+        if prompts is not None:
+            raise ConfigError("--prompts names one scene's prompts; a dataset's scenes use their own")
+        spec = EvalSpec(mllm=mllm, model=model, sam=sam, api_key_env=api_key_env, kinds=kinds, query=cfg)
+        fspec = FieldSpec(masks=masks, assoc=assoc, train=train)
+        return eval_dataset(
+            path, out=out, ex=ex, fields=field, spec=spec, field_spec=fspec, device=device, backend=backend
+        )
+    if field is None:
+        raise ConfigError("--field FOLDER is needed (the scene's identity field)")
+    if ex.ray is not None:
+        raise ConfigError(f"{path}: --ray runs the scenes of a dataset root; this is one scene")
     con = Console(stderr=True)
     ds = read_dataset(path, prompts=prompts)
     s = open_session(
@@ -63,7 +94,6 @@ def eval_cmd(
         con.print(
             f"[yellow]using SIMULATED 2D models (evaluation tools reading ground truth): {s.grounder.name}, {s.segmenter.name}"
         )
-    kinds = ("explicit", "implicit") if kind == "all" else (kind,)
     with con.status("evaluating") as st:
 
         def on_query(k: int, n: int, q: str) -> None:
