@@ -24,7 +24,6 @@ from realm.bench._accuracy import (
     load_saved_run,
     run_fingerprint,
 )
-from realm.errors import ConfigError
 from realm.sim._scene_gen import SMALL_CATEGORIES
 
 TINY = dataclasses.replace(AccuracyConfig.quick(), train_steps=150)
@@ -160,27 +159,28 @@ def test_cached_oracle_returns_the_oracles_maps(bench):
     assert cached.gaussian_ids is oracle.gaussian_ids
 
 
-def test_worker_processes_give_the_same_results(bench, tmp_path):
-    """``jobs=2``: each scene in its own spawned process; a scene's numbers equal the in-process run's."""
+def test_a_lost_scene_task_is_named_and_the_others_are_kept(bench, tmp_path):
+    """The suite runs each scene as one executor task: a scene whose task is lost (here made to fail
+    on purpose) is named in a one-line error after the others ran; their runs stay saved for a rerun."""
     import shutil
 
+    from realm.errors import RealmError
+    from realm.exec import InProcessExecutor, TaskOutcome
+    from realm.exec._executor import run_task
+
+    class LosesEasy(InProcessExecutor):
+        def map(self, tasks):
+            for t in tasks:
+                lost = TaskOutcome(t.key, error="Ray task lost: WorkerCrashedError: the worker died")
+                yield lost if t.key == "easy" else run_task(t, t.device)
+
     out, res = bench
-    # the standard scene and field are copied (not its runs, which the workers must recompute)
-    for sub in ("scenes", "fields"):
-        shutil.copytree(out / sub / "standard", tmp_path / sub / "standard")
-    cfg = dataclasses.replace(
-        TINY, scenes=("standard", "easy"), error_rates=(0.3,), baseline=False, ablations=(), jobs=2
+    shutil.copytree(out, tmp_path / "out")
+    cfg = dataclasses.replace(TINY, scenes=("standard", "easy"))
+    with pytest.raises(RealmError, match=r"1 of 2 scenes failed \(easy: Ray task lost: WorkerCrashedError"):
+        run_accuracy(cfg, tmp_path / "out", device="cpu", progress=False, executor=LosesEasy())
+    assert not (tmp_path / "out" / "runs" / "easy").exists()
+    again = run_accuracy(
+        dataclasses.replace(cfg, scenes=("standard",)), tmp_path / "out", device="cpu", progress=False
     )
-    got = run_accuracy(cfg, tmp_path, device="cpu", progress=False)
-    assert got.reused_runs == [] and list(got.scenes) == ["standard", "easy"]
-    assert got.scenes["standard"].reused_field and not got.scenes["easy"].reused_field
-    assert got.timings_s["workers"] > 0 and got.timings_s["queries"] > 0
-    (key,) = got.runs
-    mine, theirs = got.runs[key].scenes["standard"], res.runs[key].scenes["standard"]
-    assert [q["miou"] for q in mine.queries] == [q["miou"] for q in theirs.queries]
-    assert [q["target_id"] for q in mine.queries] == [q["target_id"] for q in theirs.queries]
-    assert got.runs[key].scenes["easy"].n_queries > 0
-    assert (tmp_path / "runs" / "easy").is_dir()
-    assert "summed over 2 worker processes" in (tmp_path / "report.md").read_text()
-    with pytest.raises(ConfigError, match="jobs=0"):
-        dataclasses.replace(TINY, jobs=0)
+    assert len(again.reused_runs) == len(res.runs) and again.executor == "in-process"
