@@ -111,3 +111,48 @@ def test_bad_scene_fails_with_its_line_the_others_are_kept(serial_run, tiny_data
     assert again.overall["miou"] == run.scenes[0].summary["miou"]
     table = (work / "dataset.md").read_text()
     assert "1 of 3 scenes" in table and f"| broken | failed: {by['broken'].error} |" in table
+
+
+FIELD_ARGS = ["--masks", "sim:seed=0", "--train.steps", "20", "--train.max-side", "64", "--device", "cpu"]
+EVAL_ARGS = ["--mllm", "sim:p=0.3", "--kind", "explicit", "--cfg.steps", "5", "--cfg.n-cluster", "4"]
+EVAL_ARGS += [
+    "--cfg.n-global",
+    "2",
+    "--cfg.fallback-views",
+    "1",
+    "--cfg.max-local-views",
+    "2",
+    "--cfg.n-closeups",
+    "1",
+]
+
+
+def test_cli_over_a_dataset_root_resumes_and_rebuilds_what_is_missing(
+    serial_run, tiny_dataset, tmp_path, capsys
+):
+    """``realm field build DATASET`` keeps current fields (those eval built too) and builds a missing one
+    the same way; ``realm eval DATASET`` with nothing left to do reuses every scene."""
+    import torch
+
+    from realm.cli import main
+
+    out, run = serial_run
+    work = tmp_path / "out"
+    shutil.copytree(out, work)
+    shutil.rmtree(work / "fields" / "scene_b")
+    args = ["field", "build", str(tiny_dataset), "--out", str(work / "fields"), "--backend", "torch"]
+    assert main(args + FIELD_ARGS) == 0
+    said = capsys.readouterr().out
+    assert "scene_a: reused" in said and "scene_b: done" in said and "scene_c: reused" in said
+    rebuilt = torch.load(work / "fields/scene_b/tensors.pt")
+    before = torch.load(out / "fields/scene_b/tensors.pt")
+    assert rebuilt.keys() == before.keys() and all(torch.equal(rebuilt[k], before[k]) for k in before)
+    assert json.loads((work / "fields/fields.json").read_text())["scenes"][1]["summary"]["num_ids"] > 0
+
+    args = ["eval", str(tiny_dataset), "--out", str(work), "--backend", "torch"]
+    assert main(args + FIELD_ARGS + EVAL_ARGS) == 0
+    said = capsys.readouterr()
+    assert said.err.count("reusing the saved result") == 3
+    assert f"mIoU {100 * run.overall['miou']:.2f}" in said.out
+    assert main(["eval", str(tiny_dataset / "scene_a"), "--out", str(tmp_path / "x")]) == 1
+    assert "--field FOLDER is needed" in capsys.readouterr().err

@@ -341,6 +341,18 @@ def _console():
     return Console(stderr=True)
 
 
+def _field_summary(meta: dict[str, Any]) -> dict[str, Any]:
+    """What fields.json shows of a field (from its field.json)."""
+    prov = meta.get("provenance", {})
+    quality = prov.get("quality") or {}
+    return {
+        "num_ids": meta.get("num_ids"),
+        "num_gaussians": meta.get("num_gaussians"),
+        "train_views": len(prov.get("train_views") or []),
+        "held_out_iou": quality.get("best_match_iou_mean"),
+    }
+
+
 def run_field_dataset(
     root: str | Path,
     fields: str | Path,
@@ -365,7 +377,7 @@ def run_field_dataset(
             failed[s.name] = one_line_error(e)
             continue
         if field_is_current(fields / s.name, fp):
-            reused[s.name] = {}
+            reused[s.name] = _field_summary(json.loads((fields / s.name / "field.json").read_text()))
         else:
             tasks[s.name] = Task(
                 s.name, field_task, (str(s.path),), {"spec": spec, "backend": backend}, device=device
@@ -374,12 +386,7 @@ def run_field_dataset(
     def finish(scene: DatasetScene, out: TaskOutcome) -> dict[str, Any]:
         r = out.result
         write_field(fields / scene.name, r["files"], fps[scene.name])
-        q = r.get("quality") or {}
-        return {
-            "num_ids": r["num_ids"],
-            "num_views": r["num_views"],
-            "held_out_iou": q.get("best_match_iou_mean"),
-        }
+        return _field_summary(json.loads(r["files"]["field.json"]))
 
     statuses = _drive(scenes, tasks, executor, finish, reused, failed, log, progress)
     run = DatasetRun(statuses, executor.name)

@@ -61,7 +61,12 @@ class Executor(Protocol):
 
     def map(self, tasks: Iterable[Task]) -> Iterator[TaskOutcome]: ...
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Release what the executor holds (a Ray connection it opened)."""
+
+    def __enter__(self) -> Executor: ...
+
+    def __exit__(self, *exc) -> None: ...
 
 
 def one_line_error(exc: BaseException) -> str:
