@@ -67,7 +67,7 @@ class RayExecutor:
                     ray.init(num_cpus=local_cpus, _node_ip_address=LOCAL_NODE_IP, **kw)
                 else:
                     ray.init(address=address, **kw)
-            except (ConnectionError, RuntimeError, ValueError) as e:
+            except Exception as e:  # noqa: BLE001 - Ray raises many kinds (no cluster, auth, version)
                 where = "a local Ray" if address is None else f"the Ray cluster at {address!r}"
                 raise ConfigError(f"could not start or join {where}: {one_line_error(e)}") from None
         res = ray.cluster_resources()
