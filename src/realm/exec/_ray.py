@@ -16,11 +16,22 @@ from realm.errors import ConfigError, DeviceError
 from realm.exec._executor import Task, TaskOutcome, one_line_error, run_task
 
 LOCAL_NODE_IP = "127.0.0.1"
-"""Address the local Ray that ``RayExecutor(None)`` starts binds to."""
+"""Address of the local Ray that ``RayExecutor(None)`` starts."""
 
 
-def import_ray():
-    """The ``ray`` module, or a ConfigError saying how to install it."""
+LOOPBACK_ONLY_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+"""Ray's switch (read when ray is imported) that keeps every address of a single-node Ray on 127.0.0.1
+(its default on Windows and macOS); set to 0 before a local Ray is started, unless already set."""
+
+
+def import_ray(*, local_only: bool = False):
+    """The ``ray`` module, or a ConfigError saying how to install it. ``local_only``: when ray is not
+    imported yet, import it in loopback-only mode (a local Ray then binds 127.0.0.1 alone)."""
+    import os
+    import sys
+
+    if local_only and "ray" not in sys.modules:
+        os.environ.setdefault(LOOPBACK_ONLY_ENV, "0")
     try:
         import ray
     except ImportError as e:
@@ -56,7 +67,7 @@ class RayExecutor:
         retries: int = 0,
         local_cpus: int | None = None,
     ):
-        ray = import_ray()
+        ray = import_ray(local_only=address is None)
         self._ray = ray
         self.cpus_per_task, self.tasks_per_gpu, self.retries = cpus_per_task, tasks_per_gpu, retries
         self._owns = not ray.is_initialized()
