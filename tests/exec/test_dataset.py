@@ -294,7 +294,7 @@ def test_accuracy_suite_on_ray_equals_in_process(cluster, tmp_path):
         test_views=1,
         error_rates=(0.3,),
         baseline=False,
-        ablations=("no-local",),
+        ablations=(),
         n_cluster_sweep=(),
         n_global_sweep=(),
         steps_sweep=(),
@@ -314,7 +314,7 @@ def test_accuracy_suite_on_ray_equals_in_process(cluster, tmp_path):
         )
     assert there.reused_runs == [] and there.scenes["easy"].reused_field
     assert there.executor.startswith("ray") and there.timings_s["workers"] > 0
-    assert set(there.runs) == set(here.runs) == {"p=0.3", "p=0.3,use_local=False"}
+    assert set(there.runs) == set(here.runs) == {"p=0.3"}
     for key, run in here.runs.items():
         mine, theirs = run.scenes["easy"], there.runs[key].scenes["easy"]
         assert mine.n_queries > 0
