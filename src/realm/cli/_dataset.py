@@ -53,4 +53,3 @@ def field_dataset(root: Path, *, out: Path, ex: ExecConfig, **kw) -> int:
         print(f"{s.name}: {s.status}" + (f": {s.error}" if s.error else ""))
     print(f"wrote {out}/fields.json")
     return _failed("field build", run)
-
