@@ -1,12 +1,30 @@
-"""Small shared helpers: devices, seeds, atomic writes."""
+"""Small shared helpers: devices, seeds, atomic writes, whole output sets.
+
+Writing a command's outputs
+---------------------------
+A command that writes several files into one ``--out`` folder writes them inside :func:`output_set`::
+
+    with output_set(out, command="realm train") as tmp:
+        write_ply(tmp / "point_cloud.ply", scene)
+        write_json_atomic(tmp / "train.json", record)
+
+The files go into a fresh staging folder beside ``out`` (``.<name>.new-*``); when the block ends without
+an exception a manifest (:data:`OUTPUT_MANIFEST`, listing every file) is written last and the staging
+folder replaces ``out`` by two renames. So a re-run never leaves files of an earlier run, and an
+interrupted or failing run leaves the earlier complete set (or nothing): never a mix. A non-empty
+``out`` without a manifest (a folder realm did not write, e.g. ``--out .``) is refused, not replaced.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
 import json
+import math
 import os
+import shutil
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -14,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from realm.errors import DeviceError
+from realm.errors import ConfigError, DeviceError
 
 
 def resolve_device(device: str | torch.device | None = "auto") -> torch.device:
@@ -45,6 +63,7 @@ def atomic_path(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
     )
     os.close(fd)
     tmp_path = Path(tmp)
+    os.chmod(tmp_path, 0o666 & ~umask())  # mkstemp makes 0600; outputs get the umask's normal mode
     try:
         yield tmp_path
         os.replace(tmp_path, path)
@@ -58,10 +77,33 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
         tmp.write_bytes(data)
 
 
+def umask() -> int:
+    """The process's file-mode creation mask (read without changing it for longer than one call)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` with every non-finite float (NaN, +-Inf) replaced by None, so that the JSON written is standard."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, (np.generic, np.ndarray, torch.Tensor, Path)):
+        return json_safe(_json_default(obj))
+    return obj
+
+
+def json_dumps(obj: Any, **kw: Any) -> str:
+    """Standard JSON text of ``obj`` (numpy/torch/Path values converted, NaN/Inf written as null)."""
+    return json.dumps(json_safe(obj), allow_nan=False, default=_json_default, **kw)
+
+
 def write_json_atomic(path: str | Path, obj: Any) -> None:
-    write_bytes_atomic(
-        path, (json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n").encode()
-    )
+    write_bytes_atomic(path, (json_dumps(obj, indent=2, sort_keys=False) + "\n").encode())
 
 
 def _json_default(o: Any) -> Any:
@@ -79,6 +121,55 @@ def _json_default(o: Any) -> Any:
 def save_npy_atomic(path: str | Path, array: np.ndarray) -> None:
     with atomic_path(path, suffix=".npy") as tmp:
         np.save(tmp, array)
+
+
+OUTPUT_MANIFEST = ".realm-output.json"
+"""Written last into every output set: the command and the files of the set."""
+
+
+@contextlib.contextmanager
+def output_set(out_dir: str | Path, *, command: str = "realm") -> Iterator[Path]:
+    """Yield a staging folder to write a command's whole output set into; on success it replaces
+    ``out_dir`` (see the module notes), on any exception (Ctrl-C included) it is deleted and ``out_dir``
+    is left as it was.
+
+    Raises :class:`ConfigError` when ``out_dir`` is a file, or a non-empty folder without
+    :data:`OUTPUT_MANIFEST` (realm never replaces a folder it did not write).
+    """
+    out = Path(out_dir)
+    if out.exists() or out.is_symlink():
+        if not out.is_dir() or out.is_symlink():
+            raise ConfigError(f"output folder {out} exists and is not a folder")
+        if not (out / OUTPUT_MANIFEST).is_file() and any(out.iterdir()):
+            raise ConfigError(
+                f"output folder {out} holds files realm did not write (no {OUTPUT_MANIFEST}); "
+                "choose a new or empty folder"
+            )
+    parent = out.absolute().parent
+    parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.new-", dir=parent))
+    os.chmod(stage, 0o777 & ~umask())
+    old: Path | None = None
+    try:
+        yield stage
+        files = sorted(p.relative_to(stage).as_posix() for p in stage.rglob("*") if p.is_file())
+        write_json_atomic(
+            stage / OUTPUT_MANIFEST,
+            {"command": command, "written_unix_s": round(time.time(), 3), "files": files},
+        )
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=parent))
+            os.replace(out, old / out.name)
+        os.replace(stage, out)
+    except BaseException:
+        if old is not None and not out.exists() and (old / out.name).exists():
+            os.replace(old / out.name, out)  # interrupted between the two renames: put the old set back
+        shutil.rmtree(stage, ignore_errors=True)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:

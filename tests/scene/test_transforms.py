@@ -96,7 +96,7 @@ def test_per_frame_intrinsics_override_and_write_per_frame(tmp_path, make_camera
 @pytest.mark.parametrize(
     ("content", "message"),
     [
-        ("{not json", "not valid JSON"),
+        ("{not json", "malformed JSON"),
         ('{"fl_x": 1}', "no 'frames' list"),
         ('{"fl_x": 1, "w": 2, "h": 2, "frames": [{"file_path": "a.png", "transform_matrix": [[1, 0], [0, 1]]}]}', r"frame 0: transform_matrix has shape \(2, 2\)"),
         ('{"w": 2, "h": 2, "frames": [{"file_path": "a.png", "transform_matrix": [[1,0,0,0],[0,1,0,0],[0,0,1,0]]}]}', "frame 0: no focal length"),

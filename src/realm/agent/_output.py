@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from realm._util import atomic_path, save_npy_atomic, write_json_atomic
+from realm._util import atomic_path, output_set, save_npy_atomic, write_json_atomic
 from realm.agent._query import QueryEngine, QueryResult
 
 OVERLAY_COLOR = np.array([255, 40, 40], np.float32)
@@ -54,27 +54,28 @@ def result_overlays(
 def write_query_outputs(
     engine: QueryEngine, result: QueryResult, out: str | Path, *, extra: dict | None = None
 ) -> Path:
-    """Write ``mask3d.npy``, ``object.ply``, ``overlay_*.png`` and ``result.json`` into ``out``."""
+    """Write ``mask3d.npy``, ``object.ply``, ``overlays.png`` and ``result.json`` as one output set ``out``
+    (:func:`realm._util.output_set`: the folder holds this run's files only, or the earlier run's)."""
     from realm.scene import write_ply
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    save_npy_atomic(out / "mask3d.npy", result.mask3d.astype(bool))
-    files = {"mask3d": "mask3d.npy"}
-    if result.found and result.mask3d.any():
-        obj = engine.scene.subset(torch.as_tensor(result.mask3d, device=engine.scene.device)).to("cpu")
-        write_ply(out / "object.ply", obj)
-        files["object_ply"] = "object.ply"
-        pics = result_overlays(engine, result)
-        if pics:
-            grid = np.concatenate([p for _, p in pics], axis=1)
-            save_png(out / "overlays.png", grid)
-            files["overlays"] = "overlays.png"
-    doc = result.to_json()
-    doc["files"] = files
-    if extra:
-        doc.update(extra)
-    write_json_atomic(out / "result.json", doc)
+    with output_set(out, command="realm query") as tmp:  # a re-run never leaves an earlier run's files
+        save_npy_atomic(tmp / "mask3d.npy", result.mask3d.astype(bool))
+        files = {"mask3d": "mask3d.npy"}
+        if result.found and result.mask3d.any():
+            obj = engine.scene.subset(torch.as_tensor(result.mask3d, device=engine.scene.device)).to("cpu")
+            write_ply(tmp / "object.ply", obj)
+            files["object_ply"] = "object.ply"
+            pics = result_overlays(engine, result)
+            if pics:
+                grid = np.concatenate([p for _, p in pics], axis=1)
+                save_png(tmp / "overlays.png", grid)
+                files["overlays"] = "overlays.png"
+        doc = result.to_json()
+        doc["files"] = files
+        if extra:
+            doc.update(extra)
+        write_json_atomic(tmp / "result.json", doc)
     return out
 
 

@@ -30,7 +30,8 @@ def build(
         out: output folder of the field (field.json + tensors.pt).
         device: 'auto', 'cpu' or 'cuda[:i]'.
         backend: renderer backend: 'auto', 'torch' or 'gsplat'.
-        resume: continue from OUT/checkpoint.pt when present.
+        resume: continue from OUT.checkpoint.pt (beside OUT) when present; refused when it belongs to
+            another scene, mask source or training config.
     """
     from realm.field._build import build_field
 

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from realm._util import write_bytes_atomic, write_json_atomic
+from realm._util import output_set, write_bytes_atomic, write_json_atomic
 from realm.edit._optimize import pick_views, views_covering
 from realm.edit._result import EditResult
 from realm.errors import ConfigError
@@ -86,13 +86,45 @@ def write_edit(
     "coverage"`` those of ``probe_cameras`` evenly spaced candidates where the edited Gaussians (the
     original rows that are not untouched) cover the most pixels, with ``"even"`` evenly spaced ones.
 
-    Every file is written atomically; ``edit.json`` is written last, so its presence means the output
-    is complete.
+    The files are one output set (:func:`realm._util.output_set`): ``out_dir`` holds this edit's files
+    only, or -- after a failure or Ctrl-C -- the earlier complete set.
     """
+    out = Path(out_dir)
+    with output_set(out, command="realm edit") as stage:
+        outputs = _write_edit_files(
+            result,
+            stage,
+            original=original,
+            cameras=cameras,
+            views=views,
+            resolution=resolution,
+            view_selection=view_selection,
+            probe_cameras=probe_cameras,
+            extra_record=extra_record,
+            render_kw=render_kw,
+        )
+    return EditOutputs(
+        ply=out / outputs.ply.name,
+        before_after=out / outputs.before_after.name if outputs.before_after else None,
+        record=out / outputs.record.name,
+    )
+
+
+def _write_edit_files(
+    result: EditResult,
+    out: Path,
+    *,
+    original: GaussianScene,
+    cameras: Cameras | None,
+    views: int,
+    resolution: int,
+    view_selection: str,
+    probe_cameras: int,
+    extra_record: dict[str, Any] | None,
+    render_kw: dict[str, Any] | None,
+) -> EditOutputs:
     from realm.scene import write_ply
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     ply = out / EDITED_PLY
     write_ply(ply, result.scene.to("cpu"))

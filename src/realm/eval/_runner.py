@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from realm._util import write_bytes_atomic, write_json_atomic
+from realm._util import output_set, write_bytes_atomic, write_json_atomic
 from realm.eval._datasets import SegDataset
 from realm.eval._metrics import EvalTable, MetricConfig, ViewScore, aggregate, score_view
 
@@ -156,10 +156,10 @@ def evaluate(
 def write_eval(
     run: EvalRun, out: str | Path, *, title: str = "realm eval", extra: dict | None = None
 ) -> None:
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    """Write ``eval.json`` and ``eval.md`` as one output set ``out`` (:func:`realm._util.output_set`)."""
     d = run.to_dict()
     if extra:
         d.update(extra)
-    write_json_atomic(out / "eval.json", d)
-    write_bytes_atomic(out / "eval.md", run.to_markdown(title).encode())
+    with output_set(out, command="realm eval") as tmp:
+        write_json_atomic(tmp / "eval.json", d)
+        write_bytes_atomic(tmp / "eval.md", run.to_markdown(title).encode())

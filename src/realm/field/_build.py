@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -11,7 +12,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from realm._util import file_sha256, resize_nearest, resolve_device
+from realm._util import file_sha256, json_dumps, resize_nearest, resolve_device
 from realm.errors import ConfigError
 from realm.field._association import associate, compact_ids
 from realm.field._config import AssociationConfig, TrainConfig
@@ -88,6 +89,13 @@ def held_out_quality(
     return q
 
 
+def checkpoint_path(out: str | Path) -> Path:
+    """The resumable training checkpoint of a field build into ``out``: ``<out>.checkpoint.pt`` beside the
+    folder (never inside it, so an interrupted build leaves ``out`` as it was)."""
+    out = Path(out)
+    return out.parent / f"{out.name}.checkpoint.pt"
+
+
 def build_field(
     path: str | Path,
     masks: str,
@@ -150,6 +158,22 @@ def build_field(
     )
 
     out = Path(out)
+    ckpt = checkpoint_path(out)
+    scene_sha = file_sha256(loaded.ply_path) if loaded.ply_path else None
+    fingerprint = hashlib.sha256(
+        json_dumps(
+            {
+                "scene_sha256": scene_sha,
+                "num_gaussians": scene.num_gaussians,
+                "mask_source": ms.description,
+                "train_views": list(train_cams.names),
+                "num_ids": num_ids,
+                "association": asdict(assoc),
+                "train": {k: v for k, v in asdict(train).items() if k not in ("steps", "checkpoint_every")},
+            },
+            sort_keys=True,
+        ).encode()
+    ).hexdigest()
     t0 = time.perf_counter()
     field = train_field(
         scene,
@@ -158,8 +182,9 @@ def build_field(
         num_ids,
         cfg=train,
         backend=backend,
-        checkpoint=out / "checkpoint.pt",
+        checkpoint=ckpt,
         resume=resume,
+        fingerprint=fingerprint,
         progress=progress,
     )
     t["train"] = time.perf_counter() - t0
@@ -176,7 +201,7 @@ def build_field(
     field.provenance = {
         "scene": str(Path(path).resolve().name),
         "scene_format": loaded.format,
-        "scene_sha256": file_sha256(loaded.ply_path) if loaded.ply_path else None,
+        "scene_sha256": scene_sha,
         "num_gaussians": scene.num_gaussians,
         "mask_source": ms.description,
         "associated_by": "given" if ms.associated else "realm.field.associate",
@@ -193,7 +218,7 @@ def build_field(
     if quality is not None:
         field.provenance["quality"] = quality
     field.save(out)
-    (out / "checkpoint.pt").unlink(missing_ok=True)
+    ckpt.unlink(missing_ok=True)
     if quality is not None:
         log(f"held-out best-match IoU: {quality['best_match_iou_mean']:.3f}")
         if "label_purity" in quality:

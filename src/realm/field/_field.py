@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -11,7 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from realm._util import atomic_path, write_json_atomic
+from realm._util import atomic_path, output_set, write_json_atomic
 from realm.errors import SceneFormatError
 from realm.scene import Cameras, GaussianScene
 
@@ -102,16 +101,14 @@ class IdentityField:
 
     # ------------------------------------------------------------------ I/O
     def save(self, path: str | Path) -> Path:
-        """Write the field as a folder ``path`` holding ``field.json`` and ``tensors.pt`` (atomic)."""
+        """Write the field as a folder ``path`` holding ``field.json`` and ``tensors.pt``, as one output set
+        (:func:`realm._util.output_set`: an earlier field there is replaced whole or kept whole)."""
         path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
         tensors = {
             "features": self.features.detach().cpu().contiguous(),
             "weight": self.weight.detach().cpu().contiguous(),
             "bias": self.bias.detach().cpu().contiguous(),
         }
-        with atomic_path(path / "tensors.pt") as tmp:
-            torch.save(tensors, tmp)
         meta = {
             "format": FIELD_FORMAT,
             "version": FIELD_VERSION,
@@ -121,7 +118,10 @@ class IdentityField:
             "ids": self.ids,
             "provenance": self.provenance,
         }
-        write_json_atomic(path / "field.json", meta)
+        with output_set(path, command="realm field build") as stage:
+            with atomic_path(stage / "tensors.pt") as tmp:
+                torch.save(tensors, tmp)
+            write_json_atomic(stage / "field.json", meta)
         return path
 
     @staticmethod
@@ -130,13 +130,17 @@ class IdentityField:
         meta_path, tensor_path = path / "field.json", path / "tensors.pt"
         if not meta_path.is_file() or not tensor_path.is_file():
             raise SceneFormatError(path, "not an identity field (expected field.json and tensors.pt)")
-        try:
-            meta = json.loads(meta_path.read_text())
-        except json.JSONDecodeError as e:
-            raise SceneFormatError(meta_path, f"malformed JSON ({e.msg} at line {e.lineno})") from None
+        from realm.scene._transforms import read_json
+
+        meta = read_json(meta_path)
+        if not isinstance(meta, dict):
+            raise SceneFormatError(meta_path, "not an identity field: expected a JSON object")
         if meta.get("format") != FIELD_FORMAT:
             raise SceneFormatError(meta_path, f"format is {meta.get('format')!r}, expected {FIELD_FORMAT!r}")
-        if int(meta.get("version", 0)) > FIELD_VERSION:
+        version, count = meta.get("version", 0), meta.get("num_gaussians")
+        if not isinstance(version, int) or not isinstance(count, int) or count < 0:
+            raise SceneFormatError(meta_path, "'version' and 'num_gaussians' must be non-negative integers")
+        if version > FIELD_VERSION:
             raise SceneFormatError(
                 meta_path, f"field version {meta['version']} is newer than this realm ({FIELD_VERSION})"
             )
@@ -144,13 +148,28 @@ class IdentityField:
             t = torch.load(tensor_path, map_location=device, weights_only=True)
         except Exception as e:  # noqa: BLE001 - any unpickling failure is a format problem
             raise SceneFormatError(tensor_path, f"unreadable tensors ({type(e).__name__})") from None
-        f = IdentityField(
-            t["features"], t["weight"], t["bias"], meta.get("ids", []), meta.get("provenance", {})
-        )
-        if f.num_gaussians != meta["num_gaussians"]:
-            raise SceneFormatError(
-                tensor_path, f"holds {f.num_gaussians} features, field.json says {meta['num_gaussians']}"
-            )
+        keys = ("features", "weight", "bias")
+        if not isinstance(t, dict) or not all(isinstance(t.get(k), torch.Tensor) for k in keys):
+            raise SceneFormatError(tensor_path, f"expected a dict of tensors {', '.join(keys)}")
+        feat, weight, bias = (t[k] for k in keys)
+        if (
+            feat.ndim != 2
+            or weight.ndim != 2
+            or bias.ndim != 1
+            or weight.shape[1] != feat.shape[1]
+            or bias.shape[0] != weight.shape[0]
+        ):
+            shapes = " ".join(f"{k}{tuple(t[k].shape)}" for k in keys)
+            raise SceneFormatError(tensor_path, f"inconsistent tensor shapes: {shapes}")
+        if not all(bool(torch.isfinite(x).all()) for x in (feat, weight, bias)):
+            raise SceneFormatError(tensor_path, "holds non-finite values (NaN or Inf)")
+        ids = meta.get("ids", [])
+        prov = meta.get("provenance", {})
+        if not isinstance(ids, list) or not isinstance(prov, dict):
+            raise SceneFormatError(meta_path, "'ids' must be a list and 'provenance' an object")
+        f = IdentityField(feat, weight, bias, ids, prov)
+        if f.num_gaussians != count:
+            raise SceneFormatError(tensor_path, f"holds {f.num_gaussians} features, field.json says {count}")
         return f
 
     def check_scene(self, scene: GaussianScene, *, source: str | Path = "field") -> None:

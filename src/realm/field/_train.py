@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from realm._util import atomic_path, resize_nearest
+from realm.errors import ConfigError, SceneFormatError
 from realm.field._config import TrainConfig
 from realm.field._field import IdentityField
 from realm.scene import Cameras, GaussianScene
@@ -52,6 +53,7 @@ def train_field(
     progress: bool = True,
     on_step: Callable[[int, float], None] | None = None,
     weights: Sequence | None = None,
+    fingerprint: str | None = None,
 ) -> IdentityField:
     """Fit per-Gaussian features (N, D) and a linear classifier D -> ``num_ids`` so that the
     classified alpha-blended feature map of each view matches its id map (cross-entropy, id 0 ignored),
@@ -110,7 +112,15 @@ def train_field(
     start = 0
     ckpt = Path(checkpoint) if checkpoint else None
     if resume and ckpt is not None and ckpt.is_file():
-        state = torch.load(ckpt, map_location=dev, weights_only=True)
+        try:
+            state = torch.load(ckpt, map_location=dev, weights_only=True)
+        except Exception as e:  # noqa: BLE001 - any unpickling failure is a format problem
+            raise SceneFormatError(ckpt, f"unreadable checkpoint ({type(e).__name__})") from None
+        if not isinstance(state, dict) or state.get("fingerprint") != fingerprint:
+            raise ConfigError(
+                f"{ckpt}: checkpoint belongs to another scene, mask source or training config; "
+                "delete it or run without --resume"
+            )
         with torch.no_grad():
             features.copy_(state["features"])
         classifier.load_state_dict(state["classifier"])
@@ -129,6 +139,7 @@ def train_field(
                     "optimizer": opt.state_dict(),
                     "generator": gen.get_state(),
                     "step": step,
+                    "fingerprint": fingerprint,
                 },
                 tmp,
             )

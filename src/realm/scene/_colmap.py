@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from realm._limits import check_count
 from realm._util import atomic_path, write_bytes_atomic
 from realm.errors import ConfigError, SceneFormatError
 from realm.scene._cameras import Cameras
@@ -272,7 +273,10 @@ class _Bytes:
         end = self.data.find(b"\0", self.pos)
         if end < 0:
             raise SceneFormatError(self.path, f"truncated: {what} has no terminating NUL")
-        s = self.data[self.pos : end].decode("utf-8")
+        try:
+            s = self.data[self.pos : end].decode("utf-8")
+        except UnicodeDecodeError:
+            raise SceneFormatError(self.path, f"{what} is not UTF-8 text (offset {self.pos})") from None
         self.pos = end + 1
         return s
 
@@ -287,6 +291,7 @@ def read_cameras_binary(path: str | Path) -> dict[int, ColmapCamera]:
     path = Path(path)
     r = _Bytes(path)
     (n,) = r.unpack("<Q", "camera count")
+    check_count(path, n, "cameras", bytes_each=struct.calcsize("<iiQQ"), available=len(r.data) - r.pos)
     cams = {}
     for i in range(n):
         cid, mid, w, h = r.unpack("<iiQQ", f"camera {i}")
@@ -301,6 +306,7 @@ def read_images_binary(path: str | Path) -> list[ColmapImage]:
     path = Path(path)
     r = _Bytes(path)
     (n,) = r.unpack("<Q", "image count")
+    check_count(path, n, "images", bytes_each=struct.calcsize("<I7dI"), available=len(r.data) - r.pos)
     images = []
     for i in range(n):
         iid, *pose, cid = r.unpack("<I7dI", f"image {i}")
@@ -319,6 +325,7 @@ def read_points3d_binary(path: str | Path) -> PointCloud:
     r = _Bytes(path)
     (n,) = r.unpack("<Q", "point count")
     data, base, head = r.data, r.pos, _POINT3D_HEAD.itemsize
+    check_count(path, n, "points", bytes_each=head, available=len(data) - base)
     offsets = np.empty(n, np.int64)
     lengths = np.empty(n, np.int64)
     pos = base
@@ -357,7 +364,17 @@ def _data_lines(path: Path) -> list[str]:
         text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise SceneFormatError(path, f"cannot read COLMAP file: {e.strerror or e}") from e
+    except UnicodeDecodeError as e:
+        raise SceneFormatError(path, f"not UTF-8 text (byte {e.start})") from None
     return text.splitlines()
+
+
+def _parse_ints(path: Path, words: list[str], lineno: int, what: str = "integer") -> list[int]:
+    try:
+        return [int(w) for w in words]
+    except ValueError:
+        bad = next(w for w in words if not w.lstrip("+-").isdigit())
+        raise SceneFormatError(path, f"line {lineno}: {bad[:40]!r} is not an {what}") from None
 
 
 def _parse_floats(path: Path, words: list[str], lineno: int) -> np.ndarray:
@@ -383,8 +400,8 @@ def read_cameras_text(path: str | Path) -> dict[int, ColmapCamera]:
             raise SceneFormatError(
                 path, f"line {lineno}: {w[1]} needs {len(pnames)} params, got {len(w) - 4}"
             )
-        cid = int(w[0])
-        cams[cid] = ColmapCamera(cid, w[1], int(w[2]), int(w[3]), _parse_floats(path, w[4:], lineno))
+        cid, width, height = _parse_ints(path, [w[0], w[2], w[3]], lineno)
+        cams[cid] = ColmapCamera(cid, w[1], width, height, _parse_floats(path, w[4:], lineno))
     return cams
 
 
@@ -411,7 +428,8 @@ def read_images_text(path: str | Path) -> list[ColmapImage]:
             ids = np.array(pts[2::3], np.int64).reshape(-1)
         except ValueError as e:
             raise SceneFormatError(path, f"line {i}: {e}") from e
-        images.append(ColmapImage(int(w[0]), pose[:4], pose[4:], int(w[8]), w[9].rstrip("\r\n"), xys, ids))
+        iid, cid = _parse_ints(path, [w[0], w[8]], i - 1)
+        images.append(ColmapImage(iid, pose[:4], pose[4:], cid, w[9].rstrip("\r\n"), xys, ids))
     return images
 
 
@@ -424,12 +442,14 @@ def read_points3d_text(path: str | Path) -> PointCloud:
             continue
         if len(w) < 8 or (len(w) - 8) % 2:
             raise SceneFormatError(path, f"line {lineno}: expected POINT3D_ID X Y Z R G B ERROR TRACK[]")
-        ids.append(int(w[0]))
+        ids.append(_parse_ints(path, w[:1], lineno)[0])
         xyz.append(_parse_floats(path, w[1:4], lineno))
-        rgb.append([int(v) for v in w[4:7]])
-        err.append(float(w[7]))
+        rgb.append(_parse_ints(path, w[4:7], lineno))
+        if not all(0 <= v <= 255 for v in rgb[-1]):
+            raise SceneFormatError(path, f"line {lineno}: colour {rgb[-1]} is outside 0..255")
+        err.append(float(_parse_floats(path, w[7:8], lineno)[0]))
         lengths.append((len(w) - 8) // 2)
-        tracks.extend(int(v) for v in w[8:])
+        tracks.extend(_parse_ints(path, w[8:], lineno))
     t = np.array(tracks, np.int32).reshape(-1, 2)
     return PointCloud(
         xyz=np.array(xyz).reshape(-1, 3),

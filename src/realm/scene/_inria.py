@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from realm._limits import check_rotation
 from realm._util import write_json_atomic
 from realm.errors import SceneFormatError
 from realm.scene._cameras import Cameras
@@ -104,6 +105,7 @@ def read_inria_cameras(path: str | Path, *, images_dir: str | Path | None = None
         c2w = np.eye(4)
         c2w[:3, :3] = np.asarray(e["rotation"], np.float64).reshape(3, 3)
         c2w[:3, 3] = np.asarray(e["position"], np.float64).reshape(3)
+        check_rotation(path, c2w[:3, :3], f"camera {i}")
         w2c.append(np.linalg.inv(c2w))
         name = str(e["img_name"])
         names.append(name)

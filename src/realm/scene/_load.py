@@ -12,11 +12,15 @@ A scene path is one of
 
 from __future__ import annotations
 
+import contextlib
+import struct
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from realm._limits import check_cameras, image_size
 from realm.errors import SceneFormatError
 from realm.scene._cameras import Cameras
 from realm.scene._colmap import colmap_model_kind, read_colmap
@@ -27,7 +31,7 @@ from realm.scene._inria import (
     read_inria_cameras,
     source_images_dir,
 )
-from realm.scene._ply import is_gaussian_ply, read_ply, read_ply_points
+from realm.scene._ply import _missing_gaussian_fields, read_ply, read_ply_header, read_ply_points
 from realm.scene._points import PointCloud
 from realm.scene._transforms import read_json, read_transforms_json
 
@@ -64,16 +68,37 @@ class LoadedScene:
 
 
 # ----------------------------------------------------------------------------------------------- finding
+_GAUSSIAN_ONLY = ("opacity", "scale_0", "rot_0", "f_dc_0")
+"""Properties only a 3DGS PLY has: a PLY with some of them but not all the 3DGS fields is a broken 3DGS
+PLY (an error), not a point cloud to pass over."""
+
+
+def _gaussian_candidate(path: Path, *, reserved: bool) -> bool:
+    """Whether the PLY ``path`` is the scene's 3DGS PLY. A PLY whose header is broken, or a ``reserved``
+    name (point_cloud.ply, splat.ply) or a PLY with 3DGS-only properties that lacks required ones, raises
+    :class:`SceneFormatError` naming its problem; a valid non-3DGS PLY (a point cloud) is False."""
+    el = read_ply_header(path).element("vertex")
+    names = [n for n, _ in el.properties] if el is not None else []
+    missing = _missing_gaussian_fields(names)
+    if not missing:
+        return True
+    if reserved or any(n in names for n in _GAUSSIAN_ONLY):
+        what = f"missing properties {' '.join(missing)}" if el is not None else "no 'vertex' element"
+        raise SceneFormatError(path, f"not a 3DGS PLY: {what}")
+    return False
+
+
 def find_gaussian_ply(folder: str | Path) -> Path | None:
-    """The 3DGS PLY of a scene folder (see the module notes), or None. Several candidates -> error."""
+    """The 3DGS PLY of a scene folder (see the module notes), or None. Several candidates -> error; a
+    PLY there that is broken raises :class:`SceneFormatError` (it is never taken as absent)."""
     folder = Path(folder)
     for name in _PLY_NAMES:
-        if (folder / name).is_file() and is_gaussian_ply(folder / name):
+        if (folder / name).is_file() and _gaussian_candidate(folder / name, reserved=True):
             return folder / name
     tree = find_iteration_ply(folder)
     if tree is not None:
         return tree
-    plys = sorted(p for p in folder.glob("*.ply") if p.is_file() and is_gaussian_ply(p))
+    plys = sorted(p for p in folder.glob("*.ply") if p.is_file() and _gaussian_candidate(p, reserved=False))
     if len(plys) > 1:
         names = ", ".join(p.name for p in plys)
         raise SceneFormatError(folder, f"several 3DGS PLY files ({names}); pass the one to load")
@@ -110,14 +135,9 @@ def missing_images(cameras: Cameras) -> list[int]:
     return [i for i, p in enumerate(cameras.image_paths) if p is None or not Path(p).is_file()]
 
 
-def _image_size(path: Path) -> tuple[int, int] | None:
-    from PIL import Image
-
-    try:
-        with Image.open(path) as im:
-            return im.size
-    except OSError:
-        return None
+def _image_size(path: Path) -> tuple[int, int]:
+    """(width, height) from the image's header; a broken or oversized image is an error."""
+    return image_size(path)
 
 
 def match_image_sizes(cameras: Cameras) -> tuple[Cameras, list[str]]:
@@ -190,7 +210,40 @@ def _common_dir(paths: list[Path | None]) -> Path | None:
 
 
 # ----------------------------------------------------------------------------------------------- loading
+_MALFORMED = (
+    ValueError,
+    TypeError,
+    KeyError,
+    IndexError,
+    OverflowError,
+    ZeroDivisionError,
+    UnicodeDecodeError,
+    np.linalg.LinAlgError,
+    struct.error,
+)
+"""Exceptions a reader meets on malformed values (ragged arrays, strings for numbers, ...); at the loader's
+boundary they become one-line :class:`SceneFormatError`s naming the file."""
+
+
+@contextlib.contextmanager
+def _malformed_is_format_error(path: Path, what: str) -> Iterator[None]:
+    try:
+        yield
+    except _MALFORMED as e:
+        detail = " ".join(str(e).split())[:160] or type(e).__name__
+        raise SceneFormatError(path, f"malformed {what}: {detail}") from None
+
+
 def _read_cameras(
+    kind: str, path: Path, root: Path, images_dir: Path | None
+) -> tuple[Cameras, Path | None, PointCloud | None]:
+    with _malformed_is_format_error(path, f"{kind} cameras"):
+        cams, images_dir, points = _read_cameras_unchecked(kind, path, root, images_dir)
+    check_cameras(path, cams)
+    return cams, images_dir, points
+
+
+def _read_cameras_unchecked(
     kind: str, path: Path, root: Path, images_dir: Path | None
 ) -> tuple[Cameras, Path | None, PointCloud | None]:
     if kind == "colmap":
@@ -291,7 +344,15 @@ def load_scene(
         fmt = f"3dgs-ply+{kind}" if kind else "3dgs-ply"
     else:
         fmt = kind
-    gaussians = read_ply(ply) if ply is not None else None
+    gaussians = None
+    if ply is not None:
+        with _malformed_is_format_error(ply, "PLY"):
+            gaussians = read_ply(ply)
+        dropped = int(gaussians.meta.get("dropped_invalid", 0))
+        if dropped:
+            notes.append(
+                f"dropped {dropped} Gaussians with non-finite values or zero rotations from {ply.name}"
+            )
     if gaussians is not None and source is not None and not len(cams) and require_cameras:
         raise SceneFormatError(source[1], "holds no cameras")
     return LoadedScene(

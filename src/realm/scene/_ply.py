@@ -25,6 +25,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from realm._limits import check_count
 from realm._util import atomic_path
 from realm.errors import ConfigError, SceneFormatError
 from realm.scene._gaussians import SH_C0, GaussianScene, sh_degree_from_k
@@ -188,6 +189,7 @@ def read_ply_vertices(path: str | Path) -> tuple[PlyHeader, np.ndarray]:
     header = read_ply_header(path)
     dtype = _vertex_dtype(path, header)
     n = header.element("vertex").count
+    check_count(path, n, "vertices")
     if header.format == "ascii":
         return header, _read_ascii(path, header, dtype, n)
     need = n * dtype.itemsize
@@ -213,7 +215,16 @@ def _read_ascii(path: Path, header: PlyHeader, dtype: np.dtype, n: int) -> np.nd
         raise SceneFormatError(path, f"malformed ASCII PLY data: {e}") from e
     out = np.empty(n, dtype=dtype)
     for i, name in enumerate(dtype.names):
-        out[name] = table[:, i]
+        col, kind = table[:, i], dtype[name]
+        if kind.kind in "iu" and len(col):
+            info = np.iinfo(kind)
+            bad = ~np.isfinite(col) | (col != np.round(col)) | (col < info.min) | (col > info.max)
+            if bad.any():
+                j = int(np.flatnonzero(bad)[0])
+                raise SceneFormatError(
+                    path, f"ASCII PLY vertex {j}: {name}={col[j]:g} does not fit its type {kind.name}"
+                )
+        out[name] = col
     return out
 
 
@@ -222,7 +233,7 @@ def _block_view(records: np.ndarray, keys: list[str] | tuple[str, ...]) -> np.nd
     one type (the usual case: ``f_rest_0..``, ``scale_0..2``), else None. One pass over the records reads or
     writes the whole block, instead of one strided pass per field."""
     dt = records.dtype
-    if not keys or any(k not in dt.names for k in keys):
+    if not keys or not records.shape[0] or any(k not in dt.names for k in keys):
         return None
     ftype, off = dt.fields[keys[0]][:2]
     for i, k in enumerate(keys):
@@ -341,7 +352,7 @@ def read_ply(path: str | Path) -> GaussianScene:
                 np.ascontiguousarray(v[name]).astype(v.dtype[name].newbyteorder("="))
             )
     props = header.element("vertex").properties
-    return GaussianScene(
+    scene = GaussianScene(
         means=cols(["x", "y", "z"]),
         quats=cols(["rot_0", "rot_1", "rot_2", "rot_3"]),
         log_scales=cols(["scale_0", "scale_1", "scale_2"]),
@@ -360,6 +371,27 @@ def read_ply(path: str | Path) -> GaussianScene:
             },
         },
     )
+    return drop_invalid(scene)
+
+
+def invalid_gaussians(scene: GaussianScene) -> torch.Tensor:
+    """(N,) bool: Gaussians with a non-finite mean, scale, rotation, opacity or SH coefficient, or a
+    zero-length rotation quaternion."""
+    bad = ~torch.isfinite(scene.means).all(1) | ~torch.isfinite(scene.log_scales).all(1)
+    bad |= ~torch.isfinite(scene.quats).all(1) | ~(scene.quats.abs().sum(1) > 0)
+    bad |= ~torch.isfinite(scene.opacity_logits) | ~torch.isfinite(scene.sh).flatten(1).all(1)
+    return bad
+
+
+def drop_invalid(scene: GaussianScene) -> GaussianScene:
+    """``scene`` without its :func:`invalid_gaussians`; how many were dropped is ``meta["dropped_invalid"]``
+    (0 when none; a scene with none dropped is returned as it is)."""
+    bad = invalid_gaussians(scene)
+    count = int(bad.sum())
+    if count:
+        scene = scene.subset(~bad)
+    scene.meta["dropped_invalid"] = count
+    return scene
 
 
 def read_ply_points(path: str | Path) -> PointCloud:
@@ -440,7 +472,7 @@ def _blocks(
     """(property names, (N, len) values) blocks covering every PLY property in ``names``."""
     n, k = scene.num_gaussians, scene.sh.shape[1]
     normals = scene.attributes.get("normals")
-    rest = scene.sh[:, 1:].transpose(1, 2).reshape(n, -1)  # column c*(K-1)+j is sh[:, 1+j, c]
+    rest = scene.sh[:, 1:].transpose(1, 2).reshape(n, 3 * (k - 1))  # column c*(K-1)+j is sh[:, 1+j, c]
     blocks = [
         (["x", "y", "z"], _np(scene.means)),
         (list(_DC), _np(scene.sh[:, 0])),
@@ -519,7 +551,7 @@ def write_ply(
         if clash:
             raise ConfigError(f"attribute {name!r} would write PLY properties {clash} that already exist")
         typ = _attribute_type(name, value)
-        flat = _np(value.reshape(n, -1))
+        flat = _np(value.reshape(n, int(np.prod(value.shape[1:]))))
         for i, c in enumerate(cols):
             props.append((c, typ))
             names.add(c)

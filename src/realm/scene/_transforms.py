@@ -16,7 +16,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path, PurePosixPath
@@ -24,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from realm._limits import check_rotation, image_size
 from realm._util import write_json_atomic
 from realm.errors import ConfigError, SceneFormatError
 from realm.scene._cameras import Cameras
@@ -35,12 +35,9 @@ _OPENCV_LIKE = ("OPENCV", "SIMPLE_RADIAL", "RADIAL", "FULL_OPENCV")
 
 def read_json(path: Path) -> Any:
     """The JSON value in ``path``; :class:`SceneFormatError` if it cannot be read or parsed."""
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise SceneFormatError(path, f"cannot read: {e.strerror or e}") from e
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise SceneFormatError(path, f"not valid JSON: {e}") from e
+    from realm._limits import read_json as _read_json
+
+    return _read_json(path)
 
 
 def _load_json(path: Path) -> dict[str, Any]:
@@ -62,13 +59,20 @@ def _image_path(json_dir: Path, file_path: str, images_dir: Path | None) -> Path
 
 
 def _image_size(path: Path, where: Path) -> tuple[int, int]:
-    from PIL import Image
+    if not path.is_file():
+        raise SceneFormatError(where, f"no 'w'/'h' and cannot read the image size of {path}: no such file")
+    return image_size(path)
 
+
+def _angle(path: Path, where: str, key: str, value: Any) -> float:
+    """A field of view in radians, strictly between 0 and pi."""
     try:
-        with Image.open(path) as im:
-            return im.size
-    except OSError as e:
-        raise SceneFormatError(where, f"no 'w'/'h' and cannot read the image size of {path}: {e}") from e
+        a = float(value)
+    except (TypeError, ValueError):
+        raise SceneFormatError(path, f"{where}: {key} {value!r} is not a number") from None
+    if not 0 < a < math.pi:
+        raise SceneFormatError(path, f"{where}: {key}={a:g} must lie strictly between 0 and pi radians")
+    return a
 
 
 def read_transforms_json(path: str | Path, *, images_dir: str | Path | None = None) -> tuple[Cameras, dict]:
@@ -81,9 +85,13 @@ def read_transforms_json(path: str | Path, *, images_dir: str | Path | None = No
         where = f"frame {i}"
         if not isinstance(frame, dict) or "transform_matrix" not in frame or "file_path" not in frame:
             raise SceneFormatError(path, f"{where}: needs 'file_path' and 'transform_matrix'")
-        m = np.asarray(frame["transform_matrix"], np.float64)
+        try:
+            m = np.asarray(frame["transform_matrix"], np.float64)
+        except (ValueError, TypeError):
+            raise SceneFormatError(path, f"{where}: transform_matrix is not a 4x4 array of numbers") from None
         if m.shape not in ((4, 4), (3, 4)):
             raise SceneFormatError(path, f"{where}: transform_matrix has shape {m.shape}, expected 4x4")
+        check_rotation(path, m[:3, :3], where)
         c2w.append(m[:3])
         image = _image_path(path.parent, str(frame["file_path"]), images_dir)
 
@@ -98,10 +106,14 @@ def read_transforms_json(path: str | Path, *, images_dir: str | Path | None = No
         if fx is None:
             if get("camera_angle_x") is None:
                 raise SceneFormatError(path, f"{where}: no focal length ('fl_x' or 'camera_angle_x')")
-            fx = 0.5 * w / math.tan(0.5 * float(get("camera_angle_x")))
+            fx = 0.5 * w / math.tan(0.5 * _angle(path, where, "camera_angle_x", get("camera_angle_x")))
         if fy is None:
             ay = get("camera_angle_y")
-            fy = 0.5 * h / math.tan(0.5 * float(ay)) if ay is not None and get("fl_x") is None else fx
+            fy = (
+                0.5 * h / math.tan(0.5 * _angle(path, where, "camera_angle_y", ay))
+                if ay is not None and get("fl_x") is None
+                else fx
+            )
         cx, cy = get("cx"), get("cy")
         intr.append(
             (
