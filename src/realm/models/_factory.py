@@ -17,17 +17,17 @@ make_simulated_grounder keywords). Anything else is a :class:`ConfigError` namin
 
 from __future__ import annotations
 
-import os
+import json
 from typing import Any
 
-import httpx
-
 from realm.errors import ConfigError, ModelError
+from realm.models import _http
 from realm.models._frames import BoxFrame, parse_frame
 from realm.models._types import Grounder
 
 DISCOVER_TIMEOUT_S = 10.0
-"""Limit of the GET /models request that finds the served model when none is named (seconds)."""
+"""Limit of the whole GET /models call that finds the served model when none is named (seconds; the
+body is capped at realm.models._http.MAX_BODY_BYTES)."""
 
 
 def build_grounder(
@@ -83,19 +83,29 @@ def discover_model(base_url: str, *, api_key_env: str = "OPENAI_API_KEY") -> str
     from realm.models._openai import models_url, safe_url
 
     url = models_url(base_url)
-    key = os.environ.get(api_key_env, "") if api_key_env else ""
-    headers = {"Authorization": f"Bearer {key}"} if key.strip() else {}
+    key = _http.api_key_from_env(api_key_env)
+    headers = {"Authorization": f"Bearer {key}"} if key else {}
     where = safe_url(str(url))
     try:
-        resp = httpx.get(url, headers=headers, timeout=DISCOVER_TIMEOUT_S)
-        ids = [str(m["id"]) for m in resp.json()["data"] if isinstance(m, dict) and m.get("id")]
-    except httpx.ConnectError:
+        resp = _http.fetch("GET", url, headers=headers, deadline_s=DISCOVER_TIMEOUT_S)
+        if resp.status != 200:
+            raise ValueError(resp.status)
+        ids = [str(m["id"]) for m in json.loads(resp.body)["data"] if isinstance(m, dict) and m.get("id")]
+    except _http.HttpFailure as e:
+        if e.kind == "connect":
+            raise ModelError(
+                f"cannot reach model server at {where} to find its model (pass model= or URL#MODEL)"
+            ) from None
         raise ModelError(
-            f"cannot reach model server at {where} to find its model (pass model= or URL#MODEL)"
+            f"{where} failed to list its models: {e}; name one with model= or URL#MODEL"
         ) from None
-    except (httpx.HTTPError, ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError, RecursionError):
         raise ConfigError(f"{where} does not list its models; name one with model= or URL#MODEL") from None
     if len(ids) != 1:
-        listed = ", ".join(ids[:8]) or "none"
+        listed = _http.clean(", ".join(ids[:8]) or "none", [key])
         raise ConfigError(f"{where} serves {len(ids)} models ({listed}); name one with model= or URL#MODEL")
+    if key and key in ids[0]:
+        raise ConfigError(
+            f"{where} lists a model id holding the API key; name the model with model= or URL#MODEL"
+        )
     return ids[0]

@@ -32,7 +32,6 @@ import dataclasses
 import io
 import json
 import logging
-import os
 import re
 import ssl
 import threading
@@ -46,6 +45,7 @@ import numpy as np
 
 from realm._util import rng
 from realm.errors import ConfigError, ModelError
+from realm.models import _http
 from realm.models._frames import (
     QWEN_MAX_PIXELS,
     QWEN_MIN_PIXELS,
@@ -60,7 +60,7 @@ from realm.models._types import Grounding
 
 log = logging.getLogger("realm.models.openai")
 
-MAX_RESPONSE_BYTES = 8 << 20
+MAX_RESPONSE_BYTES = _http.MAX_BODY_BYTES
 """Bodies larger than this are not read (no grounding reply is that long)."""
 MAX_ERROR_CHARS = 200
 """Server error messages are cut to this many characters in errors."""
@@ -238,8 +238,8 @@ class OpenAIGrounder:
         self.models_url = models_url(base_url)
         self.frame: BoxFrame = frame_for_model(self.model, cfg.frame)
         self.name = f"openai:{self.model}"
-        key = os.environ.get(cfg.api_key_env, "") if cfg.api_key_env else ""
-        self._api_key = _Secret(key) if key.strip() else None
+        key = _http.api_key_from_env(cfg.api_key_env)
+        self._api_key = _Secret(key) if key else None
         self._use_schema = cfg.use_json_schema != "off"
         self._contacted = False
         self._rng = rng(cfg.seed)
@@ -248,7 +248,6 @@ class OpenAIGrounder:
         self._loop_sems: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, asyncio.Semaphore] = (
             weakref.WeakKeyDictionary()
         )
-        self._ssl: ssl.SSLContext | None = None
 
     def __repr__(self) -> str:
         return f"OpenAIGrounder(url={safe_url(str(self.url))!r}, model={self.model!r}, frame={self.frame.value!r})"
@@ -268,30 +267,35 @@ class OpenAIGrounder:
         cfg = self.config
         where = self.display_url
         try:
-            with httpx.Client(timeout=self._timeout(cfg.request_timeout_s), verify=self._verify()) as client:
-                resp = client.get(self.models_url, headers=self._headers())
-        except httpx.ConnectError as e:
-            raise ModelError(f"cannot reach model server at {where}: {_conn_reason(e)}") from None
-        except httpx.TimeoutException:
-            raise ModelError(
-                f"model server at {where} did not answer within {cfg.request_timeout_s:g} s"
-            ) from None
-        except httpx.HTTPError as e:
-            raise ModelError(f"model server at {where} failed: {type(e).__name__}") from None
+            resp = _http.fetch(
+                "GET",
+                self.models_url,
+                deadline_s=cfg.request_timeout_s,
+                connect_s=cfg.connect_timeout_s,
+                headers=self._headers(),
+            )
+        except _http.HttpFailure as e:
+            if e.kind == "connect":
+                raise ModelError(f"cannot reach model server at {where}: {e}") from None
+            if e.kind == "timeout":
+                raise ModelError(
+                    f"model server at {where} did not answer within {cfg.request_timeout_s:g} s"
+                ) from None
+            raise ModelError(f"model server at {where} failed: {e}") from None
         self._contacted = True
-        if resp.status_code in (401, 403):
-            raise ModelError(self._auth_message(resp.status_code))
-        if resp.status_code != 200:
+        if resp.status in (401, 403):
+            raise ModelError(self._auth_message(resp.status))
+        if resp.status != 200:
             return  # no /models endpoint: nothing more to check here
         try:
-            ids = [str(m.get("id", "")) for m in resp.json().get("data", []) if isinstance(m, dict)]
+            ids = [str(m.get("id", "")) for m in json.loads(resp.body).get("data", []) if isinstance(m, dict)]
         except (ValueError, AttributeError):
             return
         served = {i for i in ids if i} | {i.removeprefix("models/") for i in ids if i}
         if served and self.model not in served and self.model.removeprefix("models/") not in served:
             shown = ", ".join(sorted(ids)[:8]) + (", ..." if len(ids) > 8 else "")
             raise ModelError(
-                f"model {self.model!r} is not served at {where} (it serves: {self._redact(shown)})"
+                f"model {self.model!r} is not served at {where} (it serves: {self._clean(shown)})"
             )
 
     def ground(self, image: np.ndarray, query: str) -> Grounding:
@@ -330,8 +334,8 @@ class OpenAIGrounder:
         t0 = time.monotonic()
         st = _ViewState(start=t0, deadline=t0 + cfg.total_timeout_s)
         req = await asyncio.to_thread(self._prepare, image, query)
-        async with httpx.AsyncClient(
-            timeout=self._timeout(cfg.request_timeout_s), verify=self._verify(), trust_env=True
+        async with _http.async_client(
+            deadline_s=cfg.request_timeout_s, connect_s=cfg.connect_timeout_s
         ) as client:
             while True:
                 with_schema = self._use_schema
@@ -378,31 +382,24 @@ class OpenAIGrounder:
             return _Outcome("fail", f"total time budget of {cfg.total_timeout_s:g} s spent")
         payload = self._payload(req, with_schema)
         try:
-            async with asyncio.timeout(limit):
-                async with client.stream(
-                    "POST", self.url, json=payload, headers=self._headers(), timeout=self._timeout(limit)
-                ) as resp:
-                    self._contacted = True
-                    body = bytearray()
-                    async for chunk in resp.aiter_bytes():
-                        body += chunk
-                        if len(body) > MAX_RESPONSE_BYTES:
-                            return _Outcome("fail", f"server answer exceeds {MAX_RESPONSE_BYTES} bytes")
-                    return self._classify(resp.status_code, resp.headers, bytes(body), with_schema)
-        except TimeoutError:
-            return _Outcome("retry", f"timeout: no complete answer within {limit:.2f} s")
-        except httpx.ConnectError as e:
-            if not self._contacted:
-                return _Outcome(
-                    "fatal", f"cannot reach model server at {self.display_url}: {_conn_reason(e)}"
-                )
-            return _Outcome("retry", f"connection failed: {_conn_reason(e)}")
-        except httpx.TimeoutException as e:
-            return _Outcome("retry", f"timeout ({type(e).__name__}) after {limit:.2f} s")
-        except (httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError, httpx.NetworkError) as e:
-            return _Outcome("retry", f"connection dropped ({type(e).__name__})")
-        except httpx.HTTPError as e:
-            return _Outcome("fail", f"HTTP failure ({type(e).__name__})")
+            resp = await _http.afetch(
+                client,
+                "POST",
+                self.url,
+                deadline_s=limit,
+                connect_s=cfg.connect_timeout_s,
+                max_bytes=MAX_RESPONSE_BYTES,
+                headers=self._headers(),
+                json=payload,
+            )
+        except _http.HttpFailure as e:
+            if e.kind == "connect" and not self._contacted:
+                return _Outcome("fatal", f"cannot reach model server at {self.display_url}: {e}")
+            if e.kind == "connect":
+                return _Outcome("retry", f"connection failed: {e}")
+            return _Outcome("retry" if e.kind in ("timeout", "dropped") else "fail", str(e))
+        self._contacted = True
+        return self._classify(resp.status, resp.headers, resp.body, with_schema)
 
     def _classify(self, status: int, headers: httpx.Headers, body: bytes, with_schema: bool) -> _Outcome:
         """Decide what an HTTP answer means (pure apart from redaction)."""
@@ -501,7 +498,7 @@ class OpenAIGrounder:
         return dataclasses.replace(g, latency_s=time.monotonic() - st.start, extra=extra)
 
     def _failure(self, req: _Request, st: _ViewState, message: str) -> Grounding:
-        msg = self._redact(f"{message} (after {st.attempts} attempt{'s' if st.attempts != 1 else ''})")
+        msg = self._clean(f"{message} (after {st.attempts} attempt{'s' if st.attempts != 1 else ''})")
         log.warning("%s: %s", self.name, msg)
         return Grounding(
             found=False,
@@ -527,15 +524,13 @@ class OpenAIGrounder:
             headers["Authorization"] = f"Bearer {self._api_key.reveal()}"
         return headers
 
-    def _timeout(self, limit: float) -> httpx.Timeout:
-        return httpx.Timeout(limit, connect=min(self.config.connect_timeout_s, limit))
-
     def _verify(self) -> ssl.SSLContext:
-        """One TLS context per grounder (building one per request costs ~50 ms)."""
-        with self._lock:
-            if self._ssl is None:
-                self._ssl = _default_ssl_context()
-            return self._ssl
+        """The transport's TLS context (cached; honours SSL_CERT_FILE / SSL_CERT_DIR)."""
+        return _http.ssl_context()
+
+    def _clean(self, text: str) -> str:
+        """Server-derived text safe to print: key redacted, control characters escaped."""
+        return _http.clean(text, [self._api_key.reveal() if self._api_key else None], limit=1000)
 
     def _redact(self, text: str) -> str:
         if self._api_key is not None and len(self._api_key.reveal()) >= 4:
@@ -574,13 +569,8 @@ def _check_config(cfg: OpenAIGrounderConfig) -> None:
 
 
 def _default_ssl_context() -> ssl.SSLContext:
-    """The TLS context httpx would build by default (certifi's CA bundle when available)."""
-    try:
-        import certifi
-
-        return ssl.create_default_context(cafile=certifi.where())
-    except ImportError:  # pragma: no cover - certifi ships with httpx
-        return ssl.create_default_context()
+    """The transport's TLS context (see :func:`realm.models._http.ssl_context`)."""
+    return _http.ssl_context()
 
 
 def safe_url(url: str) -> str:
@@ -588,13 +578,7 @@ def safe_url(url: str) -> str:
     return re.sub(r"^([a-zA-Z][\w+.-]*://)[^/@]*@", r"\1", url.strip()).split("?", 1)[0].split("#", 1)[0]
 
 
-def _conn_reason(exc: Exception) -> str:
-    text = str(exc).lower()
-    if "refused" in text:
-        return "connection refused"
-    if "name or service" in text or "nodename" in text or "getaddrinfo" in text or "resolve" in text:
-        return "host name not found"
-    return f"connection failed ({type(exc).__name__})"
+_conn_reason = _http.connect_reason
 
 
 def _content_text(content: Any) -> str:
@@ -615,7 +599,7 @@ def _error_message(data: Any, text: str) -> str:
         msg = err.get("message") if isinstance(err, dict) else err
         msg = msg or data.get("message") or data.get("detail")
     msg = msg if isinstance(msg, str) and msg.strip() else (text or "(empty body)")
-    return " ".join(str(msg).split())[:MAX_ERROR_CHARS]
+    return _http.clean(str(msg), limit=MAX_ERROR_CHARS)
 
 
 def _retry_after(headers: httpx.Headers) -> float | None:
