@@ -199,30 +199,15 @@ async def afetch(
         raise HttpFailure("other", f"HTTP failure ({type(e).__name__})") from None
 
 
-def fetch(
-    method: str,
-    url: str | httpx.URL,
-    *,
-    deadline_s: float = DEADLINE_S,
-    connect_s: float = CONNECT_TIMEOUT_S,
-    max_bytes: int = MAX_BODY_BYTES,
-    headers: dict[str, str] | None = None,
-    json: Any = None,
-) -> Reply:
-    """Blocking :func:`afetch` on a fresh client (run on its own thread when an event loop is running)."""
+def fetch(method: str, url: str | httpx.URL, **options: Any) -> Reply:
+    """Blocking :func:`afetch` on a fresh client (run on its own thread when an event loop is running);
+    ``options`` are afetch's keywords."""
 
     async def run() -> Reply:
+        deadline_s = options.get("deadline_s", DEADLINE_S)
+        connect_s = options.get("connect_s", CONNECT_TIMEOUT_S)
         async with async_client(deadline_s=deadline_s, connect_s=connect_s) as client:
-            return await afetch(
-                client,
-                method,
-                url,
-                deadline_s=deadline_s,
-                connect_s=connect_s,
-                max_bytes=max_bytes,
-                headers=headers,
-                json=json,
-            )
+            return await afetch(client, method, url, **options)
 
     try:
         asyncio.get_running_loop()
