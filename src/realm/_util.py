@@ -22,6 +22,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -170,6 +171,15 @@ def output_set(out_dir: str | Path, *, command: str = "realm") -> Iterator[Path]
         raise
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+_CONTROL_CHARS = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]")
+
+
+def escape_control(text: str) -> str:
+    """``text`` with control characters (terminal escape sequences, NULs; not tab/newline) written as
+    ``\\xNN``, so that file names or server text cannot drive the terminal."""
+    return _CONTROL_CHARS.sub(lambda m: f"\\x{ord(m.group(0)):02x}", text)
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:

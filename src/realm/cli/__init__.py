@@ -53,7 +53,10 @@ def main(argv: list[str] | None = None) -> int:
             target, prog, rest = target[rest[0]], f"{prog} {rest[0]}", rest[1:]
         result = tyro.cli(target, args=rest, prog=prog)
     except RealmError as e:
-        print(f"realm {name}: error: {e}", file=sys.stderr)
+        from realm._util import escape_control
+
+        line = " ".join(str(e).splitlines()) or type(e).__name__
+        print(f"realm {name}: error: {escape_control(line)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -219,19 +219,30 @@ def style_cmd(
             return res
         if ref is not None:
             return color_transfer(scene, mask, ref, cfg=transfer_cfg)
-        return recolour(scene, mask, instruction, parser=parser, cfg=recolour_cfg)
+        res = recolour(scene, mask, instruction, parser=parser, cfg=recolour_cfg)
+        _say_if_fell_back(parser)
+        return res
 
     return _run(path, target, output, out, edit)
 
 
-def _read_image(path: Path) -> np.ndarray:
-    from PIL import Image, UnidentifiedImageError
+def _say_if_fell_back(parser) -> None:
+    """Tell the user (stderr, one line) when the MLLM recolour parser failed and the builtin rules ran."""
+    import sys
 
-    try:
-        with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
-    except (FileNotFoundError, UnidentifiedImageError, OSError) as e:
-        raise SceneFormatError(path, f"not a readable image ({type(e).__name__})") from None
+    from realm.models._http import clean
+
+    why = getattr(parser, "last_error", None)
+    if why:
+        print(
+            f"note: the MLLM recolour parser failed ({clean(why)}); used the builtin rules", file=sys.stderr
+        )
+
+
+def _read_image(path: Path) -> np.ndarray:
+    from realm._limits import read_image
+
+    return read_image(path, "RGB")
 
 
 COMMANDS = {"remove": remove_cmd, "replace": replace_cmd, "style": style_cmd}

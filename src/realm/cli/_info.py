@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json as _json
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -10,6 +9,7 @@ from typing import Any
 import numpy as np
 import tyro
 
+from realm._util import json_dumps
 from realm.scene import Cameras, LoadedScene, load_scene
 
 MAX_LISTED_INTRINSICS = 8
@@ -82,6 +82,7 @@ def scene_summary(scene: LoadedScene) -> dict[str, Any]:
             "sh_degree": g.sh_degree,
             "ply_layout": g.meta.get("ply_layout"),
             "attributes": sorted(g.attributes),
+            "dropped_invalid": int(g.meta.get("dropped_invalid", 0)),
         }
     if g is not None and g.num_gaussians:
         lo, hi = (t.double().numpy() for t in g.bounds())
@@ -101,13 +102,14 @@ def _fmt(v: float) -> str:
 
 def _print_pretty(path: Path, s: dict[str, Any]) -> None:
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     con = Console(highlight=False, soft_wrap=True)
-    con.print(f"[bold]{path}[/bold]  format: [cyan]{s['format']}[/cyan]")
+    con.print(f"[bold]{escape(str(path))}[/bold]  format: [cyan]{s['format']}[/cyan]")
     for key in ("ply_path", "cameras_path", "images_dir"):
         if s[key]:
-            con.print(f"  {key.replace('_', ' ')}: {s[key]}")
+            con.print(f"  {key.replace('_', ' ')}: {escape(s[key])}")
     g = s["gaussians"]
     if g is not None:
         extra = f", attributes: {', '.join(g['attributes'])}" if g["attributes"] else ""
@@ -152,7 +154,7 @@ def _print_pretty(path: Path, s: dict[str, Any]) -> None:
         lo, hi = (" ".join(_fmt(x) for x in b[k]) for k in ("min", "max"))
         con.print(f"  bounds ({b['of'].replace('_', ' ')}): min [{lo}]  max [{hi}]")
     for note in s["notes"]:
-        con.print(f"  note: {note}")
+        con.print(f"  note: {escape(note)}")
 
 
 def info(
@@ -172,7 +174,7 @@ def info(
     scene = load_scene(path, images=images, check_images=check_images, require_cameras=False)
     summary = scene_summary(scene)
     if json:
-        print(_json.dumps(summary))
+        print(json_dumps(summary))
     else:
         _print_pretty(path, summary)
     return 0

@@ -7,6 +7,8 @@ from typing import Annotated
 
 import tyro
 
+from realm._util import json_dumps
+
 
 def lmseg(
     path: Annotated[Path, tyro.conf.Positional],
@@ -38,7 +40,6 @@ def lmseg(
         out: overlay picture (box, mask, id).
         max_side: the view is rendered with its longer side at most this many pixels.
     """
-    import json
 
     import numpy as np
 
@@ -74,7 +75,7 @@ def lmseg(
             f"note: SIMULATED 2D models (evaluation tools reading ground truth): {s.grounder.name}, {s.segmenter.name}"
         )
     r = run_lmseg(names[i], rv.images[0], rv.id_maps[0], query, s.grounder, s.segmenter, sim_view=sim_view)
-    print(json.dumps(r.summary(), indent=2))
+    print(json_dumps(r.summary(), indent=2))
     pic = rv.images[0]
     if r.mask is not None:
         pic = overlay(pic, r.mask)

@@ -74,7 +74,7 @@ def query(
             f"target id {r.target_id}: {int(r.mask3d.sum())} Gaussians (coarse {int(r.coarse_mask3d.sum())}); votes {r.votes}"
         )
     else:
-        print(f"not found: {r.message}")
+        print(r.message if r.message.startswith("not found") else f"not found: {r.message}")
     print(
         f"time: total {t['total']:.2f}s = MLLM {t['mllm_total']:.2f}s + SAM {t['sam_total']:.2f}s + ours {t['ours_total']:.2f}s"
     )

@@ -9,8 +9,9 @@ import numpy as np
 import torch
 import tyro
 
+from realm._limits import load_npy
 from realm._util import atomic_path, resolve_device
-from realm.errors import ConfigError
+from realm.errors import ConfigError, SceneFormatError
 from realm.scene import Cameras, GaussianScene
 
 ALPHA_MASK = 0.5
@@ -49,7 +50,16 @@ def per_gaussian_values(scene: GaussianScene, name: str) -> torch.Tensor:
         return torch.stack(cols, dim=1)
     p = Path(name)
     if p.suffix in (".npy", ".pt") and p.is_file():
-        value = torch.from_numpy(np.load(p)) if p.suffix == ".npy" else torch.load(p, map_location="cpu")
+        if p.suffix == ".npy":
+            a = load_npy(p)
+            if a.dtype.kind not in "biuf":
+                raise SceneFormatError(p, f"holds {a.dtype} values, not numbers")
+            value = torch.from_numpy(np.array(a))
+        else:
+            try:
+                value = torch.load(p, map_location="cpu", weights_only=True)
+            except Exception as e:  # noqa: BLE001 - any unpickling failure is a format problem
+                raise SceneFormatError(p, f"unreadable tensor file ({type(e).__name__})") from None
         if not isinstance(value, torch.Tensor) or value.shape[0] != n:
             raise ConfigError(f"{p}: expected a tensor with {n} rows (one per Gaussian)")
         return value.to(scene.device)

@@ -67,10 +67,9 @@ def load_mask(path: str | Path, num_gaussians: int) -> Tensor:
     path = Path(path)
     if not path.is_file():
         raise SceneFormatError(path, "mask file does not exist")
-    try:
-        a = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as e:
-        raise SceneFormatError(path, f"not a readable .npy array ({e})") from None
+    from realm._limits import load_npy
+
+    a = load_npy(path)
     m, problem = _as_bool_mask(a, num_gaussians, what="mask")
     if m is None:
         raise SceneFormatError(path, problem)

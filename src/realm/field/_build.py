@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from realm._limits import load_npy
 from realm._util import file_sha256, json_dumps, resize_nearest, resolve_device
 from realm.errors import ConfigError
 from realm.field._association import associate, compact_ids
@@ -83,7 +84,7 @@ def held_out_quality(
     }
     gid = root / "gaussian_ids.npy"
     if gid.is_file():
-        g = np.load(gid)
+        g = load_npy(gid)
         if len(g) == field.num_gaussians:
             q["label_purity"] = label_purity(field.gaussian_labels().cpu().numpy(), g)
     return q

@@ -25,6 +25,7 @@ from typing import Any, Literal
 
 import httpx
 
+from realm._util import escape_control
 from realm.errors import ConfigError
 
 CONNECT_TIMEOUT_S = 5.0
@@ -86,8 +87,7 @@ def clean(text: str, secrets: Iterable[str | None] = (), *, limit: int = MAX_ECH
     for s in secrets:
         if s and len(s) >= _MIN_SECRET_CHARS:
             text = text.replace(s, REDACTED)
-    text = " ".join(text.split())
-    text = _CONTROL.sub(lambda m: f"\\x{ord(m.group(0)):02x}", text)
+    text = escape_control(" ".join(text.split()))
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
