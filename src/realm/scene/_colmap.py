@@ -169,7 +169,8 @@ class ColmapModel:
 # ------------------------------------------------------------------------------------------- rotations
 def qvec_to_rotmat(qvec: np.ndarray) -> np.ndarray:
     """(4,) quaternion (w, x, y, z) -> (3, 3) rotation matrix (the quaternion is normalised first)."""
-    w, x, y, z = np.asarray(qvec, np.float64) / np.linalg.norm(qvec)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a zero quaternion -> NaN, refused by the loader
+        w, x, y, z = np.asarray(qvec, np.float64) / np.linalg.norm(qvec)
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],

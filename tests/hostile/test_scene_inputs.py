@@ -1,0 +1,103 @@
+"""Broken scene folders: every case is a one-line error naming the file and its problem (never a
+traceback, never 'absent'); the documented clean-ups are accepted and counted."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from _broken import ACCEPTED, ARRAY_CASES, SCENE_CASES, build_case, write_base
+
+from conftest import assert_clean_failure, files_under, run_cli
+
+
+@pytest.mark.parametrize("case", SCENE_CASES, ids=[c.name for c in SCENE_CASES])
+def test_broken_scene_is_a_one_line_error(case, tmp_path):
+    folder = build_case(case, tmp_path / "scene")
+    before = files_under(tmp_path)
+    ran = run_cli(["info", folder])
+    assert_clean_failure(ran, "info", expect=case.expect, culprit=case.culprit)
+    assert files_under(tmp_path) == before  # nothing written
+
+
+@pytest.mark.parametrize(
+    "case", [c for c in SCENE_CASES if c.name in ("tj-huge-camera", "cb-huge-camera", "ply-huge-count")]
+)
+def test_render_refuses_before_allocating(case, tmp_path):
+    folder = build_case(case, tmp_path / "scene")
+    out = tmp_path / "out" / "view.png"
+    ran = run_cli(["render", folder, "--view", "0", "--out", out, "--backend", "torch", "--device", "cpu"])
+    assert_clean_failure(ran, "render", expect=case.expect, culprit=case.culprit)
+    assert not out.parent.exists()
+
+
+@pytest.mark.parametrize("name", sorted(ACCEPTED))
+def test_accepted_inputs_are_read_and_counted(name, tmp_path):
+    brk, note = ACCEPTED[name]
+    folder = write_base(tmp_path / "scene")
+    brk(folder)
+    ran = run_cli(["info", "--json", folder])
+    assert ran.rc == 0, ran.err
+    summary = json.loads(ran.out)  # standard JSON (no NaN): json.loads would accept NaN, so check below
+    assert "NaN" not in ran.out and "Infinity" not in ran.out
+    if note:
+        assert any(note in n for n in summary["notes"]), summary["notes"]
+        assert summary["gaussians"]["dropped_invalid"] == 2
+    else:
+        assert summary["gaussians"]["count"] == 0 and summary["bounds"]["of"] != "gaussians"
+
+
+def test_rich_markup_in_a_path_is_printed_verbatim(tmp_path):
+    folder = write_base(tmp_path / "a[/bold]b[red]")
+    ran = run_cli(["info", folder])
+    assert ran.rc == 0, ran.err
+    assert "a[/bold]b[red]" in ran.out
+
+
+def test_control_characters_in_a_file_name_are_escaped(tmp_path):
+    folder = tmp_path / "bad\x1b[31mname"
+    folder.mkdir()
+    (folder / "point_cloud.ply").write_bytes(b"junk")
+    ran = run_cli(["info", folder])
+    line = assert_clean_failure(ran, "info", expect="not a PLY file", culprit="point_cloud.ply")
+    assert "\\x1b[31m" in line
+
+
+@pytest.mark.parametrize("name", sorted(ARRAY_CASES))
+def test_broken_mask_for_edit_is_a_one_line_error(name, tmp_path):
+    make, expect = ARRAY_CASES[name]
+    folder = write_base(tmp_path / "scene")
+    mask = tmp_path / "mask3d.npy"
+    make(mask)
+    out = tmp_path / "out"
+    ran = run_cli(["edit", "remove", folder, "--mask", mask, "--out", out, "--views", "1"])
+    assert_clean_failure(ran, "edit", expect=expect, culprit="mask3d.npy")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("name", sorted(ARRAY_CASES))
+def test_broken_features_for_render_are_a_one_line_error(name, tmp_path):
+    make, expect = ARRAY_CASES[name]
+    folder = write_base(tmp_path / "scene")
+    feats = tmp_path / "feats.npy"
+    make(feats)
+    out = tmp_path / "o" / "f.png"
+    ran = run_cli(
+        ["render", folder, "--features", feats, "--out", out, "--backend", "torch", "--device", "cpu"]
+    )
+    assert_clean_failure(ran, "render", expect=expect, culprit="feats.npy")
+    assert not out.parent.exists()
+
+
+def test_pickled_object_in_a_pt_file_is_refused(tmp_path):
+    import torch
+
+    folder = write_base(tmp_path / "scene")
+    pt = tmp_path / "feats.pt"
+    torch.save(_Evil(), pt)
+    ran = run_cli(["render", folder, "--features", pt, "--out", tmp_path / "f.png", "--backend", "torch"])
+    assert_clean_failure(ran, "render", expect="unreadable tensor file", culprit="feats.pt")
+
+
+class _Evil:
+    """A class torch.load(weights_only=True) must refuse to build."""
