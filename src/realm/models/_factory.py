@@ -88,8 +88,13 @@ def discover_model(base_url: str, *, api_key_env: str = "OPENAI_API_KEY") -> str
     where = safe_url(str(url))
     try:
         resp = _http.fetch("GET", url, headers=headers, deadline_s=DISCOVER_TIMEOUT_S)
+        if resp.status in (401, 403):
+            state = "is set" if key else "is not set"
+            raise ModelError(f"{where} refused authentication (HTTP {resp.status}); ${api_key_env} {state}")
         if resp.status != 200:
-            raise ValueError(resp.status)
+            raise ConfigError(
+                f"{where} answered HTTP {resp.status} to GET /models; name a model with model= or URL#MODEL"
+            )
         ids = [str(m["id"]) for m in json.loads(resp.body)["data"] if isinstance(m, dict) and m.get("id")]
     except _http.HttpFailure as e:
         if e.kind == "connect":
