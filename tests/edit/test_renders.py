@@ -120,7 +120,7 @@ def test_write_edit_outputs_load_back(scene, cameras, target_mask, tmp_path):
     assert rec["operation"] == "remove" and rec["target_count"] == int(target_mask.sum())
     assert rec["removed_count"] == int(target_mask.sum()) and rec["outputs"]["ply"] == "edited.ply"
     assert len(rec["inputs"]["scene_tensors_sha256"]) == 64 and "write_ply" in rec["timings_s"]
-    assert not list((tmp_path / "out").glob(".*"))  # no temporary files left behind
+    assert [p.name for p in (tmp_path / "out").glob(".*")] == [".realm-output.json"]  # no temporary files
 
 
 def test_cli_edit_end_to_end(scene, cameras, target_mask, tmp_path):

@@ -159,8 +159,8 @@ def test_system_trust_store_variables_are_honoured(monkeypatch, tmp_path):
 def test_slow_drip_ends_a_realm_command_within_its_deadline(tmp_path):
     import torch
     from _broken import N_GAUSSIANS, write_base
+    from _cli import assert_clean_failure, run_cli
 
-    from conftest import assert_clean_failure, run_cli
     from realm.field import IdentityField
 
     scene = write_base(tmp_path / "scene")

@@ -7,8 +7,7 @@ import json
 
 import pytest
 from _broken import ACCEPTED, ARRAY_CASES, SCENE_CASES, build_case, write_base
-
-from conftest import assert_clean_failure, files_under, run_cli
+from _cli import assert_clean_failure, files_under, run_cli
 
 
 @pytest.mark.parametrize("case", SCENE_CASES, ids=[c.name for c in SCENE_CASES])

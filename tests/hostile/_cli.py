@@ -1,17 +1,12 @@
-"""Shared helpers of the hostile-input suite: run a realm command in-process and check that it failed
+"""Helpers of the hostile-input suite: run a realm command in-process and check that it failed
 cleanly (exit code, one line naming the culprit, no traceback, nothing new in its output folder)."""
 
 from __future__ import annotations
 
 import io
-import sys
 from contextlib import redirect_stderr, redirect_stdout
 from dataclasses import dataclass
 from pathlib import Path
-
-import pytest
-
-sys.path.insert(0, str(Path(__file__).parent))
 
 
 @dataclass
@@ -47,8 +42,3 @@ def assert_clean_failure(ran: Ran, command: str, *, expect: str, culprit: str) -
     assert culprit in line, line
     assert "\x1b" not in line
     return line
-
-
-@pytest.fixture
-def clean_failure():
-    return assert_clean_failure
