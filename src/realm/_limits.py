@@ -135,7 +135,9 @@ def load_npy(path: str | Path, *, mmap: bool = False) -> np.ndarray:
     except OSError as e:
         raise SceneFormatError(path, f"cannot read: {e.strerror or e}") from None
     except (ValueError, SyntaxError, TypeError) as e:
-        raise SceneFormatError(path, f"not a readable .npy array file ({' '.join(str(e).split())[:120]})") from None
+        raise SceneFormatError(
+            path, f"not a readable .npy array file ({' '.join(str(e).split())[:120]})"
+        ) from None
     if dtype.hasobject or dtype.kind == "V":
         raise SceneFormatError(path, f"holds {dtype} values (object arrays are refused: no pickle)")
     count = int(np.prod(shape, dtype=object))

@@ -26,7 +26,7 @@ import re
 import shutil
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -129,19 +129,22 @@ OUTPUT_MANIFEST = ".realm-output.json"
 
 
 @contextlib.contextmanager
-def output_set(out_dir: str | Path, *, command: str = "realm") -> Iterator[Path]:
+def output_set(
+    out_dir: str | Path, *, command: str = "realm", replaces: Iterable[str] = ()
+) -> Iterator[Path]:
     """Yield a staging folder to write a command's whole output set into; on success it replaces
     ``out_dir`` (see the module notes), on any exception (Ctrl-C included) it is deleted and ``out_dir``
     is left as it was.
 
     Raises :class:`ConfigError` when ``out_dir`` is a file, or a non-empty folder without
-    :data:`OUTPUT_MANIFEST` (realm never replaces a folder it did not write).
+    :data:`OUTPUT_MANIFEST` (realm never replaces a folder it did not write) unless every entry in it
+    is one of the file names ``replaces`` (the set an earlier realm wrote before manifests existed).
     """
     out = Path(out_dir)
     if out.exists() or out.is_symlink():
         if not out.is_dir() or out.is_symlink():
             raise ConfigError(f"output folder {out} exists and is not a folder")
-        if not (out / OUTPUT_MANIFEST).is_file() and any(out.iterdir()):
+        if not (out / OUTPUT_MANIFEST).is_file() and not {p.name for p in out.iterdir()} <= set(replaces):
             raise ConfigError(
                 f"output folder {out} holds files realm did not write (no {OUTPUT_MANIFEST}); "
                 "choose a new or empty folder"

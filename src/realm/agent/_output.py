@@ -59,7 +59,9 @@ def write_query_outputs(
     from realm.scene import write_ply
 
     out = Path(out)
-    with output_set(out, command="realm query") as tmp:  # a re-run never leaves an earlier run's files
+    with output_set(
+        out, command="realm query", replaces=("mask3d.npy", "object.ply", "overlays.png", "result.json")
+    ) as tmp:  # a re-run never leaves an earlier run's files
         save_npy_atomic(tmp / "mask3d.npy", result.mask3d.astype(bool))
         files = {"mask3d": "mask3d.npy"}
         if result.found and result.mask3d.any():

@@ -90,7 +90,7 @@ def write_edit(
     only, or -- after a failure or Ctrl-C -- the earlier complete set.
     """
     out = Path(out_dir)
-    with output_set(out, command="realm edit") as stage:
+    with output_set(out, command="realm edit", replaces=(EDITED_PLY, BEFORE_AFTER_PNG, EDIT_JSON)) as stage:
         outputs = _write_edit_files(
             result,
             stage,

@@ -160,6 +160,6 @@ def write_eval(
     d = run.to_dict()
     if extra:
         d.update(extra)
-    with output_set(out, command="realm eval") as tmp:
+    with output_set(out, command="realm eval", replaces=("eval.json", "eval.md")) as tmp:
         write_json_atomic(tmp / "eval.json", d)
         write_bytes_atomic(tmp / "eval.md", run.to_markdown(title).encode())

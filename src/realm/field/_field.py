@@ -118,7 +118,9 @@ class IdentityField:
             "ids": self.ids,
             "provenance": self.provenance,
         }
-        with output_set(path, command="realm field build") as stage:
+        with output_set(
+            path, command="realm field build", replaces=("field.json", "tensors.pt", "checkpoint.pt")
+        ) as stage:
             with atomic_path(stage / "tensors.pt") as tmp:
                 torch.save(tensors, tmp)
             write_json_atomic(stage / "field.json", meta)
