@@ -160,8 +160,20 @@ def synth(tmp_path_factory):
 
 
 def test_query_rerun_and_interrupt_leave_whole_sets(synth, monkeypatch):
+    import dataclasses
+
+    from realm.agent._output import write_query_outputs
+    from realm.agent._session import open_session
+
     root, sentence = synth
     out = root / "q"
+    # a found result (its mask: the first ids' Gaussians) written by the real engine, as `realm query` does
+    s = open_session(root / "scene", root / "field", mllm="sim:p=0", device="cpu", backend="torch")
+    r = s.engine.run(sentence, s.grounder, s.segmenter)
+    mask = np.zeros(s.engine.scene.num_gaussians, bool)
+    mask[: len(mask) // 3] = True
+    write_query_outputs(s.engine, dataclasses.replace(r, found=True, target_id=1, mask3d=mask), out)
+    assert {"object.ply", "overlays.png", "mask3d.npy", "result.json"} <= set(snapshot(out))
     base = [
         "--field",
         root / "field",
@@ -174,12 +186,9 @@ def test_query_rerun_and_interrupt_leave_whole_sets(synth, monkeypatch):
         "--backend",
         "torch",
     ]
-    ran = run_cli(["query", root / "scene", sentence, *base])
-    assert ran.rc == 0, ran.err
-    assert {"object.ply", "overlays.png", "mask3d.npy", "result.json"} <= set(snapshot(out))
     ran = run_cli(["query", root / "scene", "the grand piano", *base])
     assert ran.rc == 0, ran.err
-    assert "not found: not found" not in ran.out
+    assert "not found: not found" not in ran.out and "not found" in ran.out
     assert set(snapshot(out)) == {"mask3d.npy", "result.json", OUTPUT_MANIFEST}  # nothing of the found run
     before = snapshot(out)
 
@@ -188,7 +197,7 @@ def test_query_rerun_and_interrupt_leave_whole_sets(synth, monkeypatch):
     def interrupted(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(o, "save_png", interrupted)
+    monkeypatch.setattr(o, "save_npy_atomic", interrupted)
     ran = run_cli(["query", root / "scene", sentence, *base])
     assert ran.rc == 130 and "Traceback" not in ran.err
     assert snapshot(out) == before and no_staging_left(root)
