@@ -493,7 +493,7 @@ INRIA_CASES = [
 
 
 # ------------------------------------------------------------------------------------------------ images
-def _png_declaring(width: int, height: int) -> bytes:
+def png_declaring(width: int, height: int) -> bytes:
     """A PNG whose header declares ``width`` x ``height`` (its one data chunk is tiny)."""
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
     chunk = lambda t, d: struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d))  # noqa: E731
@@ -513,7 +513,7 @@ IMAGE_CASES = [
     Case(
         "img-decompression-bomb",
         "transforms.json",
-        _image(_png_declaring(60000, 60000)),
+        _image(png_declaring(60000, 60000)),
         "larger than",
         "0000.png",
     ),

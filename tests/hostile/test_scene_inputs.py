@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from _broken import ACCEPTED, ARRAY_CASES, SCENE_CASES, build_case, write_base
+from _broken import ACCEPTED, ARRAY_CASES, SCENE_CASES, build_case, png_declaring, write_base
 from _cli import assert_clean_failure, files_under, run_cli
 
 
@@ -100,3 +100,42 @@ def test_pickled_object_in_a_pt_file_is_refused(tmp_path):
 
 class _Evil:
     """A class torch.load(weights_only=True) must refuse to build."""
+
+
+MASK_FOLDER_CASES = {
+    "mask-png-bomb": (
+        lambda d: (d / "0000.png").write_bytes(png_declaring(60000, 60000)),
+        "larger than",
+        "0000.png",
+    ),
+    "mask-png-garbage": (lambda d: (d / "0000.png").write_bytes(b"nope"), "cannot read image", "0000.png"),
+    "masks-json-deep": (
+        lambda d: (d / "masks.json").write_bytes(b"[" * 50_000),
+        "nested deeper",
+        "masks.json",
+    ),
+    "masks-json-list": (
+        lambda d: (d / "masks.json").write_text("[1, 2]"),
+        "expected a JSON object",
+        "masks.json",
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(MASK_FOLDER_CASES))
+def test_broken_mask_folder_for_field_build_is_a_one_line_error(name, tmp_path):
+    from PIL import Image
+
+    make, expect, culprit = MASK_FOLDER_CASES[name]
+    folder = write_base(tmp_path / "scene")
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for i in range(3):
+        Image.new("L", (32, 24), i).save(masks / f"{i:04d}.png")
+    make(masks)
+    out = tmp_path / "field"
+    ran = run_cli(
+        ["field", "build", folder, "--masks", masks, "--out", out, "--device", "cpu", "--backend", "torch"]
+    )
+    assert_clean_failure(ran, "field", expect=expect, culprit=culprit)
+    assert not out.exists()

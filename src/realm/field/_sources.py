@@ -13,12 +13,12 @@ Specs (``realm field build --masks``):
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from realm._limits import read_image, read_json
 from realm.errors import ConfigError, SceneFormatError
 from realm.models._types import InstanceMasks
 from realm.scene import Cameras
@@ -35,13 +35,9 @@ class MaskSet:
 
 
 def _read_png_ids(path: Path) -> np.ndarray:
-    from PIL import Image
+    from realm._limits import read_image
 
-    try:
-        with Image.open(path) as im:
-            a = np.asarray(im)
-    except (OSError, ValueError) as e:
-        raise SceneFormatError(path, f"unreadable mask image ({e})") from None
+    a = read_image(path)  # size-checked before decoding
     if a.ndim == 3:  # RGB(A) grey masks: take the first channel
         a = a[..., 0]
     return a.astype(np.int32)
@@ -91,8 +87,6 @@ def load_masks(
         model_dir = spec[4:]
         seg = SamBoxSegmenter(model_dir, device=device)
         amg = SamAutomaticMaskGenerator(seg)
-        from PIL import Image
-
         masks = []
         it = range(len(cameras))
         if progress:
@@ -103,8 +97,7 @@ def load_masks(
             p = cameras.image_paths[i]
             if p is None or not Path(p).is_file():
                 raise SceneFormatError(p or names[i], "training image missing (SAM masks need the images)")
-            with Image.open(p) as im:
-                img = np.asarray(im.convert("RGB"))
+            img = read_image(p, "RGB")
             masks.append(InstanceMasks(view=names[i], ids=amg.generate_id_map(img), associated=False))
         return MaskSet(masks, False, f"sam:{Path(model_dir).name}")
     d = Path(spec)
@@ -113,10 +106,10 @@ def load_masks(
     associated = True
     meta = d / "masks.json"
     if meta.is_file():
-        try:
-            associated = bool(json.loads(meta.read_text()).get("associated", True))
-        except json.JSONDecodeError as e:
-            raise SceneFormatError(meta, f"malformed JSON ({e.msg})") from None
+        doc = read_json(meta)
+        if not isinstance(doc, dict):
+            raise SceneFormatError(meta, "expected a JSON object")
+        associated = bool(doc.get("associated", True))
     masks = []
     for n in names:
         png, folder = d / f"{_stem(n)}.png", d / _stem(n)
