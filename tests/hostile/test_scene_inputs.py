@@ -139,3 +139,10 @@ def test_broken_mask_folder_for_field_build_is_a_one_line_error(name, tmp_path):
     )
     assert_clean_failure(ran, "field", expect=expect, culprit=culprit)
     assert not out.exists()
+
+
+def test_render_scale_is_bounded_before_allocating(tmp_path):
+    folder = write_base(tmp_path / "scene")
+    ran = run_cli(["render", folder, "--scale", "1000", "--out", tmp_path / "o" / "x.png"])
+    assert_clean_failure(ran, "render", expect="outside 1..16384", culprit="--scale 1000")
+    assert not (tmp_path / "o").exists()

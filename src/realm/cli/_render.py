@@ -9,7 +9,7 @@ import numpy as np
 import torch
 import tyro
 
-from realm._limits import load_npy
+from realm._limits import check_camera_size, load_npy
 from realm._util import atomic_path, resolve_device
 from realm.errors import ConfigError, SceneFormatError
 from realm.scene import Cameras, GaussianScene
@@ -153,6 +153,7 @@ def render_cmd(
     cam = loaded.cameras[i]
     if scale != 1.0:
         cam = cam.scaled(scale)
+        check_camera_size(f"--scale {scale:g}", int(cam.width[0]), int(cam.height[0]), "scaled camera")
     image = render_picture(
         scene, cam, features=features, show=show, background=background, backend=backend, sh_degree=sh_degree
     )
