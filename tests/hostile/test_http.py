@@ -195,3 +195,39 @@ def test_slow_drip_ends_a_realm_command_within_its_deadline(tmp_path):
 def test_http_failures_are_realm_errors():
     assert issubclass(ModelError, RealmError) and issubclass(ConfigError, RealmError)
     assert _http.clean(f"a {CONTROL} {KEY}", [KEY]) == "a \\x1b[2J\\x1b]0;pwned\\x07 ***"
+
+
+def test_recolour_says_when_it_fell_back_to_the_builtin_rules(tmp_path):
+    from _broken import N_GAUSSIANS, write_base
+    from _cli import run_cli
+
+    scene = write_base(tmp_path / "scene")
+    np.save(tmp_path / "m.npy", np.arange(N_GAUSSIANS) < 10)
+    with HostileServer("control-chars") as s:
+        ran = run_cli(
+            [
+                "edit",
+                "style",
+                scene,
+                "--mask",
+                tmp_path / "m.npy",
+                "--instruction",
+                "make it gold",
+                "--mllm",
+                s.url + "#m",
+                "--out",
+                tmp_path / "out",
+                "--views",
+                "1",
+                "--resolution",
+                "16",
+                "--device",
+                "cpu",
+                "--backend",
+                "torch",
+            ]
+        )
+    assert ran.rc == 0, ran.err
+    note = [ln for ln in ran.err.splitlines() if "recolour parser failed" in ln]
+    assert len(note) == 1 and "used the builtin rules" in note[0], ran.err
+    _assert_safe(note[0])
