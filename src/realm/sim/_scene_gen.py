@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from realm._util import resolve_device, rng
+from realm._util import resolve_device, rng, umask
 from realm.errors import ConfigError
 from realm.scene import Cameras, GaussianScene
 from realm.sim import _layout as lay
@@ -506,6 +506,7 @@ def write_scene(
     dev = resolve_device(device)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    os.chmod(tmp, 0o777 & ~umask())  # mkdtemp makes 0700; the scene folder gets the umask's mode
     try:
         ids = synth.instance_ids.astype(np.int32)
         write_ply(tmp / "point_cloud.ply", synth.gaussians, layout="inria")
