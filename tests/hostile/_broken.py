@@ -551,6 +551,6 @@ def object_npy(path: Path) -> None:
 ARRAY_CASES = {
     "npy-object": (object_npy, "object arrays"),
     "npy-huge-header": (lambda p: p.write_bytes(npy_declaring((10**12,))), "declares"),
-    "npy-garbage": (lambda p: p.write_bytes(b"garbage, not numpy"), "not a .npy"),
+    "npy-garbage": (lambda p: p.write_bytes(b"garbage, not numpy"), "not a readable .npy"),
     "npy-truncated": (lambda p: p.write_bytes(npy_declaring((1000,))), "truncated"),
 }
