@@ -142,7 +142,9 @@ def output_set(
     """
     out = Path(out_dir)
     if out.exists() or out.is_symlink():
-        if not out.is_dir() or out.is_symlink():
+        if out.is_symlink():
+            raise ConfigError(f"output folder {out} is a symbolic link; pass the folder it points to")
+        if not out.is_dir():
             raise ConfigError(f"output folder {out} exists and is not a folder")
         if not (out / OUTPUT_MANIFEST).is_file() and not {p.name for p in out.iterdir()} <= set(replaces):
             raise ConfigError(
