@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from _broken import ACCEPTED, ARRAY_CASES, SCENE_CASES, build_case, png_declaring, write_base
+from _broken import ACCEPTED, ARRAY_CASES, N_GAUSSIANS, SCENE_CASES, build_case, png_declaring, write_base
 from _cli import assert_clean_failure, files_under, run_cli
 
 
@@ -146,3 +146,76 @@ def test_render_scale_is_bounded_before_allocating(tmp_path):
     ran = run_cli(["render", folder, "--scale", "1000", "--out", tmp_path / "o" / "x.png"])
     assert_clean_failure(ran, "render", expect="outside 1..16384", culprit="--scale 1000")
     assert not (tmp_path / "o").exists()
+
+
+def _field(folder, *, meta=None, tensors=None):
+    import torch
+
+    from realm.field import IdentityField
+
+    IdentityField(torch.randn(N_GAUSSIANS, 4), torch.randn(3, 4), torch.zeros(3)).save(folder)
+    if meta is not None:
+        data = meta if isinstance(meta, bytes) else json.dumps(meta).encode()
+        (folder / "field.json").write_bytes(data)
+    if tensors is not None:
+        torch.save(tensors, folder / "tensors.pt")
+
+
+def _good_meta(**kw):
+    return {"format": "realm-identity-field", "version": 1, "num_gaussians": N_GAUSSIANS, **kw}
+
+
+FIELD_CASES = {
+    "field-json-garbage": (dict(meta=b"{oops"), "malformed JSON", "field.json"),
+    "field-json-list": (dict(meta=[1, 2]), "expected a JSON object", "field.json"),
+    "field-json-bad-count": (
+        dict(meta=_good_meta(num_gaussians="many")),
+        "non-negative integers",
+        "field.json",
+    ),
+    "field-tensors-not-a-dict": (dict(tensors=[1, 2, 3]), "expected a dict of tensors", "tensors.pt"),
+    "field-tensors-pickle": (dict(tensors={"features": _Evil()}), "unreadable tensors", "tensors.pt"),
+    "field-tensors-shapes": (dict(tensors="shapes"), "inconsistent tensor shapes", "tensors.pt"),
+    "field-tensors-nan": (dict(tensors="nan"), "non-finite", "tensors.pt"),
+    "field-count-mismatch": (dict(meta=_good_meta(num_gaussians=7)), "field.json says 7", "tensors.pt"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(FIELD_CASES))
+def test_broken_field_for_query_is_a_one_line_error(name, tmp_path):
+    import torch
+
+    kw, expect, culprit = FIELD_CASES[name]
+    kw = dict(kw)
+    if kw.get("tensors") == "shapes":
+        kw["tensors"] = {
+            "features": torch.zeros(N_GAUSSIANS, 4),
+            "weight": torch.zeros(3, 5),
+            "bias": torch.zeros(3),
+        }
+    elif kw.get("tensors") == "nan":
+        kw["tensors"] = {
+            "features": torch.full((N_GAUSSIANS, 4), float("nan")),
+            "weight": torch.zeros(3, 4),
+            "bias": torch.zeros(3),
+        }
+    folder = write_base(tmp_path / "scene")
+    _field(tmp_path / "field", **kw)
+    out = tmp_path / "q"
+    ran = run_cli(
+        [
+            "query",
+            folder,
+            "the mug",
+            "--field",
+            tmp_path / "field",
+            "--mllm",
+            "sim",
+            "--out",
+            out,
+            "--device",
+            "cpu",
+        ]
+    )
+    assert_clean_failure(ran, "query", expect=expect, culprit=culprit)
+    assert not out.exists()
