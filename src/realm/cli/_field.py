@@ -36,7 +36,8 @@ def build(
         out: output folder of the field (field.json + tensors.pt); of a dataset root: the per-scene fields.
         device: 'auto', 'cpu' or 'cuda[:i]'.
         backend: renderer backend: 'auto', 'torch' or 'gsplat'.
-        resume: continue from OUT/checkpoint.pt when present.
+        resume: continue from OUT.checkpoint.pt (beside OUT) when present; refused when it belongs to
+            another scene, mask source or training config.
     """
     from realm.exec import FieldSpec, is_dataset_root
     from realm.field._build import build_field
