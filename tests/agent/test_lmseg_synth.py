@@ -33,7 +33,7 @@ def test_lmseg_at_p0_names_every_object_in_every_view_that_shows_it():
                 if (gts[v] == obj.id).sum() < max(thr, grounder.cfg.min_visible_share * gts[v].size):
                     continue
                 view = sim.SimView(key=f"{cams.names[v]}", gt_ids=gts[v])
-                r = lmseg(cams.names[v], imgs[v], gts[v], query, grounder, seg, sim_view=view)
+                r = lmseg(cams.names[v], imgs[v], gts[v], query, grounder, seg, context=view)
                 checked += 1
                 if r.target_id != obj.id:
                     wrong.append((obj.name, kind, cams.names[v], r.target_id, int((gts[v] == obj.id).sum())))

@@ -52,7 +52,7 @@ def _engine(world, **cfg):
         train,
         cfg=QueryConfig(render_max_side=128, n_cluster=12, **cfg),
         backend="torch",
-        oracle=oracle,
+        ground_truth=oracle,
     )
 
 
@@ -85,21 +85,19 @@ def test_lmseg_at_p0_names_the_right_instance_in_every_view_that_sees_it(world):
         want = np.bincount(labels[gid == target]).argmax()  # the field's id of that ball
         query = prompts[instances[target - 1]["name"]]["explicit"][0]
         rv = eng.render_views(train[list(range(0, 32, 4))], list(range(0, 32, 4)))
-        sims = eng._sim_views(rv)
+        sims = eng.view_contexts(rv)
         checked, agree, exact = 0, 0, 0
         for i in range(len(rv.images)):
             if (sims[i].gt_ids == target).sum() < 60:
                 continue
             # with the true id map, LMSeg names the target in every view that sees it
             r = lmseg(
-                rv.cameras.names[i], rv.images[i], sims[i].gt_ids, query, grounder, seg, sim_view=sims[i]
+                rv.cameras.names[i], rv.images[i], sims[i].gt_ids, query, grounder, seg, context=sims[i]
             )
             assert r.grounding.extra.get("simulated") is True
             exact += r.target_id == target
             # with the trained field's id map it names the field's id for that ball in most views
-            r = lmseg(
-                rv.cameras.names[i], rv.images[i], rv.id_maps[i], query, grounder, seg, sim_view=sims[i]
-            )
+            r = lmseg(rv.cameras.names[i], rv.images[i], rv.id_maps[i], query, grounder, seg, context=sims[i])
             agree += r.target_id == want
             checked += 1
         assert checked >= 3 and exact == checked and agree >= 0.7 * checked, (
@@ -183,8 +181,12 @@ def test_verification_resolves_a_tied_vote(world):
     wrong = int(np.bincount(labels[gid == 7]).argmax())  # ... and of the cyan one
     votes, scores = Counter({right: 1, wrong: 1}), {right: 0.5, wrong: 1.0}  # the wrong id wins the tie
     assert eng._undecided(votes)
-    t: dict[str, float] = {}
-    answers = eng._verify("the blue ball", votes, scores, eng.candidate_views(), grounder, seg, t)
+    from realm.agent._query import _Query
+    from realm.agent._timing import StageTimer
+
+    q = _Query("the blue ball", eng.cfg, grounder, seg, lambda s: None, StageTimer(eng._clock))
+    answers = eng._verify_stage(q, votes, scores, eng.candidate_views())
+    t = q.timer.seconds
     assert len(answers) == 2 * eng.cfg.verify_views
     assert len({a.view for a in answers}) == len(answers)  # unique names: independent simulated errors
     assert votes[right] >= 1 + eng.cfg.verify_views and votes[right] > votes[wrong], votes
@@ -208,10 +210,10 @@ def test_fallback_views_find_what_no_global_view_grounds(world):
     class Blinded(SimulatedGrounder):
         blind: frozenset[str] = frozenset()
 
-        def ground(self, image, query, *, view=None):
-            if view is not None and view.key in self.blind:
+        def ground(self, image, query, *, context=None):
+            if context is not None and context.key in self.blind:
                 return self._not_found("", "no usable reply (blinded by the test)", time.perf_counter())
-            return super().ground(image, query, view=view)
+            return super().ground(image, query, context=context)
 
     grounder = Blinded(instances, prompts, p=0.0, seed=0)
     ref = _engine(world, n_global=4).run("the blue ball", grounder, seg)

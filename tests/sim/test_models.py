@@ -87,7 +87,7 @@ def test_is_a_grounder_named_simulated():
     g = SimulatedGrounder(INSTANCES, PROMPTS, p=0.3, seed=0)
     assert isinstance(g, Grounder)
     assert g.name == "simulated-grounder(p=0.3,seed=0)"
-    ans = g.ground(None, "the red mug", view=SimView("v", GT))
+    ans = g.ground(None, "the red mug", context=SimView("v", GT))
     assert ans.extra["simulated"] is True
     assert SimulatedSegmenter(seed=2).name == "simulated-segmenter(seed=2)"
 
@@ -95,29 +95,31 @@ def test_is_a_grounder_named_simulated():
 def test_deterministic_regardless_of_order_and_threads():
     g = SimulatedGrounder(INSTANCES, PROMPTS, p=0.3, seed=0)
     jobs = [(f"view{v}", q) for v in range(30) for q in QUERY_OF.values()]
-    seq = [strip_latency(g.ground(None, q, view=SimView(k, GT))) for k, q in jobs]
+    seq = [strip_latency(g.ground(None, q, context=SimView(k, GT))) for k, q in jobs]
     order = list(range(len(jobs)))
     random.Random(0).shuffle(order)
     with ThreadPoolExecutor(4) as ex:
         shuffled = list(
-            ex.map(lambda i: strip_latency(g.ground(None, jobs[i][1], view=SimView(jobs[i][0], GT))), order)
+            ex.map(
+                lambda i: strip_latency(g.ground(None, jobs[i][1], context=SimView(jobs[i][0], GT))), order
+            )
         )
     assert [shuffled[order.index(i)] for i in range(len(jobs))] == seq
     again = SimulatedGrounder(INSTANCES, PROMPTS, p=0.3, seed=0)
-    assert [strip_latency(again.ground(None, q, view=SimView(k, GT))) for k, q in jobs] == seq
+    assert [strip_latency(again.ground(None, q, context=SimView(k, GT))) for k, q in jobs] == seq
     other = SimulatedGrounder(INSTANCES, PROMPTS, p=0.3, seed=1)
-    assert [strip_latency(other.ground(None, q, view=SimView(k, GT))) for k, q in jobs] != seq
+    assert [strip_latency(other.ground(None, q, context=SimView(k, GT))) for k, q in jobs] != seq
 
 
 def test_query_matching_is_case_and_space_insensitive_and_async_agrees():
     g = SimulatedGrounder(INSTANCES, PROMPTS, p=0.3, seed=4)
     v = SimView("v7", GT)
-    a = strip_latency(g.ground(None, "the red mug", view=v))
-    b = strip_latency(g.ground(None, "  The   RED mug ", view=v))
+    a = strip_latency(g.ground(None, "the red mug", context=v))
+    b = strip_latency(g.ground(None, "  The   RED mug ", context=v))
     assert a.box_xyxy == b.box_xyxy and a.label == b.label
-    c = strip_latency(asyncio.run(g.aground(None, "Something red to drink coffee FROM", view=v)))
+    c = strip_latency(asyncio.run(g.aground(None, "Something red to drink coffee FROM", context=v)))
     assert c.extra["sim_target_id"] == 3
-    d = strip_latency(g.ground(None, "something red to drink coffee from", view=v))
+    d = strip_latency(g.ground(None, "something red to drink coffee from", context=v))
     assert c == d
 
 
@@ -126,7 +128,7 @@ def test_p0_boxes_every_visible_target_up_to_jitter():
     g = SimulatedGrounder(INSTANCES, PROMPTS, p=0.0, seed=0, cfg=cfg)
     for v in range(40):
         for i, q in QUERY_OF.items():
-            ans = g.ground(np.zeros((H, W, 3), np.uint8), q, view=SimView(f"v{v}", GT))
+            ans = g.ground(np.zeros((H, W, 3), np.uint8), q, context=SimView(f"v{v}", GT))
             assert ans.found and ans.error is None, ans
             truth = bbox(GT, i)
             size = np.array([truth[2] - truth[0], truth[3] - truth[1]] * 2)
@@ -140,13 +142,13 @@ def test_p0_boxes_every_visible_target_up_to_jitter():
         INSTANCES, PROMPTS, p=0.0, cfg=SimGrounderConfig(malformed_rate=0, jitter_frac=0)
     )
     for i, q in QUERY_OF.items():
-        assert exact.ground(None, q, view=SimView("x", GT)).box_xyxy == tuple(bbox(GT, i))
+        assert exact.ground(None, q, context=SimView("x", GT)).box_xyxy == tuple(bbox(GT, i))
 
 
 def test_wrong_answer_rate_matches_p_and_prefers_look_alikes():
     g = SimulatedGrounder(INSTANCES, PROMPTS, p=0.3, seed=0, cfg=NO_MALFORMED)
     answers = [
-        answered_id(GT, g.ground(None, "the red mug", view=SimView(f"v{v}", GT)).box_xyxy)
+        answered_id(GT, g.ground(None, "the red mug", context=SimView(f"v{v}", GT)).box_xyxy)
         for v in range(2000)
     ]
     wrong = np.mean([a != 3 for a in answers])
@@ -157,7 +159,7 @@ def test_wrong_answer_rate_matches_p_and_prefers_look_alikes():
     cfg = NO_MALFORMED
     g1 = SimulatedGrounder(INSTANCES, PROMPTS, p=1.0, seed=0, cfg=cfg)
     got = [
-        answered_id(GT, g1.ground(None, "the red mug", view=SimView(f"v{v}", GT)).box_xyxy)
+        answered_id(GT, g1.ground(None, "the red mug", context=SimView(f"v{v}", GT)).box_xyxy)
         for v in range(2000)
     ]
     cand = [4, 5, 6, 9]
@@ -182,14 +184,16 @@ def test_wrong_answers_grow_monotonically_with_p():
     views = [SimView(f"v{v}", GT) for v in range(300)]
     low = SimulatedGrounder(INSTANCES, PROMPTS, p=0.1, cfg=NO_MALFORMED)
     high = SimulatedGrounder(INSTANCES, PROMPTS, p=0.4, cfg=NO_MALFORMED)
-    wl = {v.key for v in views if low.ground(None, "the blue mug", view=v).extra["sim_outcome"] == "wrong"}
-    wh = {v.key for v in views if high.ground(None, "the blue mug", view=v).extra["sim_outcome"] == "wrong"}
+    wl = {v.key for v in views if low.ground(None, "the blue mug", context=v).extra["sim_outcome"] == "wrong"}
+    wh = {
+        v.key for v in views if high.ground(None, "the blue mug", context=v).extra["sim_outcome"] == "wrong"
+    }
     assert wl < wh  # same draws, a larger p only adds errors
 
 
 def test_malformed_rate_is_respected_and_parser_reports_errors():
     g = SimulatedGrounder(INSTANCES, PROMPTS, p=0.0, seed=0, cfg=SimGrounderConfig(malformed_rate=0.1))
-    res = [g.ground(None, "the green book", view=SimView(f"v{v}", GT)) for v in range(2000)]
+    res = [g.ground(None, "the green book", context=SimView(f"v{v}", GT)) for v in range(2000)]
     bad = [r for r in res if r.error is not None]
     assert abs(len(bad) / len(res) - 0.1) < 0.02, len(bad)
     assert all(not r.found and r.box_xyxy is None and r.extra["sim_malformed"] for r in bad)
@@ -197,14 +201,14 @@ def test_malformed_rate_is_respected_and_parser_reports_errors():
     assert all(r.extra["sim_malformed"] is None for r in res if r.error is None)
     assert all(r.raw_text.startswith('{"found": true, "bbox_2d": [') for r in res if r.error is None)
     clean = SimulatedGrounder(INSTANCES, PROMPTS, p=0.0, seed=0, cfg=NO_MALFORMED)
-    assert all(clean.ground(None, "the green book", view=SimView(f"v{v}", GT)).found for v in range(300))
+    assert all(clean.ground(None, "the green book", context=SimView(f"v{v}", GT)).found for v in range(300))
 
 
 def test_not_found_when_target_is_barely_visible_or_absent():
     g = SimulatedGrounder(INSTANCES, PROMPTS, p=0.3, seed=0, cfg=NO_MALFORMED)
     for v in range(50):
         for q, outcome in (("the tiny cup", "not_visible"), ("the vase", "not_visible")):
-            ans = g.ground(None, q, view=SimView(f"v{v}", GT))
+            ans = g.ground(None, q, context=SimView(f"v{v}", GT))
             assert not ans.found and ans.box_xyxy is None and ans.error is None, ans
             assert ans.extra["sim_outcome"] == outcome
     # occlude the red mug down to 39 px (below min_visible_px=40) / 40 px (visible)
@@ -213,24 +217,24 @@ def test_not_found_when_target_is_barely_visible_or_absent():
         ys, xs = np.nonzero(gt == 3)
         gt[ys[keep:], xs[keep:]] = 4
         ans = SimulatedGrounder(INSTANCES, PROMPTS, p=0.0, cfg=NO_MALFORMED).ground(
-            None, "the red mug", view=SimView("o", gt)
+            None, "the red mug", context=SimView("o", gt)
         )
         assert ans.found is found
     # hallucination when the target is absent happens only if configured
     hal = SimulatedGrounder(
         INSTANCES, PROMPTS, cfg=SimGrounderConfig(malformed_rate=0.0, absent_answer_rate=1.0)
     )
-    assert hal.ground(None, "the vase", view=SimView("h", GT)).found
+    assert hal.ground(None, "the vase", context=SimView("h", GT)).found
 
 
 def test_errors_without_view_or_for_unknown_query():
     g = SimulatedGrounder(INSTANCES, PROMPTS)
     ans = g.ground(None, "the red mug")
     assert not ans.found and ans.error == NEEDS_GT_ERROR and ans.extra["simulated"] is True
-    ans = g.ground(None, "the purple elephant", view=SimView("v", GT))
+    ans = g.ground(None, "the purple elephant", context=SimView("v", GT))
     assert not ans.found and "not in the simulation's prompt table" in ans.error
     with pytest.raises(ConfigError):
-        g.ground(np.zeros((10, 10, 3), np.uint8), "the red mug", view=SimView("v", GT))
+        g.ground(np.zeros((10, 10, 3), np.uint8), "the red mug", context=SimView("v", GT))
     with pytest.raises(ConfigError):
         SimulatedGrounder(INSTANCES, {"red mug": {"explicit": ["x"]}, "blue mug": {"explicit": ["X "]}})
     with pytest.raises(ConfigError):
@@ -239,8 +243,8 @@ def test_errors_without_view_or_for_unknown_query():
     rec = dataclasses.make_dataclass("Rec", ["id", "name", "category", "kind"])
     recs = SimulatedGrounder([rec(**r) for r in INSTANCES], PROMPTS, p=0.3, seed=0)
     v = SimView("rec", GT)
-    assert strip_latency(recs.ground(None, "the red mug", view=v)) == strip_latency(
-        g.ground(None, "the red mug", view=v)
+    assert strip_latency(recs.ground(None, "the red mug", context=v)) == strip_latency(
+        g.ground(None, "the red mug", context=v)
     )
     one = SimulatedGrounder(INSTANCES, {"vase": {"explicit": "the vase", "implicit": ["for flowers"]}})
     assert one.target_of("for flowers")["id"] == 8 and one.target_of("the vase")["id"] == 8
@@ -283,7 +287,7 @@ def test_segmenter_without_noise_returns_the_gt_instance(pad):
     seg = SimulatedSegmenter(cfg=CLEAN_SEG)
     for i in [3, 4, 5, 9]:
         b = bbox(GT, i) + np.array([-pad, -pad, pad, pad])
-        out = seg.segment(np.zeros((H, W, 3), np.uint8), tuple(b), image_key="k", view=SimView("k", GT))
+        out = seg.segment(np.zeros((H, W, 3), np.uint8), tuple(b), image_key="k", context=SimView("k", GT))
         assert out.mask.shape == (H, W) and out.mask.dtype == bool
         assert iou(out.mask, GT == i) == 1.0 and out.score == 1.0
 
@@ -291,9 +295,9 @@ def test_segmenter_without_noise_returns_the_gt_instance(pad):
 def test_segmenter_pick_rules_for_a_thin_object():
     box = tuple(bbox(GT, 9) + np.array([-3, -3, 3, 3]))  # pole: 3 of every 9 columns in the box
     v = SimView("k", GT)
-    by_iou = SimulatedSegmenter(cfg=CLEAN_SEG).segment(None, box, view=v)
+    by_iou = SimulatedSegmenter(cfg=CLEAN_SEG).segment(None, box, context=v)
     by_majority = SimulatedSegmenter(cfg=dataclasses.replace(CLEAN_SEG, pick="majority")).segment(
-        None, box, view=v
+        None, box, context=v
     )
     assert iou(by_iou.mask, GT == 9) == 1.0
     assert by_majority.mask.any() and not (by_majority.mask & (GT == 9)).any()  # the wall behind it
@@ -305,7 +309,7 @@ def test_segmenter_default_noise_keeps_masks_close_and_scores_them():
     for k in range(100):
         for i in [3, 5, 6]:
             b = tuple(bbox(GT, i) + np.array([-2, -2, 2, 2]))
-            out = seg.segment(None, b, image_key=f"v{k}", view=SimView(f"v{k}", GT))
+            out = seg.segment(None, b, image_key=f"v{k}", context=SimView(f"v{k}", GT))
             clean = GT == i  # the GT instance lies fully inside the box
             assert not (out.mask & ~_box_mask(b)).any()  # restricted to the box
             assert abs(out.score - iou(out.mask, clean)) < 1e-9
@@ -319,10 +323,11 @@ def test_segmenter_boundary_radius_is_capped_for_small_masks():
     cup = tuple(bbox(GT, 7))  # 4x4: round(0.1 * 4) = 0 px
     mug = tuple(bbox(GT, 3))  # 20x20: round(0.1 * 20) = 2 px
     cup_ious = {
-        iou(seg.segment(None, cup, image_key=f"c{k}", view=SimView("v", GT)).mask, GT == 7) for k in range(50)
+        iou(seg.segment(None, cup, image_key=f"c{k}", context=SimView("v", GT)).mask, GT == 7)
+        for k in range(50)
     }
     mug_ious = {
-        round(iou(seg.segment(None, mug, image_key=f"m{k}", view=SimView("v", GT)).mask, GT == 3), 4)
+        round(iou(seg.segment(None, mug, image_key=f"m{k}", context=SimView("v", GT)).mask, GT == 3), 4)
         for k in range(200)
     }
     assert cup_ious == {1.0}
@@ -342,7 +347,7 @@ def test_segmenter_leaks_at_the_configured_rate():
     b = tuple(bbox(GT, 3) + np.array([-3, -3, 3, 3]))  # the mug, with table and wall in the box
     leaked = 0
     for k in range(1000):
-        out = seg.segment(None, b, image_key=f"v{k}", view=SimView("same", GT))
+        out = seg.segment(None, b, image_key=f"v{k}", context=SimView("same", GT))
         extra = out.mask & (GT != 3)
         assert (out.mask & (GT == 3)).sum() == (GT == 3).sum()
         if extra.any():
@@ -358,16 +363,16 @@ def test_segmenter_determinism_and_errors():
     seg = SimulatedSegmenter(seed=1)
     v = SimView("v", GT)
     b = tuple(bbox(GT, 6))
-    a1 = seg.segment(None, b, image_key="a", view=v)
-    a2 = SimulatedSegmenter(seed=1).segment(None, b, image_key="a", view=v)
+    a1 = seg.segment(None, b, image_key="a", context=v)
+    a2 = SimulatedSegmenter(seed=1).segment(None, b, image_key="a", context=v)
     assert np.array_equal(a1.mask, a2.mask) and a1.score == a2.score
-    masks = [seg.segment(None, b, image_key=f"k{i}", view=v).mask for i in range(20)]
+    masks = [seg.segment(None, b, image_key=f"k{i}", context=v).mask for i in range(20)]
     assert any(not np.array_equal(masks[0], m) for m in masks[1:])
     with pytest.raises(ModelError):
         seg.segment(None, b)
-    empty = seg.segment(None, (115, 2, 145, 18), view=v)  # the empty window
+    empty = seg.segment(None, (115, 2, 145, 18), context=v)  # the empty window
     assert not empty.mask.any() and empty.score == 0.0
-    assert not seg.segment(None, (200, 200, 300, 300), view=v).mask.any()
+    assert not seg.segment(None, (200, 200, 300, 300), context=v).mask.any()
 
 
 def test_segmenter_factory_specs():

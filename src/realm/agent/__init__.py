@@ -1,13 +1,16 @@
 """The REALM agent: LMSeg on single views and global-to-local spatial grounding."""
 
+from realm.agent._agent import Agent, read_ground_truth
 from realm.agent._config import QueryConfig
 from realm.agent._lmseg import LMSegResult, ground_views, id_under_mask, lmseg
-from realm.agent._oracle import GroundTruthOracle
+from realm.agent._oracle import GroundTruthOracle, GroundTruthSource
 from realm.agent._query import QueryEngine, QueryResult
 from realm.agent._session import Session, open_session, run_query
 
 __all__ = [
+    "Agent",
     "GroundTruthOracle",
+    "GroundTruthSource",
     "LMSegResult",
     "QueryConfig",
     "QueryEngine",
@@ -16,6 +19,7 @@ __all__ = [
     "id_under_mask",
     "lmseg",
     "open_session",
+    "read_ground_truth",
     "run_query",
     "Session",
 ]

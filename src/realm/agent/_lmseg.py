@@ -11,12 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from realm.models._types import BoxSegmenter, Grounder, Grounding, box_iou_xyxy
-
-
-def is_simulated(model: Any) -> bool:
-    """Simulated (ground-truth reading) models take the view's ground truth as ``view=``."""
-    return str(getattr(model, "name", "")).startswith("simulated")
+from realm.models._types import BoxSegmenter, Grounder, Grounding, ViewContext, box_iou_xyxy
 
 
 @dataclass
@@ -95,14 +90,18 @@ def id_under_mask(
 
 
 async def _ground_all(
-    grounder: Grounder, images: Sequence[np.ndarray], query: str, views: Sequence[Any], concurrency: int
+    grounder: Grounder,
+    images: Sequence[np.ndarray],
+    query: str,
+    contexts: Sequence[ViewContext | None],
+    concurrency: int,
 ) -> list[Grounding]:
     sem = asyncio.Semaphore(max(1, concurrency))
-    sim = is_simulated(grounder)
     native = getattr(grounder, "aground", None)
 
-    async def one(img: np.ndarray, view: Any) -> Grounding:
-        kw = {"view": view} if sim else {}
+    async def one(img: np.ndarray, context: ViewContext | None) -> Grounding:
+        # the view's ground truth goes to the model only when there is one (simulated models)
+        kw = {} if context is None else {"context": context}
         async with sem:
             t0 = time.perf_counter()
             if native is not None:
@@ -113,7 +112,7 @@ async def _ground_all(
                 g = dataclasses.replace(g, latency_s=time.perf_counter() - t0)
             return g
 
-    return list(await asyncio.gather(*(one(im, v) for im, v in zip(images, views, strict=True))))
+    return list(await asyncio.gather(*(one(im, c) for im, c in zip(images, contexts, strict=True))))
 
 
 def ground_views(
@@ -121,12 +120,13 @@ def ground_views(
     images: Sequence[np.ndarray],
     query: str,
     *,
-    views: Sequence[Any] | None = None,
+    contexts: Sequence[ViewContext | None] | None = None,
     concurrency: int = 8,
 ) -> tuple[list[Grounding], float]:
-    """Ground ``query`` in every image in parallel; returns the answers and the wall-clock seconds."""
+    """Ground ``query`` in every image in parallel (``contexts``: each view's ground truth, for
+    simulated models); returns the answers and the wall-clock seconds."""
     t0 = time.perf_counter()
-    views = list(views) if views is not None else [None] * len(images)
+    ctx = list(contexts) if contexts is not None else [None] * len(images)
     try:
         asyncio.get_running_loop()
         running = True
@@ -136,9 +136,9 @@ def ground_views(
         import concurrent.futures
 
         with concurrent.futures.ThreadPoolExecutor(1) as ex:
-            out = ex.submit(asyncio.run, _ground_all(grounder, images, query, views, concurrency)).result()
+            out = ex.submit(asyncio.run, _ground_all(grounder, images, query, ctx, concurrency)).result()
     else:
-        out = asyncio.run(_ground_all(grounder, images, query, views, concurrency))
+        out = asyncio.run(_ground_all(grounder, images, query, ctx, concurrency))
     return out, time.perf_counter() - t0
 
 
@@ -149,14 +149,15 @@ def finish_lmseg(
     grounding: Grounding,
     segmenter: BoxSegmenter,
     *,
-    sim_view: Any = None,
+    context: ViewContext | None = None,
 ) -> LMSegResult:
-    """Box -> mask -> id for one view whose grounding is known."""
+    """Box -> mask -> id for one view whose grounding is known (``context``: the view's ground truth,
+    for simulated models)."""
     res = LMSegResult(view=view, grounding=grounding, timings={"mllm": float(grounding.latency_s)})
     if not grounding.found or grounding.box_xyxy is None:
         return res
     t0 = time.perf_counter()
-    kw = {"view": sim_view} if is_simulated(segmenter) else {}
+    kw = {} if context is None else {"context": context}
     bm = segmenter.segment(image, grounding.box_xyxy, image_key=view, **kw)
     res.timings["sam"] = time.perf_counter() - t0
     t1 = time.perf_counter()
@@ -175,11 +176,12 @@ def lmseg(
     grounder: Grounder,
     segmenter: BoxSegmenter,
     *,
-    sim_view: Any = None,
+    context: ViewContext | None = None,
 ) -> LMSegResult:
     """LMSeg on one view: ground -> box mask -> intersect with the rendered id map -> id + score.
 
-    image: (H, W, 3) uint8 render; id_map: (H, W) int rendered instance ids (0 = none).
+    image: (H, W, 3) uint8 render; id_map: (H, W) int rendered instance ids (0 = none); ``context``:
+    the view's ground truth, for simulated models.
     """
-    (g,), _ = ground_views(grounder, [image], query, views=[sim_view], concurrency=1)
-    return finish_lmseg(view, image, id_map, g, segmenter, sim_view=sim_view)
+    (g,), _ = ground_views(grounder, [image], query, contexts=[context], concurrency=1)
+    return finish_lmseg(view, image, id_map, g, segmenter, context=context)

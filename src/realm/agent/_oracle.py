@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import torch
 
 from realm.scene import Cameras, GaussianScene
+
+
+class GroundTruthSource(Protocol):
+    """Anything that renders the ground-truth instance ids of cameras (for simulated models only)."""
+
+    def id_maps(self, cameras: Cameras) -> np.ndarray:
+        """(C, H, W) int32 ground-truth id maps (0 = empty)."""
+        ...
 
 
 @dataclass

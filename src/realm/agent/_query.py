@@ -12,9 +12,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from realm._util import resize_nearest
 from realm.agent._config import QueryConfig
 from realm.agent._lmseg import LMSegResult, finish_lmseg, ground_views
+from realm.agent._oracle import GroundTruthSource
+from realm.agent._refine import refine_mask
+from realm.agent._timing import ORACLE_KEY, StageTimer
 from realm.agent._views import (
     closeup_cameras,
     estimate_up,
@@ -23,8 +25,7 @@ from realm.agent._views import (
     top_by_distinct_ids,
 )
 from realm.field import IdentityField
-from realm.field._association import project_points
-from realm.models._types import BoxSegmenter, Grounder
+from realm.models._types import BoxSegmenter, Grounder, ViewContext
 from realm.scene import Cameras, GaussianScene
 
 
@@ -48,31 +49,50 @@ class RenderedViews:
         )
 
 
-@dataclass
+@dataclass(kw_only=True)
 class QueryResult:
-    """The outcome of one query."""
+    """The outcome of one query (built with keywords only; :meth:`to_json` is its ``result.json`` form).
+
+    Schema: ``query`` (the sentence), ``found``, ``target_id`` (the identity field's id, or None),
+    ``mask3d`` / ``coarse_mask3d`` ((N,) bool per Gaussian), the global vote (``votes``,
+    ``vote_scores``), every 2D answer (``global_answers``, ``verify_answers``, ``local_answers``, as
+    :class:`LMSegResult`), the views used (``global_views``, ``local_views``), ``timings`` (seconds per
+    stage), ``config`` (the :class:`QueryConfig` as a dict) and ``message`` (why not found, or a note).
+    """
 
     query: str
+    """The sentence asked."""
     found: bool
+    """Whether a target was chosen."""
     target_id: int | None
+    """The identity field's id of the target (None when not found)."""
     mask3d: np.ndarray
     """(N,) bool refined per-Gaussian mask (all False when not found)."""
     coarse_mask3d: np.ndarray
     """(N,) bool mask from the classifier alone."""
-    votes: dict[int, int]
-    vote_scores: dict[int, float]
-    global_answers: list[LMSegResult]
-    local_answers: list[LMSegResult]
-    global_views: list[str]
-    local_views: list[str]
-    timings: dict[str, float]
+    votes: dict[int, int] = field(default_factory=dict)
+    """Field id -> number of global (and verification) views whose answer named it."""
+    vote_scores: dict[int, float] = field(default_factory=dict)
+    """Field id -> sum of those answers' mask shares."""
+    global_answers: list[LMSegResult] = field(default_factory=list)
+    """Answers of the global (and fallback) views."""
+    local_answers: list[LMSegResult] = field(default_factory=list)
+    """Answers of the local views and close-ups."""
+    global_views: list[str] = field(default_factory=list)
+    """Names of the global (and fallback) views asked."""
+    local_views: list[str] = field(default_factory=list)
+    """Names of the local views whose masks refined the 3D mask."""
+    timings: dict[str, float] = field(default_factory=dict)
     """Seconds per stage; 'mllm_*' are grounder time, 'sam_*' segmenter time, 'ours_*' everything else."""
     config: dict[str, Any] = field(default_factory=dict)
+    """The :class:`QueryConfig` of this query, as a dict."""
     message: str = ""
+    """Why the query was not found, or a note on a fallback taken."""
     verify_answers: list[LMSegResult] = field(default_factory=list)
     """Answers of the verification close-ups (empty when the global vote was clear)."""
 
     def to_json(self) -> dict[str, Any]:
+        """The JSON form written as ``result.json`` (masks as counts)."""
         return {
             "query": self.query,
             "found": self.found,
@@ -93,6 +113,22 @@ class QueryResult:
         }
 
 
+@dataclass
+class _Query:
+    """One query in flight: the sentence, its configuration, the models, the stage callback, the timer."""
+
+    text: str
+    cfg: QueryConfig
+    grounder: Grounder
+    segmenter: BoxSegmenter
+    stage: Callable[[str], None]
+    timer: StageTimer
+
+
+def _no_stage(_: str) -> None:
+    return None
+
+
 def _fit_max_side(cams: Cameras, max_side: int) -> Cameras:
     s = min(1.0, max_side / float(max(int(cams.width.max()), int(cams.height.max()))))
     return cams.scaled(s) if s < 1.0 else cams
@@ -100,7 +136,12 @@ def _fit_max_side(cams: Cameras, max_side: int) -> Cameras:
 
 class QueryEngine:
     """Runs queries on one scene and identity field; caches what does not depend on the query
-    (candidate views, their renders and id maps, per-Gaussian labels), so later queries skip it."""
+    (candidate views, their renders and id maps, per-Gaussian labels), so later queries skip it.
+
+    ``ground_truth``: renders the true id maps of any view, for SIMULATED models only (evaluation); the
+    engine then hands each view's :class:`ViewContext` to the models (real models ignore it).
+    ``cfg`` is the default of :meth:`run`; a call's own ``cfg=`` applies to that call only.
+    """
 
     def __init__(
         self,
@@ -110,7 +151,7 @@ class QueryEngine:
         *,
         cfg: QueryConfig = QueryConfig(),
         backend: str = "auto",
-        oracle: Any = None,
+        ground_truth: GroundTruthSource | None = None,
     ):
         field_.check_scene(scene)
         self.scene = scene
@@ -118,8 +159,8 @@ class QueryEngine:
         self.cameras = cameras
         self.cfg = cfg
         self.backend = backend
-        self.oracle = oracle
-        """Ground-truth oracle, only for simulated models (evaluation)."""
+        self.ground_truth = ground_truth
+        """Ground-truth id maps, only for simulated models (evaluation); None for real models."""
         self._labels: torch.Tensor | None = None
         self._global: dict[tuple, RenderedViews] = {}
         self._up = estimate_up(cameras)
@@ -133,23 +174,27 @@ class QueryEngine:
     # ------------------------------------------------------------------ cached pieces
     @property
     def labels(self) -> torch.Tensor:
+        """(N,) int64 identity-field label of every Gaussian (cached)."""
         if self._labels is None:
             with torch.no_grad():
                 self._labels = self.field.gaussian_labels()
         return self._labels
 
     @torch.no_grad()
-    def render_views(self, cams: Cameras, source: list[int]) -> RenderedViews:
+    def render_views(
+        self, cams: Cameras, source: list[int], *, cfg: QueryConfig | None = None
+    ) -> RenderedViews:
+        """RGB renders and field id maps of ``cams`` (longer side at most ``cfg.render_max_side``)."""
         from realm.render import render
 
-        cams = _fit_max_side(cams, self.cfg.render_max_side)
-        images, ids = [], []
+        cfg = cfg or self.cfg
+        cams = _fit_max_side(cams, cfg.render_max_side)
         # one batched call per distinct size
         sizes: dict[tuple[int, int], list[int]] = {}
         for i in range(len(cams)):
             sizes.setdefault((int(cams.width[i]), int(cams.height[i])), []).append(i)
-        images = [None] * len(cams)
-        ids = [None] * len(cams)
+        images: list[np.ndarray] = [np.empty(0, np.uint8)] * len(cams)
+        ids: list[np.ndarray] = [np.empty(0, np.int32)] * len(cams)
         for idx in sizes.values():
             out = render(
                 self.scene,
@@ -160,16 +205,16 @@ class QueryEngine:
                 backend=self.backend,
             )
             lab = self.field.classify(out.features).argmax(-1) + 1
-            lab[out.alpha[..., 0] < self.cfg.min_alpha] = 0
+            lab[out.alpha[..., 0] < cfg.min_alpha] = 0
             rgb = (out.colors.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
-            lab = lab.cpu().numpy().astype(np.int32)
+            lab_np = lab.cpu().numpy().astype(np.int32)
             for j, i in enumerate(idx):
-                images[i], ids[i] = rgb[j], lab[j]
+                images[i], ids[i] = rgb[j], lab_np[j]
         return RenderedViews(cams, images, ids, source)
 
-    def candidate_views(self) -> RenderedViews:
+    def candidate_views(self, cfg: QueryConfig | None = None) -> RenderedViews:
         """The cluster representatives (or random views), rendered; cached per configuration."""
-        cfg = self.cfg
+        cfg = cfg or self.cfg
         key = (cfg.view_sampling, cfg.n_cluster, cfg.direction_weight, cfg.render_max_side, cfg.seed)
         if key not in self._global:
             if cfg.view_sampling == "kmeans":
@@ -178,30 +223,18 @@ class QueryEngine:
                 )
             else:
                 idx = random_views(len(self.cameras), cfg.n_cluster, seed=cfg.seed)
-            self._global[key] = self.render_views(self.cameras[idx], idx)
+            self._global[key] = self.render_views(self.cameras[idx], idx, cfg=cfg)
         return self._global[key]
 
-    def _sim_views(self, rv: RenderedViews, timings: dict[str, float] | None = None) -> list[Any]:
-        """Ground truth of each rendered view, for simulated models only (timed as 'oracle_gt', which is
-        evaluation overhead and not counted as realm's own time)."""
-        if self.oracle is None:
+    def view_contexts(self, rv: RenderedViews, timer: StageTimer | None = None) -> list[ViewContext | None]:
+        """Ground truth of each rendered view for simulated models (None each without ``ground_truth``);
+        timed as 'oracle_gt', evaluation overhead not counted as realm's own time."""
+        if self.ground_truth is None:
             return [None] * len(rv.images)
-        from realm.sim import SimView
-
-        t0 = self._clock()
-        try:
-            return self._sim_views_inner(rv, SimView)
-        finally:
-            if timings is not None:
-                timings["oracle_gt"] = timings.get("oracle_gt", 0.0) + self._clock() - t0
-
-    def _sim_views_inner(self, rv: RenderedViews, SimView: Any) -> list[Any]:  # noqa: N803
-        gt = (
-            self.oracle.id_maps_sized(rv.cameras)
-            if hasattr(self.oracle, "id_maps_sized")
-            else self.oracle.id_maps(rv.cameras)
-        )
-        return [SimView(key=n, gt_ids=g) for n, g in zip(rv.cameras.names, gt, strict=True)]
+        timer = timer or StageTimer(self._clock)
+        with timer.add(ORACLE_KEY):
+            gt = self.ground_truth.id_maps(rv.cameras)
+        return [ViewContext(key=n, gt_ids=g) for n, g in zip(rv.cameras.names, gt, strict=True)]
 
     # ------------------------------------------------------------------ the query
     def run(
@@ -213,276 +246,260 @@ class QueryEngine:
         cfg: QueryConfig | None = None,
         on_stage: Callable[[str], None] | None = None,
     ) -> QueryResult:
-        if cfg is not None and cfg != self.cfg:
-            self.cfg = cfg
-        cfg = self.cfg
-        stage = on_stage or (lambda s: None)
-        t: dict[str, float] = {}
+        """Ground ``query``: global stage (with fallback views), vote (with verification close-ups when
+        close), coarse mask, local stage and refinement. ``cfg`` (default: the engine's) applies to this
+        call only; ``on_stage`` is told each stage's name."""
+        q = _Query(
+            query, cfg or self.cfg, grounder, segmenter, on_stage or _no_stage, StageTimer(self._clock)
+        )
         t_all = self._clock()
-        n = self.scene.num_gaussians
+        result = self._stages(q)
+        q.timer.finish(self._clock() - t_all)
+        return result
 
-        # ---------------- global stage
-        stage("global views")
-        t0 = self._clock()
-        cand = self.candidate_views()
-        if cfg.use_global:
-            if cfg.topk_ids:
-                pos = top_by_distinct_ids(cand.id_maps, cfg.n_global, min_pixels=cfg.min_id_pixels)
-            else:
-                pos = list(range(min(cfg.n_global, len(cand.images))))
-        else:
-            qseed = int(hashlib.sha256(f"{cfg.seed}:{query}".encode()).hexdigest()[:8], 16)
-            pos = [int(np.random.default_rng(qseed).integers(len(cand.images)))]
-        asked = cand.subset(pos)
-        answers, t_ids = self._lmseg_views(query, asked, grounder, segmenter, t, "global", t0, stage)
-        gcams = asked.cameras
+    def _stages(self, q: _Query) -> QueryResult:
+        cfg, n = q.cfg, self.scene.num_gaussians
+        cand, answers, asked, pos = self._global_stage(q)
         if not any(a.target_id is not None for a in answers) and cfg.use_global and cfg.fallback_views > 0:
-            more = self._fallback_positions(cand, pos)
-            if more:
-                fb = cand.subset(more)
-                extra, t_fb = self._lmseg_views(
-                    query, fb, grounder, segmenter, t, "fallback", self._clock(), stage
-                )
-                answers, t_ids = answers + extra, t_ids + t_fb
-                gcams = Cameras.concat([gcams, fb.cameras])
-        t0 = self._clock()
-        votes: Counter[int] = Counter()
-        scores: dict[int, float] = {}
-        for a in answers:
-            if a.target_id is not None:
-                votes[a.target_id] += 1
-                scores[a.target_id] = scores.get(a.target_id, 0.0) + a.score
-        t["ours_vote"] = t_ids + self._clock() - t0
-        empty = np.zeros(n, bool)
+            more, fb_cams = self._fallback_stage(q, cand, pos)
+            answers = answers + more
+            if fb_cams is not None:
+                asked = Cameras.concat([asked, fb_cams])
+        with q.timer.add("ours_vote"):
+            votes, scores = _vote(answers)
+        common: dict[str, Any] = dict(
+            query=q.text, global_answers=answers, global_views=list(asked.names), timings=q.timer.seconds
+        )
+        common["config"] = asdict(cfg)
         if not votes:
-            t["total"] = self._clock() - t_all
-            self._finish_timings(t)
+            empty = np.zeros(n, bool)
             return QueryResult(
-                query,
-                False,
-                None,
-                empty,
-                empty,
-                {},
-                {},
-                answers,
-                [],
-                list(gcams.names),
-                [],
-                t,
-                asdict(cfg),
+                **common,
+                found=False,
+                target_id=None,
+                mask3d=empty,
+                coarse_mask3d=empty,
                 message="not found: no global view grounded the query",
             )
         verify: list[LMSegResult] = []
-        if self._undecided(votes):
-            stage("verification close-ups (MLLM)")
-            verify = self._verify(query, votes, scores, cand, grounder, segmenter, t)
+        if self._undecided(votes, cfg):
+            q.stage("verification close-ups (MLLM)")
+            verify = self._verify_stage(q, votes, scores, cand)
         target = max(votes, key=lambda k: (votes[k], scores[k], -k))
-        t0 = self._clock()
-        coarse = (self.labels == target).cpu().numpy()
-        t["ours_coarse"] = self._clock() - t0
-
-        def coarse_result(message: str = "") -> QueryResult:
-            t["total"] = self._clock() - t_all
-            self._finish_timings(t)
-            return QueryResult(
-                query,
-                True,
-                target,
-                coarse.copy(),
-                coarse,
-                dict(votes),
-                scores,
-                answers,
-                [],
-                list(gcams.names),
-                [],
-                t,
-                asdict(cfg),
-                message=message,
-                verify_answers=verify,
-            )
-
-        if not cfg.use_local or coarse.sum() == 0:
-            return coarse_result()
-
-        # ---------------- local stage
-        stage("local views")
-        t0 = self._clock()
-        seen = [(int((m == target).sum()), i) for i, m in enumerate(cand.id_maps)]
-        seen = [i for c, i in sorted(seen, reverse=True) if c >= cfg.min_id_pixels][: cfg.max_local_views]
-        src_idx = [cand.source[i] for i in seen]
-        lcams_list = [self.cameras[src_idx]] if src_idx else []
-        close = self._closeups_around(coarse, src_idx, cfg.n_closeups)
-        if close is not None:
-            lcams_list.append(close)
-        if not lcams_list:
-            return coarse_result("no local view sees the target; coarse mask kept")
-        lcams = Cameras.concat(lcams_list)
-        if cfg.local_scale != 1.0:
-            lcams = lcams.scaled(cfg.local_scale)
-        local = self.render_views(lcams, src_idx + [-1] * (len(lcams) - len(src_idx)))
-        lanswers, t_ids = self._lmseg_views(query, local, grounder, segmenter, t, "local", t0, stage)
-        t0 = self._clock()
-        keep = []
-        for i, a in enumerate(lanswers):
-            if a.mask is None:
-                continue
-            region = local.id_maps[i] == target
-            inter = float((a.mask & region).sum())
-            union = float((a.mask | region).sum()) or 1.0
-            if a.target_id == target or inter / union >= cfg.min_local_iou:
-                keep.append(i)
-        t["ours_local_filter"] = t_ids + self._clock() - t0
-
-        stage("refinement")
-        t0 = self._clock()
-        if keep:
-            refined = self.refine(
-                coarse,
-                local.cameras[keep],
-                [lanswers[i].mask for i in keep],
-                [local.id_maps[i] == target for i in keep],
-                timings=t,
-                target_id=target,
-            )
-        else:
-            refined = coarse.copy()
-        t["ours_refine"] = self._clock() - t0
-        t["total"] = self._clock() - t_all
-        self._finish_timings(t)
-        return QueryResult(
-            query,
-            True,
-            target,
-            refined,
-            coarse,
-            dict(votes),
-            scores,
-            answers,
-            lanswers,
-            list(gcams.names),
-            [local.cameras.names[i] for i in keep],
-            t,
-            asdict(cfg),
+        with q.timer.add("ours_coarse"):
+            coarse = (self.labels == target).cpu().numpy()
+        common.update(
+            found=True,
+            target_id=target,
+            coarse_mask3d=coarse,
+            votes=dict(votes),
+            vote_scores=scores,
             verify_answers=verify,
         )
-
-    def _lmseg_views(
-        self,
-        query: str,
-        rv: RenderedViews,
-        grounder: Grounder,
-        segmenter: BoxSegmenter,
-        t: dict[str, float],
-        key: str,
-        t0: float,
-        stage: Callable[[str], None] = lambda s: None,
-    ) -> tuple[list[LMSegResult], float]:
-        """LMSeg on the rendered views ``rv``: grounding in parallel, then the segmenter and the id
-        intersection per view. Sets the timings ``ours_{key}_views`` (since ``t0``, ground-truth oracle
-        excluded), ``mllm_{key}`` and ``sam_{key}``; returns the answers and the seconds of our own work
-        after the grounder (the id intersections), which the caller books with its vote or filter."""
-        before = t.get("oracle_gt", 0.0)
-        sims = self._sim_views(rv, t)
-        t[f"ours_{key}_views"] = self._clock() - t0 - (t.get("oracle_gt", 0.0) - before)
-        stage(f"{key} grounding (MLLM)")
-        groundings, wall = ground_views(
-            grounder, rv.images, query, views=sims, concurrency=self.cfg.concurrency
-        )
-        t[f"mllm_{key}"] = wall
-        stage(f"{key} masks")
-        t1 = self._clock()
-        answers = [
-            finish_lmseg(
-                rv.cameras.names[i], rv.images[i], rv.id_maps[i], groundings[i], segmenter, sim_view=sims[i]
+        if not cfg.use_local or coarse.sum() == 0:
+            return QueryResult(**common, mask3d=coarse.copy())
+        local = self._local_stage(q, cand, target, coarse)
+        if local is None:
+            return QueryResult(
+                **common, mask3d=coarse.copy(), message="no local view sees the target; coarse mask kept"
             )
-            for i in range(len(rv.images))
-        ]
-        t[f"sam_{key}"] = sum(a.timings.get("sam", 0.0) for a in answers)
-        return answers, self._clock() - t1 - t[f"sam_{key}"]
+        lviews, lanswers, keep = local
+        q.stage("refinement")
+        with q.timer.add("ours_refine"):
+            refined = self._refinement_stage(q, coarse, lviews, lanswers, keep, target)
+        return QueryResult(
+            **common,
+            mask3d=refined,
+            local_answers=lanswers,
+            local_views=[lviews.cameras.names[i] for i in keep],
+        )
 
-    def _fallback_positions(self, cand: RenderedViews, asked: list[int]) -> list[int]:
-        """Up to ``fallback_views`` candidate positions not in ``asked``, the next by distinct ids."""
-        cfg = self.cfg
+    # ------------------------------------------------------------------ stages
+    def _global_stage(self, q: _Query) -> tuple[RenderedViews, list[LMSegResult], Cameras, list[int]]:
+        """The candidate views (cached), the global views' answers, cameras and candidate positions."""
+        cfg = q.cfg
+        q.stage("global views")
+        with q.timer.add("ours_global_views", exclude=ORACLE_KEY):
+            cand = self.candidate_views(cfg)
+            if cfg.use_global:
+                if cfg.topk_ids:
+                    pos = top_by_distinct_ids(cand.id_maps, cfg.n_global, min_pixels=cfg.min_id_pixels)
+                else:
+                    pos = list(range(min(cfg.n_global, len(cand.images))))
+            else:
+                qseed = int(hashlib.sha256(f"{cfg.seed}:{q.text}".encode()).hexdigest()[:8], 16)
+                pos = [int(np.random.default_rng(qseed).integers(len(cand.images)))]
+            asked = cand.subset(pos)
+            contexts = self.view_contexts(asked, q.timer)
+        answers = self._lmseg_views(q, asked, contexts, "global", ids_key="ours_vote")
+        return cand, answers, asked.cameras, pos
+
+    def _fallback_stage(
+        self, q: _Query, cand: RenderedViews, asked: list[int]
+    ) -> tuple[list[LMSegResult], Cameras | None]:
+        """Up to ``fallback_views`` further candidates, asked when no global view grounded the query."""
+        cfg = q.cfg
         if cfg.topk_ids:
             order = top_by_distinct_ids(cand.id_maps, len(cand.images), min_pixels=cfg.min_id_pixels)
         else:
             order = list(range(len(cand.images)))
         skip = set(asked)
-        return [p for p in order if p not in skip][: cfg.fallback_views]
+        more = [p for p in order if p not in skip][: cfg.fallback_views]
+        if not more:
+            return [], None
+        with q.timer.add("ours_fallback_views", exclude=ORACLE_KEY):
+            fb = cand.subset(more)
+            contexts = self.view_contexts(fb, q.timer)
+        return self._lmseg_views(q, fb, contexts, "fallback", ids_key="ours_vote"), fb.cameras
 
-    def _closeups_around(self, mask3d: np.ndarray, source: list[int], n: int) -> Cameras | None:
+    def _verify_stage(
+        self, q: _Query, votes: Counter[int], scores: dict[int, float], cand: RenderedViews
+    ) -> list[LMSegResult]:
+        """Close-ups around each leading candidate id, asked again; their answers for those candidates
+        add to ``votes`` and ``scores`` in place. A close-up of a wrong candidate shows the true target
+        when it is nearby (and is answered 'not found' when it is not), one of the right candidate shows
+        it large."""
+        cfg = q.cfg
+        ranked = sorted(votes, key=lambda k: (votes[k], scores[k], -k), reverse=True)[: cfg.verify_candidates]
+        with q.timer.add("ours_verify_views", exclude=ORACLE_KEY):
+            cams = []
+            for c in ranked:
+                seen = sorted(((int((m == c).sum()), i) for i, m in enumerate(cand.id_maps)), reverse=True)
+                src = [cand.source[i] for n_px, i in seen if n_px >= cfg.min_id_pixels] or [
+                    cand.source[seen[0][1]]
+                ]
+                close = self._closeups_around((self.labels == c).cpu().numpy(), src, cfg.verify_views, cfg)
+                if close is not None:
+                    close.names = [f"verify_id{c}_{n}" for n in close.names]  # unique per render
+                    cams.append(close)
+            if not cams:
+                return []
+            vc = Cameras.concat(cams)
+            if cfg.local_scale != 1.0:
+                vc = vc.scaled(cfg.local_scale)
+            rv = self.render_views(vc, [-1] * len(vc), cfg=cfg)
+            contexts = self.view_contexts(rv, q.timer)
+        answers = self._lmseg_views(q, rv, contexts, "verify", ids_key="ours_verify_vote")
+        with q.timer.add("ours_verify_vote"):
+            # verification decides among the candidates: an id a close-up's mask names that no global
+            # view voted for is more likely the field's reading of an unfamiliar viewpoint than a new target
+            for a in answers:
+                if a.target_id in ranked:
+                    votes[a.target_id] += 1
+                    scores[a.target_id] = scores.get(a.target_id, 0.0) + a.score
+        return answers
+
+    def _local_stage(
+        self, q: _Query, cand: RenderedViews, target: int, coarse: np.ndarray
+    ) -> tuple[RenderedViews, list[LMSegResult], list[int]] | None:
+        """Target-seeing candidates plus close-ups, asked again; returns the views, their answers and the
+        positions whose masks agree with the target (None when no view sees the target)."""
+        cfg = q.cfg
+        q.stage("local views")
+        with q.timer.add("ours_local_views", exclude=ORACLE_KEY):
+            seen = [(int((m == target).sum()), i) for i, m in enumerate(cand.id_maps)]
+            seen_pos = [i for c, i in sorted(seen, reverse=True) if c >= cfg.min_id_pixels][
+                : cfg.max_local_views
+            ]
+            src_idx = [cand.source[i] for i in seen_pos]
+            lcams_list = [self.cameras[src_idx]] if src_idx else []
+            close = self._closeups_around(coarse, src_idx, cfg.n_closeups, cfg)
+            if close is not None:
+                lcams_list.append(close)
+            if not lcams_list:
+                return None
+            lcams = Cameras.concat(lcams_list)
+            if cfg.local_scale != 1.0:
+                lcams = lcams.scaled(cfg.local_scale)
+            local = self.render_views(lcams, src_idx + [-1] * (len(lcams) - len(src_idx)), cfg=cfg)
+            contexts = self.view_contexts(local, q.timer)
+        lanswers = self._lmseg_views(q, local, contexts, "local", ids_key="ours_local_filter")
+        with q.timer.add("ours_local_filter"):
+            keep = []
+            for i, a in enumerate(lanswers):
+                if a.mask is None:
+                    continue
+                region = local.id_maps[i] == target
+                inter = float((a.mask & region).sum())
+                union = float((a.mask | region).sum()) or 1.0
+                if a.target_id == target or inter / union >= cfg.min_local_iou:
+                    keep.append(i)
+        return local, lanswers, keep
+
+    def _refinement_stage(
+        self,
+        q: _Query,
+        coarse: np.ndarray,
+        local: RenderedViews,
+        answers: list[LMSegResult],
+        keep: list[int],
+        target: int,
+    ) -> np.ndarray:
+        """The refined 3D mask from the kept local masks (the coarse one when none is kept)."""
+        if not keep:
+            return coarse.copy()
+        masks = [answers[i].mask for i in keep]
+        return self.refine(
+            coarse,
+            local.cameras[keep],
+            [m for m in masks if m is not None],
+            [local.id_maps[i] == target for i in keep],
+            timings=q.timer.seconds,
+            target_id=target,
+            cfg=q.cfg,
+        )
+
+    def _lmseg_views(
+        self, q: _Query, rv: RenderedViews, contexts: list[ViewContext | None], key: str, *, ids_key: str
+    ) -> list[LMSegResult]:
+        """LMSeg on the rendered views ``rv``: grounding in parallel ('mllm_{key}'), then the segmenter
+        ('sam_{key}') and the id intersection per view (booked to ``ids_key``)."""
+        q.stage(f"{key} grounding (MLLM)")
+        groundings, wall = ground_views(
+            q.grounder, rv.images, q.text, contexts=contexts, concurrency=q.cfg.concurrency
+        )
+        q.timer.book(f"mllm_{key}", wall)
+        q.stage(f"{key} masks")
+        t1 = self._clock()
+        answers = [
+            finish_lmseg(
+                rv.cameras.names[i],
+                rv.images[i],
+                rv.id_maps[i],
+                groundings[i],
+                q.segmenter,
+                context=contexts[i],
+            )
+            for i in range(len(rv.images))
+        ]
+        sam = sum(a.timings.get("sam", 0.0) for a in answers)
+        q.timer.book(f"sam_{key}", sam)
+        q.timer.book(ids_key, self._clock() - t1 - sam)
+        return answers
+
+    def _closeups_around(
+        self, mask3d: np.ndarray, source: list[int], n: int, cfg: QueryConfig | None = None
+    ) -> Cameras | None:
         """``n`` close-ups (from the ``source`` training cameras) of the Gaussians in ``mask3d``: aimed at
         their median centre, sized by the 90th percentile of their distances to it."""
+        cfg = cfg or self.cfg
         means = self.scene.means[torch.as_tensor(mask3d, device=self.scene.device)].detach().cpu().numpy()
         if len(means) == 0:
             return None
         center = np.median(means, axis=0)
         extent = float(np.percentile(np.linalg.norm(means - center, axis=1), 90)) if len(means) > 1 else 0.05
         return closeup_cameras(
-            self.cameras, source, center, max(extent, 1e-3), fill=self.cfg.closeup_fill, n=n, up=self._up
+            self.cameras, source, center, max(extent, 1e-3), fill=cfg.closeup_fill, n=n, up=self._up
         )
 
-    def _undecided(self, votes: Counter[int]) -> bool:
+    def _undecided(self, votes: Counter[int], cfg: QueryConfig | None = None) -> bool:
         """True when the global vote is too close to trust (see ``QueryConfig.verify_margin``)."""
-        m = self.cfg.verify_margin
-        if m <= 0 or not self.cfg.use_global or self.cfg.verify_views <= 0:
+        cfg = cfg or self.cfg
+        m = cfg.verify_margin
+        if m <= 0 or not cfg.use_global or cfg.verify_views <= 0:
             return False
         ranked = sorted(votes.values(), reverse=True)
         return len(ranked) > 1 and ranked[0] - ranked[1] < m
-
-    def _verify(
-        self,
-        query: str,
-        votes: Counter[int],
-        scores: dict[int, float],
-        cand: RenderedViews,
-        grounder: Grounder,
-        segmenter: BoxSegmenter,
-        t: dict[str, float],
-    ) -> list[LMSegResult]:
-        """Close-ups around each leading candidate id, asked again; their answers for those candidates
-        add to ``votes`` and ``scores`` in place. A close-up of a wrong candidate shows the true target
-        when it is nearby (and is answered 'not found' when it is not), one of the right candidate shows
-        it large."""
-        cfg = self.cfg
-        t0 = self._clock()
-        ranked = sorted(votes, key=lambda k: (votes[k], scores[k], -k), reverse=True)[: cfg.verify_candidates]
-        cams = []
-        for c in ranked:
-            seen = sorted(((int((m == c).sum()), i) for i, m in enumerate(cand.id_maps)), reverse=True)
-            src = [cand.source[i] for n_px, i in seen if n_px >= cfg.min_id_pixels] or [
-                cand.source[seen[0][1]]
-            ]
-            close = self._closeups_around((self.labels == c).cpu().numpy(), src, cfg.verify_views)
-            if close is not None:
-                close.names = [f"verify_id{c}_{n}" for n in close.names]  # unique per render
-                cams.append(close)
-        if not cams:
-            return []
-        vc = Cameras.concat(cams)
-        if cfg.local_scale != 1.0:
-            vc = vc.scaled(cfg.local_scale)
-        rv = self.render_views(vc, [-1] * len(vc))
-        answers, t_ids = self._lmseg_views(query, rv, grounder, segmenter, t, "verify", t0)
-        t0 = self._clock()
-        # verification decides among the candidates: an id a close-up's mask names that no global view
-        # voted for is more likely the field's reading of an unfamiliar viewpoint than a new target
-        for a in answers:
-            if a.target_id in ranked:
-                votes[a.target_id] += 1
-                scores[a.target_id] = scores.get(a.target_id, 0.0) + a.score
-        t["ours_verify_vote"] = t_ids + self._clock() - t0
-        return answers
-
-    @staticmethod
-    def _finish_timings(t: dict[str, float]) -> None:
-        mllm = sum(v for k, v in t.items() if k.startswith("mllm_"))
-        sam = sum(v for k, v in t.items() if k.startswith("sam_"))
-        t["mllm_total"] = mllm
-        t["sam_total"] = sam
-        t["ours_total"] = t["total"] - mllm - sam - t.get("oracle_gt", 0.0)
 
     # ------------------------------------------------------------------ refinement
     def refine(
@@ -494,115 +511,30 @@ class QueryEngine:
         *,
         timings: dict[str, float] | None = None,
         target_id: int | None = None,
+        cfg: QueryConfig | None = None,
     ) -> np.ndarray:
-        """Optimise per-Gaussian mask values so that their rendering matches the local 2D masks (L1).
-
-        Views are cropped to a common window around the target (so that one batched render per step
-        suffices and only Gaussians that can matter are rasterised); Gaussians that project into the
-        windows take part; all others keep their coarse value, and so do those the identity field is sure
-        about (``QueryConfig.refine_confidence``, given ``target_id``): a few noisy 2D masks then only
-        decide what the field left ambiguous.
-        """
-
-        cfg = self.cfg
-        dev = self.scene.device
-        # rescale to the refinement resolution
-        s = min(1.0, cfg.refine_max_side / float(max(int(cams.width.max()), int(cams.height.max()))))
-        small = cams.scaled(s) if s < 1.0 else cams
-        tm = [resize_nearest(m, int(small.width[i]), int(small.height[i])) for i, m in enumerate(masks)]
-        tr = [resize_nearest(r, int(small.width[i]), int(small.height[i])) for i, r in enumerate(regions)]
-        # common crop window around (mask | coarse region) of every view
-        boxes = []
-        for m, r in zip(tm, tr, strict=True):
-            ys, xs = np.nonzero(m | r)
-            if len(xs) == 0:
-                boxes.append(None)
-                continue
-            boxes.append((xs.min(), ys.min(), xs.max() + 1, ys.max() + 1))
-        valid = [i for i, b in enumerate(boxes) if b is not None]
-        if not valid:
-            return coarse.copy()
-        mg = cfg.candidate_margin_px
-        cw = min(int(small.width.min()), max(boxes[i][2] - boxes[i][0] for i in valid) + 2 * mg)
-        ch = min(int(small.height.min()), max(boxes[i][3] - boxes[i][1] for i in valid) + 2 * mg)
-        crops, targets = [], []
-        for i in valid:
-            x0, y0, x1, y1 = boxes[i]
-            w, h = int(small.width[i]), int(small.height[i])
-            ox = int(np.clip((x0 + x1) // 2 - cw // 2, 0, w - cw))
-            oy = int(np.clip((y0 + y1) // 2 - ch // 2, 0, h - ch))
-            c = small[i]
-            crops.append(
-                Cameras(
-                    world_to_cam=c.world_to_cam,
-                    fx=c.fx,
-                    fy=c.fy,
-                    cx=c.cx - ox,
-                    cy=c.cy - oy,
-                    width=np.array([cw]),
-                    height=np.array([ch]),
-                    names=c.names,
-                )
-            )
-            targets.append(tm[i][oy : oy + ch, ox : ox + cw])
-        crop_cams = Cameras.concat(crops)
-        target = torch.as_tensor(np.stack(targets).astype(np.float32), device=dev)  # (C, ch, cw)
-
-        # Gaussians that can matter: centre projects into a window (with margin)
-        uv, z = project_points(self.scene.means.detach(), crop_cams)
-        inside = (
-            (uv[..., 0] >= -mg)
-            & (uv[..., 0] < cw + mg)
-            & (uv[..., 1] >= -mg)
-            & (uv[..., 1] < ch + mg)
-            & (z > 0)
-        ).any(0)
-        cand = torch.nonzero(inside).squeeze(1)
-        if len(cand) == 0 or cfg.steps <= 0:  # nothing to optimise: skip the weights/renders
-            return coarse.copy()
-        sub = self.scene.subset(cand)
-        base = torch.as_tensor(coarse, device=dev)[cand].float()
-        logit = ((base * 2 - 1) * cfg.init_logit).clone().requires_grad_(True)
-        opt = torch.optim.Adam([logit], lr=cfg.refine_lr)
-        # geometry is frozen: the crops' sparse blend weights are computed once (by the reference
-        # rasteriser on the CPU, from gsplat's per-pixel lists on CUDA); a step is one sparse product
-        from realm.render._frozen import FrozenRaster
-
-        fr = FrozenRaster.build(sub, crop_cams, backend=self.backend, mode="weights")
-        # only Gaussians that visibly contribute take part: Adam would move near-invisible ones
-        # (tiny, noisy gradients) as far as visible ones
-        frozen = fr.weight_mass() < cfg.min_refine_weight
-        if cfg.refine_confidence < 1.0 and target_id is not None:
-            with torch.no_grad():
-                prob = self.field.classify(self.field.features[cand]).softmax(-1)[:, target_id - 1]
-            frozen |= (prob >= cfg.refine_confidence) | (prob <= 1.0 - cfg.refine_confidence)
-        frozen_idx = torch.nonzero(frozen).squeeze(1)  # once: boolean indexing syncs every step
-        t_steps = self._clock()
-
-        def forward() -> torch.Tensor:
-            return fr.render(torch.sigmoid(logit)[:, None])[..., 0]
-
-        # L1 to the local 2D masks; background pixels in a band of refine_ignore_px around each mask
-        # do not count: a mask a pixel too tight (as SAM's and the simulated segmenter's can be) would
-        # otherwise switch off the object's edge Gaussians, while a mask a pixel too wide cannot switch
-        # on the confidently-background Gaussians there (they are frozen), so errors would only erode
-        care = torch.ones_like(target)
-        if cfg.refine_ignore_px > 0:
-            r_px = cfg.refine_ignore_px
-            grown = torch.nn.functional.max_pool2d(target[:, None], 2 * r_px + 1, 1, r_px)[:, 0]
-            care = 1.0 - (grown - target)  # (C, ch, cw): 0 on the band, 1 elsewhere
-        norm = care.sum().clamp_min(1.0)
-        for _ in range(cfg.steps):
-            loss = (care * (forward() - target).abs()).sum() / norm
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            logit.grad.index_fill_(0, frozen_idx, 0.0)
-            opt.step()
-        if timings is not None:  # the optimisation loop alone (the rest of ours_refine is set-up)
-            timings["refine_steps_only"] = self._clock() - t_steps
-        refined = coarse.copy()
-        keep = ~frozen
-        refined[cand[keep].cpu().numpy()] = (
-            (torch.sigmoid(logit[keep]) > cfg.threshold).detach().cpu().numpy()
+        """:func:`realm.agent._refine.refine_mask` on this engine's scene and field."""
+        return refine_mask(
+            self.scene,
+            self.field,
+            coarse,
+            cams,
+            masks,
+            regions,
+            cfg=cfg or self.cfg,
+            backend=self.backend,
+            target_id=target_id,
+            timings=timings,
+            clock=self._clock,
         )
-        return refined
+
+
+def _vote(answers: list[LMSegResult]) -> tuple[Counter[int], dict[int, float]]:
+    """Votes (answers naming each id) and scores (sum of their mask shares) of ``answers``."""
+    votes: Counter[int] = Counter()
+    scores: dict[int, float] = {}
+    for a in answers:
+        if a.target_id is not None:
+            votes[a.target_id] += 1
+            scores[a.target_id] = scores.get(a.target_id, 0.0) + a.score
+    return votes, scores

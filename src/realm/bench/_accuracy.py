@@ -664,9 +664,10 @@ def _run_in_process(
 ) -> None:
     """Prepare every scene of ``cfg`` and run (or reuse from OUT/runs/) each of its runs in this process,
     filling ``tally`` (timings 'scenes' and 'queries')."""
-    from realm.agent._session import open_session, read_ground_truth
+    from realm.agent import Agent, GroundTruthOracle, read_ground_truth
     from realm.eval._runner import evaluate
-    from realm.sim import make_simulated_grounder
+    from realm.models import build_grounder
+    from realm.scene import load_scene
 
     scenes, per_run, reused, timings = tally.scenes, tally.per_run, tally.reused, tally.timings
 
@@ -702,7 +703,7 @@ def _run_in_process(
             i["name"] for i in instances if i["kind"] == "object" and i["id"] not in covered
         )
         record = _field_record(Path(info.scene_dir), cfg)
-        session = None
+        agent = None
         grounders: dict[float, Any] = {}
         for r_i, spec in enumerate(the_plan.runs):
             tag = f"[{name} {r_i + 1}/{len(the_plan.runs)}] {spec.key}"
@@ -716,35 +717,36 @@ def _run_in_process(
                 bar.update(t_q, completed=done)
                 bar.log(f"{tag}: reusing {path} (same fingerprint)")
                 continue
-            if session is None:
-                session = open_session(
-                    info.scene_dir,
+            if agent is None:
+                loaded = load_scene(info.scene_dir)
+                truth = read_ground_truth(Path(info.scene_dir))
+                if loaded.gaussians is None:  # pragma: no cover - realm.sim scenes have their PLY
+                    raise ConfigError(f"{info.scene_dir}: no 3DGS PLY")
+                oracle = GroundTruthOracle(
+                    loaded.gaussians.to(resolve_device(device)), truth.gaussian_ids, backend=backend
+                )
+                agent = Agent(
+                    loaded,
                     info.field_dir,
-                    mllm=f"sim:p={spec.p},seed={cfg.seed}",
-                    sam=f"sim:seed={cfg.seed}",
+                    grounder=f"sim:p={spec.p},seed={cfg.seed}",
+                    segmenter=f"sim:seed={cfg.seed}",
                     cfg=cfg.query,
+                    ground_truth=CachedOracle(oracle, max_views=cfg.oracle_cache_views),
                     device=device,
                     backend=backend,
                 )
-                if session.engine.oracle is None:  # pragma: no cover - the specs above are simulated
-                    raise ConfigError(f"{info.scene_dir}: the accuracy benchmark needs the simulated models")
-                session.engine.oracle = CachedOracle(session.engine.oracle, max_views=cfg.oracle_cache_views)
-                gt_instances, gt_prompts, _ = read_ground_truth(Path(info.scene_dir))
             if spec.p not in grounders:
-                grounders[spec.p] = make_simulated_grounder(
-                    f"sim:p={spec.p},seed={cfg.seed}", instances=gt_instances, prompts=gt_prompts
-                )
+                grounders[spec.p] = build_grounder(f"sim:p={spec.p},seed={cfg.seed}", ground_truth=truth)
             # one engine per scene: candidate views (K-means, renders, id maps) are cached per
             # view-choice configuration and shared by every run and error rate
-            session.engine.cfg = spec.query_config(cfg.query)
-            run_session = dataclasses.replace(session, grounder=grounders[spec.p])
+            run_agent = agent.with_models(grounder=grounders[spec.p])
             base = done
 
             def on_query(k: int, n: int, text: str, base=base, spec=spec, name=name) -> None:
                 bar.update(t_q, completed=base + k, description=f"{name} | {spec.key} | {text[:40]}")
 
             ts = time.perf_counter()
-            ev = evaluate(run_session, ds, kinds=cfg.kinds, on_query=on_query)
+            ev = evaluate(run_agent, ds, kinds=cfg.kinds, on_query=on_query, cfg=spec.query_config(cfg.query))
             res = score_run(
                 ev,
                 wall_s=time.perf_counter() - ts,

@@ -40,7 +40,7 @@ def demo(
     import torch
     from rich.console import Console
 
-    from realm.agent import QueryConfig, open_session
+    from realm.agent import Agent, QueryConfig, read_ground_truth
     from realm.agent._output import write_query_outputs
     from realm.edit import recolour, remove, write_edit
     from realm.field import TrainConfig
@@ -81,10 +81,10 @@ def demo(
     timings["field"] = time.perf_counter() - t0
 
     con.print(f"[3/4] queries with the SIMULATED grounder (p={p}) and segmenter")
-    s = open_session(
+    s = Agent(
         scene_dir,
         out / "field",
-        mllm=f"sim:p={p},seed={seed}",
+        grounder=f"sim:p={p},seed={seed}",
         cfg=QueryConfig(seed=seed),
         device=device,
         backend=backend,
@@ -96,7 +96,7 @@ def demo(
     for k, (obj, kind) in enumerate(picks, start=1):
         q = prompts[obj][kind][0]
         t0 = time.perf_counter()
-        r = s.engine.run(q, s.grounder, s.segmenter)
+        r = s.query(q)
         timings[f"query_{k}"] = time.perf_counter() - t0
         write_query_outputs(
             s.engine,
@@ -108,12 +108,12 @@ def demo(
                 "models": {"grounder": s.grounder.name, "segmenter": s.segmenter.name, "simulated": True},
             },
         )
-        gt = s.engine.oracle.gaussian_ids.cpu().numpy() if s.engine.oracle is not None else None
+        gt = read_ground_truth(scene_dir).gaussian_ids
         inst = next(
             (i for i in json.loads((scene_dir / "instances.json").read_text()) if i["name"] == obj), None
         )
         iou = None
-        if gt is not None and inst is not None:
+        if inst is not None:
             want = gt == inst["id"]
             iou = float((want & r.mask3d).sum() / max(1, (want | r.mask3d).sum()))
         results.append((obj, kind, q, r, iou))

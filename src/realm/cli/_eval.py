@@ -42,27 +42,25 @@ def eval_cmd(
     """
     from rich.console import Console
 
-    from realm.agent._session import open_session
+    from realm.agent import Agent
+    from realm.cli._query import note_simulated
     from realm.eval._datasets import read_dataset
     from realm.eval._runner import evaluate, write_eval
 
     con = Console(stderr=True)
     ds = read_dataset(path, prompts=prompts)
-    s = open_session(
+    s = Agent(
         path,
         field,
-        mllm=mllm,
+        grounder=mllm,
+        segmenter=sam,
         model=model,
-        sam=sam,
         api_key_env=api_key_env,
         cfg=cfg,
         device=device,
         backend=backend,
     )
-    if s.simulated:
-        con.print(
-            f"[yellow]using SIMULATED 2D models (evaluation tools reading ground truth): {s.grounder.name}, {s.segmenter.name}"
-        )
+    note_simulated(con, s)
     kinds = ("explicit", "implicit") if kind == "all" else (kind,)
     with con.status("evaluating") as st:
 

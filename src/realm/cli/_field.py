@@ -33,8 +33,9 @@ def build(
         resume: continue from OUT/checkpoint.pt when present.
     """
     from realm.field._build import build_field
+    from realm.models import is_simulated
 
-    if masks == "sim" or masks.startswith("sim:"):
+    if is_simulated(masks):
         print(
             "note: --masks sim uses SIMULATED masks (an evaluation tool reading ground truth), not a real model"
         )

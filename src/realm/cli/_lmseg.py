@@ -41,19 +41,21 @@ def lmseg(
     import json
 
     import numpy as np
+    from rich.console import Console
 
+    from realm.agent import Agent
     from realm.agent._config import QueryConfig
     from realm.agent._lmseg import lmseg as run_lmseg
     from realm.agent._output import draw_box, overlay, save_png
-    from realm.agent._session import open_session
+    from realm.cli._query import note_simulated
     from realm.errors import ConfigError
 
-    s = open_session(
+    s = Agent(
         path,
         field,
-        mllm=mllm,
+        grounder=mllm,
+        segmenter=sam,
         model=model,
-        sam=sam,
         api_key_env=api_key_env,
         cfg=QueryConfig(render_max_side=max_side),
         device=device,
@@ -68,12 +70,9 @@ def lmseg(
     else:
         raise ConfigError(f"--view {view!r}: not a camera index (0..{len(names) - 1}) or name")
     rv = s.engine.render_views(cams[[i]], [i])
-    sim_view = s.engine._sim_views(rv)[0]
-    if s.simulated:
-        print(
-            f"note: SIMULATED 2D models (evaluation tools reading ground truth): {s.grounder.name}, {s.segmenter.name}"
-        )
-    r = run_lmseg(names[i], rv.images[0], rv.id_maps[0], query, s.grounder, s.segmenter, sim_view=sim_view)
+    context = s.engine.view_contexts(rv)[0]
+    note_simulated(Console(stderr=True), s)
+    r = run_lmseg(names[i], rv.images[0], rv.id_maps[0], query, s.grounder, s.segmenter, context=context)
     print(json.dumps(r.summary(), indent=2))
     pic = rv.images[0]
     if r.mask is not None:

@@ -39,27 +39,24 @@ def query(
     """
     from rich.console import Console
 
+    from realm.agent import Agent
     from realm.agent._output import write_query_outputs
-    from realm.agent._session import open_session
 
     con = Console(stderr=True)
     with con.status("opening scene, field and models") as status:
-        s = open_session(
+        s = Agent(
             path,
             field,
-            mllm=mllm,
+            grounder=mllm,
+            segmenter=sam,
             model=model,
-            sam=sam,
             api_key_env=api_key_env,
             cfg=cfg,
             device=device,
             backend=backend,
         )
-        if s.simulated:
-            con.print(
-                f"[yellow]using SIMULATED 2D models (evaluation tools reading ground truth): {s.grounder.name}, {s.segmenter.name}"
-            )
-        r = s.engine.run(sentence, s.grounder, s.segmenter, on_stage=lambda st: status.update(st))
+        note_simulated(con, s)
+        r = s.query(sentence, on_stage=lambda st: status.update(st))
     write_query_outputs(
         s.engine,
         r,
@@ -80,3 +77,12 @@ def query(
     )
     print(f"wrote {out}")
     return 0
+
+
+def note_simulated(con, agent) -> None:
+    """Say, in yellow on the console ``con``, when the agent's 2D models are SIMULATED."""
+    if agent.simulated:
+        con.print(
+            "[yellow]using SIMULATED 2D models (evaluation tools reading ground truth): "
+            f"{agent.grounder.name}, {agent.segmenter.name}"
+        )

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -13,6 +13,9 @@ import torch
 from realm._util import write_bytes_atomic, write_json_atomic
 from realm.eval._datasets import SegDataset
 from realm.eval._metrics import EvalTable, MetricConfig, ViewScore, aggregate, score_view
+
+if TYPE_CHECKING:
+    from realm.agent import Agent, QueryConfig
 
 
 @dataclass
@@ -91,16 +94,18 @@ def render_mask(engine, mask3d: np.ndarray, cameras) -> list[np.ndarray]:
 
 
 def evaluate(
-    session,
+    agent: Agent,
     dataset: SegDataset,
     *,
     kinds: tuple[str, ...] = ("explicit", "implicit"),
     metric: MetricConfig = MetricConfig(),
     on_query: Callable[[int, int, str], None] | None = None,
+    cfg: QueryConfig | None = None,
 ) -> EvalRun:
-    """Run every query of ``dataset`` (of the given kinds) and score the rendered 3D masks on the
-    test views where its object is annotated."""
-    engine = session.engine
+    """Run every query of ``dataset`` (of the given kinds) with ``agent`` (``cfg``: the queries'
+    configuration, default the agent's) and score the rendered 3D masks on the test views where its
+    object is annotated."""
+    engine = agent.engine
     cams = dataset.load_cameras()
     test_idx = dataset.view_indices(dataset.test_views)
     gts: dict[tuple[str, str], np.ndarray] = {}
@@ -123,7 +128,7 @@ def evaluate(
     for k, (obj, q) in enumerate(pairs):
         if on_query:
             on_query(k, len(pairs), q.text)
-        r = engine.run(q.text, session.grounder, session.segmenter)
+        r = agent.query(q.text, cfg=cfg)
         views = [v for v in dataset.test_views if (v, obj) in gts]
         pos = [dataset.test_views.index(v) for v in views]
         mine, mine_c = [], []

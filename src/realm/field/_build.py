@@ -18,17 +18,25 @@ from realm.field._config import AssociationConfig, TrainConfig
 from realm.field._field import IdentityField, best_match_iou, label_purity
 from realm.field._sources import _read_png_ids, _stem, load_masks
 from realm.field._train import train_field, training_cameras
-from realm.scene import Cameras
+from realm.scene import Cameras, LoadedScene
 
 
 @dataclass(frozen=True)
 class BuildReport:
+    """What :func:`build_field` made."""
+
     field_path: Path
+    """The saved field folder (field.json + tensors.pt)."""
     num_ids: int
+    """Global instance ids of the field."""
     num_views: int
+    """Training views whose masks it learnt from."""
     timings: dict[str, float]
+    """Seconds per step (load, masks, weights, association, train, quality)."""
     quality: dict[str, Any] | None
     """Held-out figures when the scene has ground truth (synthetic scenes), else None."""
+    field: IdentityField | None = None
+    """The field itself (as saved)."""
 
 
 def read_split(root: Path) -> dict[str, list[str]] | None:
@@ -89,7 +97,7 @@ def held_out_quality(
 
 
 def build_field(
-    path: str | Path,
+    path: str | Path | LoadedScene,
     masks: str,
     out: str | Path,
     *,
@@ -103,11 +111,13 @@ def build_field(
 ) -> BuildReport:
     from realm.scene import load_scene
 
+    """Build the identity field of the 3DGS scene ``path`` (a scene path or a loaded scene) from the mask
+    source ``masks`` ('sim[:seed=S]', 'sam:DIR' or a mask folder) and save it to ``out``."""
     t: dict[str, float] = {}
     t0 = time.perf_counter()
-    loaded = load_scene(path)
+    loaded = path if isinstance(path, LoadedScene) else load_scene(path)
     if loaded.gaussians is None:
-        raise ConfigError(f"{path}: no 3DGS PLY found; the identity field needs a trained 3DGS scene")
+        raise ConfigError(f"{loaded.root}: no 3DGS PLY found; the identity field needs a trained 3DGS scene")
     dev = resolve_device(device)
     scene = loaded.gaussians.to(dev)
     root = Path(loaded.root)
@@ -174,7 +184,7 @@ def build_field(
         for k in range(1, num_ids + 1)
     ]
     field.provenance = {
-        "scene": str(Path(path).resolve().name),
+        "scene": str(Path(loaded.root if isinstance(path, LoadedScene) else path).resolve().name),
         "scene_format": loaded.format,
         "scene_sha256": file_sha256(loaded.ply_path) if loaded.ply_path else None,
         "num_gaussians": scene.num_gaussians,
@@ -198,4 +208,4 @@ def build_field(
         log(f"held-out best-match IoU: {quality['best_match_iou_mean']:.3f}")
         if "label_purity" in quality:
             log(f"per-Gaussian label purity: {quality['label_purity']:.3f}")
-    return BuildReport(out, num_ids, len(id_maps), t, quality)
+    return BuildReport(out, num_ids, len(id_maps), t, quality, field)

@@ -51,27 +51,18 @@ def _stem(name: str) -> str:
     return Path(name.replace("\\", "/")).stem
 
 
-def parse_kv(spec: str) -> dict[str, str]:
-    """'a=1,b=x' -> {'a': '1', 'b': 'x'}."""
-    out = {}
-    for part in filter(None, spec.split(",")):
-        if "=" not in part:
-            raise ConfigError(f"bad option {part!r} in {spec!r}: expected key=value")
-        k, v = part.split("=", 1)
-        out[k.strip()] = v.strip()
-    return out
-
-
 def load_masks(
     spec: str, root: Path, cameras: Cameras, *, progress: bool = True, device: str = "auto"
 ) -> MaskSet:
     """Open the mask source ``spec`` for ``cameras`` of the scene at ``root``."""
+    from realm.models._spec import parse_spec, sim_options
+
     names = list(cameras.names)
-    if spec == "sim" or spec.startswith("sim:"):
+    ms = parse_spec(spec)
+    if ms.kind == "sim":
         from realm.sim import SimulatedMaskSource
 
-        opts = parse_kv(spec[4:]) if spec.startswith("sim:") else {}
-        seed = int(opts.get("seed", 0))
+        seed = int(sim_options(ms, {"seed": int}, "mask source").get("seed", 0))
         gt_dir = root / "gt_ids"
         if not gt_dir.is_dir():
             raise ConfigError(
@@ -85,10 +76,10 @@ def load_masks(
             maps[n] = lambda p=p: _read_png_ids(p)
         src = SimulatedMaskSource(maps, seed=seed)
         return MaskSet(list(src), False, src.name)
-    if spec.startswith("sam:"):
+    if ms.kind == "sam":
         from realm.models import SamAutomaticMaskGenerator, SamBoxSegmenter
 
-        model_dir = spec[4:]
+        model_dir = ms.target
         seg = SamBoxSegmenter(model_dir, device=device)
         amg = SamAutomaticMaskGenerator(seg)
         from PIL import Image
@@ -107,8 +98,8 @@ def load_masks(
                 img = np.asarray(im.convert("RGB"))
             masks.append(InstanceMasks(view=names[i], ids=amg.generate_id_map(img), associated=False))
         return MaskSet(masks, False, f"sam:{Path(model_dir).name}")
-    d = Path(spec)
-    if not d.is_dir():
+    d = Path(ms.target)
+    if ms.kind != "path" or not d.is_dir():
         raise ConfigError(f"--masks {spec!r}: expected 'sim', 'sam:MODEL_DIR' or a folder of masks")
     associated = True
     meta = d / "masks.json"

@@ -1,7 +1,11 @@
 """realm.models."""
 
-# MLLM grounding: box frames, prompt, tolerant reply parser, OpenAI-compatible HTTP backend, spec factory.
+# One spec syntax for every model ('sim[:k=v,..]', http(s)://..., 'qwen:DIR', 'sam:DIR' or a folder).
+from realm.models._factory import build_chat_client as build_chat_client
 from realm.models._factory import build_grounder as build_grounder
+from realm.models._factory import build_segmenter as build_segmenter
+
+# MLLM grounding: box frames, prompt, tolerant reply parser, OpenAI-compatible HTTP backend.
 from realm.models._frames import BoxFrame as BoxFrame
 from realm.models._frames import frame_for_model as frame_for_model
 from realm.models._frames import from_model_frame as from_model_frame
@@ -29,6 +33,9 @@ from realm.models._sam_amg import box_nms as box_nms
 from realm.models._sam_amg import masks_to_instance_ids as masks_to_instance_ids
 from realm.models._sam_amg import remove_small_regions as remove_small_regions
 from realm.models._sam_amg import sam_instance_masks as sam_instance_masks
+from realm.models._spec import ModelSpec as ModelSpec
+from realm.models._spec import is_simulated as is_simulated
+from realm.models._spec import parse_spec as parse_spec
 
 # Shared types of every 2D model adapter.
 from realm.models._types import BoxMask as BoxMask
@@ -36,5 +43,6 @@ from realm.models._types import BoxSegmenter as BoxSegmenter
 from realm.models._types import Grounder as Grounder
 from realm.models._types import Grounding as Grounding
 from realm.models._types import InstanceMasks as InstanceMasks
+from realm.models._types import ViewContext as ViewContext
 from realm.models._types import aground_many as aground_many
 from realm.models._types import ground_many as ground_many

@@ -1,81 +1,113 @@
-"""``build_grounder(spec)``: one string picks the grounding backend.
+"""Builders of every 2D model from one spec string (grammar: :mod:`realm.models._spec`).
 
-Spec grammar::
+- :func:`build_grounder`: ``http(s)://HOST[:PORT][/PATH][#MODEL]`` (OpenAIGrounder; the model is MODEL
+  after '#', else ``model=``, else the one model the server lists at GET /models), ``qwen:DIR`` (local
+  Qwen2.5-VL), ``sim[:KEY=VALUE,...]`` (SIMULATED grounder; needs the scene's ground truth).
+- :func:`build_segmenter`: ``sam:DIR`` or a SAM / SAM 2 folder (SamBoxSegmenter), ``sim[:KEY=VALUE,...]``
+  (SIMULATED segmenter).
+- :func:`build_chat_client`: ``http(s)://...[#MODEL]``: the OpenAI-compatible client (the same one that
+  grounds) for text prompts.
 
-    http(s)://HOST[:PORT][/PATH][#MODEL]   OpenAI-compatible chat-completions server (OpenAIGrounder).
-                                           The model is MODEL after '#', else ``model=``, else the one
-                                           model the server lists at GET /models.
-    qwen:DIR                               Local Qwen2.5-VL transformers checkpoint directory
-                                           (realm.models._qwen_local.QwenVLGrounder).
-    sim | sim:KEY=VALUE[,KEY=VALUE...]     Simulated grounder reading synthetic ground truth
-                                           (realm.sim.make_simulated_grounder), e.g. "sim:p=0.3,seed=1";
-                                           needs ``instances=`` and ``prompts=``.
-
-Extra keyword options go to the backend (OpenAIGrounder options, QwenVLGrounder keywords, or
-make_simulated_grounder keywords). Anything else is a :class:`ConfigError` naming the spec.
+Extra keyword options go to the backend. Anything else is a :class:`ConfigError` naming the spec.
 """
 
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import httpx
 
 from realm.errors import ConfigError, ModelError
 from realm.models._frames import BoxFrame, parse_frame
-from realm.models._types import Grounder
+from realm.models._spec import ModelSpec, parse_spec
+from realm.models._types import BoxSegmenter, Grounder
+
+if TYPE_CHECKING:
+    from realm.models._openai import OpenAIGrounder
+    from realm.sim import GroundTruth
 
 DISCOVER_TIMEOUT_S = 10.0
 """Limit of the GET /models request that finds the served model when none is named (seconds)."""
 
 
 def build_grounder(
-    spec: str,
+    spec: str | ModelSpec,
     *,
     model: str | None = None,
     api_key_env: str = "OPENAI_API_KEY",
     frame: BoxFrame | str | None = None,
+    ground_truth: GroundTruth | None = None,
     **options: Any,
 ) -> Grounder:
-    """The grounder ``spec`` names (see the module docstring for the grammar)."""
-    text = str(spec).strip()
-    low = text.lower()
-    if low.startswith(("http://", "https://")):
-        from realm.models._openai import OpenAIGrounder
-
-        url, _, fragment = text.partition("#")
-        name = (
-            fragment.strip()
-            or (model.strip() if model else "")
-            or discover_model(url, api_key_env=api_key_env)
-        )
-        return OpenAIGrounder(url, name, api_key_env=api_key_env, frame=frame, **options)
-    if low.startswith("qwen:"):
-        path = text[len("qwen:") :].strip()
-        if not path:
+    """The grounder ``spec`` names (see the module docstring). ``ground_truth``: the synthetic scene's
+    (instances and prompts), which a simulated grounder is bound to (``instances=`` and ``prompts=``
+    may be given instead); real grounders never see it."""
+    ms = parse_spec(spec)
+    if ms.kind == "http":
+        return _openai_client(ms, model=model, api_key_env=api_key_env, frame=frame, **options)
+    if ms.kind == "qwen":
+        if not ms.target:
             raise ConfigError(
-                f"grounder spec {spec!r}: 'qwen:' needs a model directory, e.g. qwen:/models/Qwen2.5-VL-7B"
+                f"grounder spec {ms.text!r}: 'qwen:' needs a model directory, e.g. qwen:/models/Qwen2.5-VL-7B"
             )
         if frame is not None and parse_frame(frame) is not BoxFrame.QWEN25:
             raise ConfigError(
-                f"grounder spec {spec!r}: a local Qwen2.5-VL answers in the qwen2.5 frame, not {frame!r}"
+                f"grounder spec {ms.text!r}: a local Qwen2.5-VL answers in the qwen2.5 frame, not {frame!r}"
             )
         from realm.models._qwen_local import QwenVLGrounder
 
-        return QwenVLGrounder(path, **options)
-    if low == "sim" or low.startswith("sim:"):
+        return QwenVLGrounder(ms.target, **options)
+    if ms.kind == "sim":
         from realm.sim import make_simulated_grounder
 
+        if ground_truth is not None:
+            options = {"instances": ground_truth.instances, "prompts": ground_truth.prompts, **options}
         try:
-            return make_simulated_grounder(text, **options)
+            return make_simulated_grounder(ms.text, **options)
         except TypeError as e:
             raise ConfigError(
-                f"grounder spec {spec!r}: {e} (a simulated grounder needs instances= and prompts=)"
+                f"grounder spec {ms.text!r}: {e} (a simulated grounder needs a synthetic scene's ground truth)"
             ) from None
     raise ConfigError(
-        f"unknown grounder spec {spec!r}: expected http(s)://HOST[:PORT][/PATH][#MODEL], qwen:DIR or sim[:KEY=VALUE,...]"
+        f"unknown grounder spec {ms.text!r}: expected http(s)://HOST[:PORT][/PATH][#MODEL], qwen:DIR or sim[:KEY=VALUE,...]"
     )
+
+
+def build_segmenter(spec: str | ModelSpec, *, device: str = "cpu", **options: Any) -> BoxSegmenter:
+    """The box segmenter ``spec`` names: ``sam:DIR`` or a SAM / SAM 2 folder, or ``sim[:KEY=VALUE,...]``."""
+    ms = parse_spec(spec)
+    if ms.kind == "sim":
+        from realm.sim import make_simulated_segmenter
+
+        return make_simulated_segmenter(ms.text, **options)
+    if ms.kind in ("sam", "path") and ms.target:
+        from realm.models._sam import SamBoxSegmenter
+
+        return SamBoxSegmenter(ms.target, device=device, **options)
+    raise ConfigError(
+        f"unknown segmenter spec {ms.text!r}: expected sim[:KEY=VALUE,...], sam:DIR or a SAM folder"
+    )
+
+
+def build_chat_client(
+    spec: str | ModelSpec, *, model: str | None = None, api_key_env: str = "OPENAI_API_KEY", **options: Any
+) -> OpenAIGrounder:
+    """The OpenAI-compatible client of ``http(s)://HOST[:PORT][/PATH][#MODEL]`` for text prompts
+    (:meth:`OpenAIGrounder.complete`): the same timeouts, retries, secret handling as grounding."""
+    ms = parse_spec(spec)
+    if ms.kind != "http":
+        raise ConfigError(f"chat client spec {ms.text!r}: expected http(s)://HOST[:PORT][/PATH][#MODEL]")
+    return _openai_client(ms, model=model, api_key_env=api_key_env, **options)
+
+
+def _openai_client(ms: ModelSpec, *, model: str | None, api_key_env: str, **options: Any) -> OpenAIGrounder:
+    from realm.models._openai import OpenAIGrounder
+
+    name = (
+        ms.fragment or (model.strip() if model else "") or discover_model(ms.target, api_key_env=api_key_env)
+    )
+    return OpenAIGrounder(ms.target, name, api_key_env=api_key_env, **options)
 
 
 def discover_model(base_url: str, *, api_key_env: str = "OPENAI_API_KEY") -> str:

@@ -56,7 +56,7 @@ from realm.models._frames import (
 )
 from realm.models._parse import parse_grounding
 from realm.models._prompt import grounding_response_format, grounding_system_prompt, grounding_user_prompt
-from realm.models._types import Grounding
+from realm.models._types import Grounding, ViewContext
 
 log = logging.getLogger("realm.models.openai")
 
@@ -294,8 +294,9 @@ class OpenAIGrounder:
                 f"model {self.model!r} is not served at {where} (it serves: {self._redact(shown)})"
             )
 
-    def ground(self, image: np.ndarray, query: str) -> Grounding:
-        """Box the object ``query`` means in ``image`` ((H, W, 3) uint8 RGB); see the module docstring."""
+    def ground(self, image: np.ndarray, query: str, *, context: ViewContext | None = None) -> Grounding:
+        """Box the object ``query`` means in ``image`` ((H, W, 3) uint8 RGB); see the module docstring.
+        ``context`` (ground truth, for simulated models) is ignored."""
         with self._thread_sem:
             try:
                 asyncio.get_running_loop()
@@ -304,7 +305,9 @@ class OpenAIGrounder:
             with concurrent.futures.ThreadPoolExecutor(1) as pool:  # called from async code: own thread
                 return pool.submit(asyncio.run, self._aground_unlimited(image, query)).result()
 
-    async def aground(self, image: np.ndarray, query: str) -> Grounding:
+    async def aground(
+        self, image: np.ndarray, query: str, *, context: ViewContext | None = None
+    ) -> Grounding:
         """Async :meth:`ground` (at most ``concurrency`` in flight per event loop)."""
         loop = asyncio.get_running_loop()
         with self._lock:
@@ -326,19 +329,59 @@ class OpenAIGrounder:
     # -------------------------------------------------------------------------------------------- core
 
     async def _aground_unlimited(self, image: np.ndarray, query: str) -> Grounding:
-        cfg = self.config
         t0 = time.monotonic()
-        st = _ViewState(start=t0, deadline=t0 + cfg.total_timeout_s)
+        st = _ViewState(start=t0, deadline=t0 + self.config.total_timeout_s)
         req = await asyncio.to_thread(self._prepare, image, query)
+        outcome, with_schema = await self._exchange(req.messages, st, schema=True)
+        if outcome.kind == "ok":
+            return self._answer(req, st, outcome, with_schema)
+        return self._failure(req, st, outcome.message)
+
+    def complete(self, prompt: str, *, max_tokens: int | None = None) -> str:
+        """The reply text to a text-only ``prompt`` (for the edit commands' instruction parsing), with
+        the same timeouts, retries, ``Retry-After`` handling and secret redaction as grounding;
+        :class:`ModelError` (one line) when no usable reply came."""
+        messages = [{"role": "user", "content": prompt}]
+
+        async def run() -> str:
+            t0 = time.monotonic()
+            st = _ViewState(start=t0, deadline=t0 + self.config.total_timeout_s)
+            outcome, _ = await self._exchange(messages, st, schema=False, max_tokens=max_tokens)
+            if outcome.kind != "ok":
+                attempts = f"after {st.attempts} attempt{'s' if st.attempts != 1 else ''}"
+                raise ModelError(f"{self.name} at {self.display_url}: {outcome.message} ({attempts})")
+            return outcome.text
+
+        with self._thread_sem:
+            try:
+                asyncio.get_running_loop()
+            except RuntimeError:
+                return asyncio.run(run())
+            with concurrent.futures.ThreadPoolExecutor(1) as pool:  # called from async code: own thread
+                return pool.submit(asyncio.run, run()).result()
+
+    async def _exchange(
+        self,
+        messages: list[dict[str, Any]],
+        st: _ViewState,
+        *,
+        schema: bool,
+        max_tokens: int | None = None,
+    ) -> tuple[_Outcome, bool]:
+        """The request loop of one answer: attempts, retries with backoff within ``st.deadline``, and
+        (with ``schema``) the JSON-schema fallback. Returns the 'ok' outcome or the last failing one,
+        and whether the schema was sent; raises :class:`ModelError` on a fatal answer."""
+        cfg = self.config
         async with httpx.AsyncClient(
             timeout=self._timeout(cfg.request_timeout_s), verify=self._verify(), trust_env=True
         ) as client:
             while True:
-                with_schema = self._use_schema
-                outcome = await self._attempt(client, req, st, with_schema)
+                with_schema = schema and self._use_schema
+                payload = self._payload(messages, with_schema, max_tokens=max_tokens)
+                outcome = await self._attempt(client, payload, st)
                 st.attempts += 1
                 if outcome.kind == "ok":
-                    return self._answer(req, st, outcome, with_schema)
+                    return outcome, with_schema
                 if outcome.kind == "fatal":
                     raise ModelError(outcome.message)
                 if outcome.kind == "schema" and cfg.use_json_schema == "auto" and not st.schema_dropped:
@@ -348,7 +391,7 @@ class OpenAIGrounder:
                         self._use_schema = False
                     continue
                 if outcome.kind != "retry" or st.retries >= cfg.max_retries:
-                    return self._failure(req, st, outcome.message)
+                    return outcome, with_schema
                 delay = self.backoff_delay(st.retries, outcome.retry_after)
                 left = st.deadline - time.monotonic()
                 if delay >= left:
@@ -357,11 +400,8 @@ class OpenAIGrounder:
                         if outcome.retry_after is not None and outcome.retry_after >= left
                         else "backoff"
                     )
-                    return self._failure(
-                        req,
-                        st,
-                        f"{outcome.message}; {why} wait {delay:.2f} s exceeds the time left ({max(left, 0):.2f} s)",
-                    )
+                    msg = f"{outcome.message}; {why} wait {delay:.2f} s exceeds the time left ({max(left, 0):.2f} s)"
+                    return _Outcome("fail", msg), with_schema
                 st.retries += 1
                 log.debug(
                     "retry %d/%d in %.2f s after: %s", st.retries, cfg.max_retries, delay, outcome.message
@@ -369,14 +409,12 @@ class OpenAIGrounder:
                 await asyncio.sleep(delay)
                 st.waited_s += delay
 
-    async def _attempt(
-        self, client: httpx.AsyncClient, req: _Request, st: _ViewState, with_schema: bool
-    ) -> _Outcome:
+    async def _attempt(self, client: httpx.AsyncClient, payload: dict[str, Any], st: _ViewState) -> _Outcome:
         cfg = self.config
         limit = min(cfg.request_timeout_s, st.deadline - time.monotonic())
         if limit <= 0:
             return _Outcome("fail", f"total time budget of {cfg.total_timeout_s:g} s spent")
-        payload = self._payload(req, with_schema)
+        with_schema = "response_format" in payload
         try:
             async with asyncio.timeout(limit):
                 async with client.stream(
@@ -474,13 +512,15 @@ class OpenAIGrounder:
         ]
         return _Request(messages, orig_wh, input_wh)
 
-    def _payload(self, req: _Request, with_schema: bool) -> dict[str, Any]:
+    def _payload(
+        self, messages: list[dict[str, Any]], with_schema: bool, *, max_tokens: int | None = None
+    ) -> dict[str, Any]:
         cfg = self.config
         payload: dict[str, Any] = {
             "model": self.model,
-            "messages": req.messages,
+            "messages": messages,
             "temperature": cfg.temperature,
-            "max_tokens": cfg.max_tokens,
+            "max_tokens": cfg.max_tokens if max_tokens is None else max_tokens,
             "stream": False,
         }
         if with_schema:

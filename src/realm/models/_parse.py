@@ -480,6 +480,12 @@ def _base_extra(ctx: _Ctx) -> dict[str, Any]:
 # ----------------------------------------------------------------------------------- JSON-ish loading
 
 
+def json_objects(text: str) -> list[dict[str, Any]]:
+    """The JSON-like objects (dicts) in a model reply, in order, read as tolerantly as grounding replies
+    are (code fences, relaxed JSON, Python literals, truncation)."""
+    return [obj for obj, _ in _objects_in(_strip_think(text)) if isinstance(obj, dict)]
+
+
 def _objects_in(text: str) -> Iterator[tuple[Any, str]]:
     """Parsed JSON-like values found in ``text``, in order, with how each was read."""
     whole = _loads(text)

@@ -29,7 +29,7 @@ from realm.models._hf import load_local_model, read_optional_json, require_trans
 from realm.models._parse import parse_grounding
 from realm.models._prompt import grounding_system_prompt, grounding_user_prompt
 from realm.models._resize import check_rgb_image
-from realm.models._types import Grounding
+from realm.models._types import Grounding, ViewContext
 
 QWEN_MODEL_CLASSES: dict[str, tuple[str, BoxFrame]] = {
     "qwen2_5_vl": ("Qwen2_5_VLForConditionalGeneration", BoxFrame.QWEN25),
@@ -278,8 +278,9 @@ class QwenVLGrounder:
         text = self.tokenizer.decode(kept, skip_special_tokens=False, clean_up_tokenization_spaces=False)
         return text.strip(), input_wh, len(new)
 
-    def ground(self, image: np.ndarray, query: str) -> Grounding:
-        """Box ``query`` in ``image`` (H, W, 3) uint8. Never raises for bad model output."""
+    def ground(self, image: np.ndarray, query: str, *, context: ViewContext | None = None) -> Grounding:
+        """Box ``query`` in ``image`` (H, W, 3) uint8. Never raises for bad model output. ``context``
+        (ground truth, for simulated models) is ignored."""
         h, w = check_rgb_image(image)
         t0 = time.perf_counter()
         input_wh = self.patcher.input_wh((w, h))

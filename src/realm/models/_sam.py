@@ -21,7 +21,7 @@ from realm._util import resolve_device
 from realm.errors import ConfigError, ModelError
 from realm.models._hf import load_local_model, read_optional_json, resolve_dtype
 from realm.models._resize import IMAGENET_MEAN, IMAGENET_STD, ResizeLongestSide, check_rgb_image
-from realm.models._types import BoxMask, BoxXYXY
+from realm.models._types import BoxMask, BoxXYXY, ViewContext
 
 SAM_MODEL_CLASSES: dict[str, str] = {"sam": "SamModel", "sam2": "Sam2Model"}
 """config.json ``model_type`` -> transformers class this module can drive."""
@@ -192,8 +192,16 @@ class SamBoxSegmenter:
         return logits, iou
 
     # ------------------------------------------------------------------ public
-    def segment(self, image: np.ndarray, box_xyxy: BoxXYXY, *, image_key: str | None = None) -> BoxMask:
-        """Mask (H, W) bool in original pixels for one XYXY box prompt (pixels of ``image``)."""
+    def segment(
+        self,
+        image: np.ndarray,
+        box_xyxy: BoxXYXY,
+        *,
+        image_key: str | None = None,
+        context: ViewContext | None = None,
+    ) -> BoxMask:
+        """Mask (H, W) bool in original pixels for one XYXY box prompt (pixels of ``image``); ``context``
+        (ground truth, for simulated models) is ignored."""
         return self.segment_boxes(image, [box_xyxy], image_key=image_key)[0]
 
     def segment_boxes(

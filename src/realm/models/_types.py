@@ -49,14 +49,37 @@ class Grounding:
     """Backend-specific details (score, attempts, model name, ...)."""
 
 
+@dataclass(frozen=True, eq=False)
+class ViewContext:
+    """Ground truth of the exact view a model is asked about (a training view or a novel render).
+
+    Only simulated models (evaluation tools, ``realm.sim``) read it; real models accept and ignore it.
+    Compared and hashed by identity (it holds an array).
+    """
+
+    key: str
+    """Unique name of this view/render; seeds the simulated errors (same key -> same errors)."""
+    gt_ids: np.ndarray
+    """(H, W) integer instance ids of the view (0 = empty, 1..K = rows of the instance table)."""
+
+    def __post_init__(self) -> None:
+        from realm.errors import ConfigError
+
+        if not isinstance(self.gt_ids, np.ndarray) or self.gt_ids.ndim != 2:
+            raise ConfigError(f"ViewContext {self.key!r}: gt_ids must be a (H, W) array")
+        if not np.issubdtype(self.gt_ids.dtype, np.integer):
+            raise ConfigError(f"ViewContext {self.key!r}: gt_ids must be integer, got {self.gt_ids.dtype}")
+
+
 @runtime_checkable
 class Grounder(Protocol):
     """Anything that boxes the object a query means in an image."""
 
     name: str
 
-    def ground(self, image: np.ndarray, query: str) -> Grounding:
-        """image: (H, W, 3) uint8 RGB. Never raises for bad model output (returns found=False + error)."""
+    def ground(self, image: np.ndarray, query: str, *, context: ViewContext | None = None) -> Grounding:
+        """image: (H, W, 3) uint8 RGB; ``context``: the view's ground truth (read by simulated models only).
+        Never raises for bad model output (returns found=False + error)."""
         ...
 
 
@@ -103,8 +126,16 @@ class BoxSegmenter(Protocol):
 
     name: str
 
-    def segment(self, image: np.ndarray, box_xyxy: BoxXYXY, *, image_key: str | None = None) -> BoxMask:
-        """image (H, W, 3) uint8; ``image_key`` identifies the image for embedding caching."""
+    def segment(
+        self,
+        image: np.ndarray,
+        box_xyxy: BoxXYXY,
+        *,
+        image_key: str | None = None,
+        context: ViewContext | None = None,
+    ) -> BoxMask:
+        """image (H, W, 3) uint8; ``image_key`` identifies the image for embedding caching; ``context``:
+        the view's ground truth (read by simulated models only)."""
         ...
 
 

@@ -1,7 +1,7 @@
 """Simulated 2D models (grounder, box segmenter) that read the ground truth of synthetic scenes.
 
 These are EVALUATION TOOLS, not models: they look at the ground-truth instance-id map of the exact view
-they are asked about (passed as a :class:`SimView`) and make errors under a documented, seeded error
+they are asked about (passed as ``context=``, a :class:`realm.models.ViewContext`) and make errors under a documented, seeded error
 model (docs/SIMULATED_MODELS.md), so the 3D pipeline can be measured without any weights. Every answer
 is a pure function of ``(seed, view key, query)`` (grounder) or ``(seed, image key, box)`` (segmenter):
 the same inputs give the same answer regardless of call order or threads.
@@ -22,32 +22,18 @@ import numpy as np
 from scipy import ndimage
 
 from realm.errors import ConfigError, ModelError
-from realm.models._types import BoxMask, BoxXYXY, Grounding, box_iou_xyxy
+from realm.models._spec import sim_options
+from realm.models._types import BoxMask, BoxXYXY, Grounding, ViewContext, box_iou_xyxy
 from realm.sim._masks import disc, seeded_rng
 
 NEEDS_GT_ERROR = "simulated model needs ground truth"
-"""``Grounding.error`` of a simulated grounder called without ``view=``."""
+"""``Grounding.error`` of a simulated grounder called without ``context=``."""
 FRAME = "pixels"
 """Box frame of the simulated grounder's raw replies (integer pixels of the view, as sent)."""
 
 
-@dataclass(frozen=True, eq=False)
-class SimView:
-    """Ground truth of the exact view a simulated model is asked about (a training view or a novel render).
-
-    Compared and hashed by identity (it holds an array).
-    """
-
-    key: str
-    """Unique name of this view/render; seeds the simulated errors (same key -> same errors)."""
-    gt_ids: np.ndarray
-    """(H, W) integer instance ids of the view (0 = empty, 1..K = rows of the instance table)."""
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.gt_ids, np.ndarray) or self.gt_ids.ndim != 2:
-            raise ConfigError(f"SimView {self.key!r}: gt_ids must be a (H, W) array")
-        if not np.issubdtype(self.gt_ids.dtype, np.integer):
-            raise ConfigError(f"SimView {self.key!r}: gt_ids must be integer, got {self.gt_ids.dtype}")
+SimView = ViewContext
+"""The ground-truth context simulated models read (:class:`realm.models.ViewContext`)."""
 
 
 def normalize_query(text: str) -> str:
@@ -257,13 +243,17 @@ class SimulatedGrounder:
             extra={"simulated": True, "model": self.name, **extra},
         )
 
-    def ground(self, image: np.ndarray | None, query: str, *, view: SimView | None = None) -> Grounding:
-        """Box the object ``query`` means in ``view`` (image is only checked for size; pixels are unused).
+    def ground(
+        self, image: np.ndarray | None, query: str, *, context: ViewContext | None = None
+    ) -> Grounding:
+        """Box the object ``query`` means in the view ``context`` describes (image is only checked for
+        size; pixels are unused).
 
-        Never raises for model-like failures; raises :class:`ConfigError` if ``image`` and ``view``
+        Never raises for model-like failures; raises :class:`ConfigError` if ``image`` and ``context``
         disagree in size.
         """
         t0 = time.perf_counter()
+        view = context
         if view is None:
             return self._not_found("", NEEDS_GT_ERROR, t0, sim_outcome="no_view")
         gt = view.gt_ids
@@ -371,10 +361,10 @@ class SimulatedGrounder:
         return dataclasses.replace(parsed, raw_text=raw, latency_s=time.perf_counter() - t0, extra=extra)
 
     async def aground(
-        self, image: np.ndarray | None, query: str, *, view: SimView | None = None
+        self, image: np.ndarray | None, query: str, *, context: ViewContext | None = None
     ) -> Grounding:
         """Async :meth:`ground` (computes inline: it is cheap and never waits on I/O)."""
-        return self.ground(image, query, view=view)
+        return self.ground(image, query, context=context)
 
     def __repr__(self) -> str:
         return f"SimulatedGrounder({self.name}, {len(self._inst)} instances, {len(self._query)} prompts)"
@@ -432,7 +422,7 @@ class SimulatedSegmenter:
     The mask is the picked GT instance (see :attr:`SimSegmenterConfig.pick`) restricted to the box,
     possibly leaked into a touching instance, with boundary noise; the score is the IoU of the returned
     mask with the clean one (a perfectly calibrated "predicted IoU"). ``BoxMask`` has no error field, so
-    calling without ``view=`` raises :class:`ModelError`.
+    calling without ``context=`` raises :class:`ModelError`.
     """
 
     def __init__(self, *, seed: int = 0, cfg: SimSegmenterConfig = SimSegmenterConfig()):
@@ -446,12 +436,13 @@ class SimulatedSegmenter:
         box_xyxy: BoxXYXY,
         *,
         image_key: str | None = None,
-        view: SimView | None = None,
+        context: ViewContext | None = None,
     ) -> BoxMask:
-        """(H, W) bool mask for the XYXY pixel box; deterministic in (seed, image_key or view.key, box)."""
+        """(H, W) bool mask for the XYXY pixel box; deterministic in (seed, image_key or context.key, box)."""
         t0 = time.perf_counter()
+        view = context
         if view is None:
-            raise ModelError(f"{self.name}: {NEEDS_GT_ERROR} (pass view=SimView(key, gt_ids))")
+            raise ModelError(f"{self.name}: {NEEDS_GT_ERROR} (pass context=ViewContext(key, gt_ids))")
         gt = view.gt_ids
         _check_image(image, gt, view.key)
         H, W = gt.shape
@@ -528,41 +519,6 @@ class SimulatedSegmenter:
 # -------------------------------------------------------------------------------------------- factories
 
 
-def _parse_spec(spec: str, fields: Mapping[str, type], what: str) -> dict[str, Any]:
-    """'sim' | 'sim:k=v,k=v' -> {k: typed v}; ConfigError naming the bad part."""
-    text = spec.strip()
-    head, _, rest = text.partition(":")
-    if head.strip().lower() != "sim":
-        raise ConfigError(f"{what} spec {spec!r}: must be 'sim' or 'sim:key=value,...'")
-    out: dict[str, Any] = {}
-    if not rest.strip():
-        if _:
-            raise ConfigError(f"{what} spec {spec!r}: nothing after ':' (e.g. 'sim:p=0.3,seed=1')")
-        return out
-    for part in rest.split(","):
-        k, eq, v = (s.strip() for s in part.partition("="))
-        if not eq or not k or not v:
-            raise ConfigError(f"{what} spec {spec!r}: {part.strip()!r} is not key=value")
-        if k not in fields:
-            raise ConfigError(f"{what} spec {spec!r}: unknown key {k!r} (known: {', '.join(sorted(fields))})")
-        if k in out:
-            raise ConfigError(f"{what} spec {spec!r}: key {k!r} given twice")
-        typ = fields[k]
-        try:
-            if typ is int:
-                fv = float(v)
-                if not fv.is_integer():
-                    raise ValueError(v)
-                out[k] = int(fv)
-            elif typ is float:
-                out[k] = float(v)
-            else:
-                out[k] = v
-        except ValueError as e:
-            raise ConfigError(f"{what} spec {spec!r}: {k}={v!r} is not a valid {typ.__name__}") from e
-    return out
-
-
 def _scalar_fields(cls: type) -> dict[str, type]:
     types = {"int": int, "float": float, "str": str}
     out = {}
@@ -588,7 +544,7 @@ def make_simulated_grounder(
     bad specs raise :class:`ConfigError`.
     """
     fields = {"p": float, "seed": int, **_scalar_fields(SimGrounderConfig)}
-    kv = _parse_spec(spec, fields, "grounder")
+    kv = sim_options(spec, fields, "grounder")
     p = kv.pop("p", 0.3)
     seed = kv.pop("seed", 0)
     cfg = dataclasses.replace(cfg, **kv) if kv else cfg
@@ -600,7 +556,7 @@ def make_simulated_segmenter(
 ) -> SimulatedSegmenter:
     """Build a :class:`SimulatedSegmenter` from ``"sim"``, ``"sim:seed=1"``, ``"sim:leak_rate=0.1,pick=majority"``."""
     fields = {"seed": int, **_scalar_fields(SimSegmenterConfig)}
-    kv = _parse_spec(spec, fields, "segmenter")
+    kv = sim_options(spec, fields, "segmenter")
     seed = kv.pop("seed", 0)
     cfg = dataclasses.replace(cfg, **kv) if kv else cfg
     return SimulatedSegmenter(seed=seed, cfg=cfg)

@@ -1,0 +1,160 @@
+"""``realm.Agent``: a scene, its identity field and the 2D models, bound once; ``.query(sentence)``."""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from realm._util import resolve_device
+from realm.agent._config import QueryConfig
+from realm.agent._oracle import GroundTruthOracle, GroundTruthSource
+from realm.agent._query import QueryEngine, QueryResult
+from realm.errors import ConfigError
+from realm.field import IdentityField
+from realm.models._spec import is_simulated
+from realm.models._types import BoxSegmenter, Grounder
+from realm.scene import Cameras, GaussianScene, LoadedScene
+
+if TYPE_CHECKING:
+    from realm.sim import GroundTruth
+
+GROUND_TRUTH_FILES = ("instances.json", "prompts.json", "gaussian_ids.npy", "split.json")
+"""What a synthetic scene folder holds for simulated models (``realm.sim.write_scene``)."""
+
+
+def read_ground_truth(root: str | Path) -> GroundTruth:
+    """The ground truth of the synthetic scene at ``root``; :class:`ConfigError` naming what is absent."""
+    from realm.sim import load_ground_truth
+
+    root = Path(root)
+    missing = [n for n in GROUND_TRUTH_FILES if not (root / n).is_file()]
+    if missing:
+        raise ConfigError(
+            f"simulated models need a synthetic scene's ground truth, and {root} lacks {', '.join(missing)}"
+        )
+    return load_ground_truth(root)
+
+
+class Agent:
+    """The REALM agent on one scene: ``Agent(scene, field, grounder=..., segmenter=...).query(sentence)``.
+
+    Args:
+        scene: a scene path, or what :func:`realm.load_scene` returned (its training cameras are used:
+            ``split.json`` when the folder has one).
+        field: an identity field folder (``realm field build`` / :func:`realm.build_field`) or a loaded
+            :class:`IdentityField`.
+        grounder: a model spec (``'sim[:p=..,seed=..]'``, ``http(s)://HOST[:PORT][/PATH][#MODEL]``,
+            ``'qwen:DIR'``; see :mod:`realm.models._spec`) or a grounder object.
+        segmenter: a spec (``'sim[:..]'``, ``'sam:DIR'`` or a SAM folder) or a segmenter object; None:
+            ``'sim'`` with a simulated grounder (a real grounder needs a real segmenter or 'sim').
+        cfg: the default :class:`QueryConfig` (a query's own ``cfg=`` applies to it alone).
+        ground_truth: the ground-truth id maps simulated models read (evaluation only). None: rendered
+            from the synthetic scene's files when a model is simulated.
+        model, api_key_env: model name and API-key variable of an HTTP grounder.
+        device, backend: torch device and renderer backend.
+
+    SIMULATED models (``'sim'``) are evaluation tools that read ground truth (``realm.sim``); real
+    models never see it.
+    """
+
+    def __init__(
+        self,
+        scene: str | Path | LoadedScene,
+        field: str | Path | IdentityField,
+        *,
+        grounder: str | Grounder = "sim",
+        segmenter: str | BoxSegmenter | None = None,
+        cfg: QueryConfig = QueryConfig(),
+        ground_truth: GroundTruthSource | None = None,
+        model: str | None = None,
+        api_key_env: str = "OPENAI_API_KEY",
+        device: str = "auto",
+        backend: str = "auto",
+    ):
+        from realm.field._build import split_cameras
+        from realm.models._factory import build_grounder, build_segmenter
+
+        loaded = _loaded(scene)
+        if loaded.gaussians is None:
+            raise ConfigError(f"{loaded.root}: no 3DGS PLY found; queries need a trained 3DGS scene")
+        dev = resolve_device(device)
+        gaussians = loaded.gaussians.to(dev)
+        if not isinstance(field, IdentityField):
+            source = field
+            field = IdentityField.load(field, device=dev)
+            field.check_scene(gaussians, source=source)
+        self.root = Path(loaded.root)
+        """The scene folder."""
+        train, self.test_cameras = split_cameras(loaded.cameras, self.root)
+        if segmenter is None:
+            if not is_simulated(grounder):
+                raise ConfigError(
+                    "a real grounder needs a segmenter: pass --sam MODEL_DIR (a SAM or SAM2 folder)"
+                )
+            segmenter = "sim"
+        self.simulated = is_simulated(grounder) or is_simulated(segmenter)
+        """True when a 2D model is SIMULATED (an evaluation tool reading ground truth)."""
+        truth = None
+        if self.simulated and (
+            (isinstance(grounder, str) and is_simulated(grounder)) or ground_truth is None
+        ):
+            truth = read_ground_truth(self.root)
+            if ground_truth is None:
+                ground_truth = GroundTruthOracle(gaussians, truth.gaussian_ids, backend=backend)
+        self.grounder: Grounder = (
+            build_grounder(grounder, model=model, api_key_env=api_key_env, ground_truth=truth)
+            if isinstance(grounder, str)
+            else grounder
+        )
+        self.segmenter: BoxSegmenter = (
+            build_segmenter(segmenter, device=str(dev)) if isinstance(segmenter, str) else segmenter
+        )
+        self.engine = QueryEngine(
+            gaussians, field, train, cfg=cfg, backend=backend, ground_truth=ground_truth
+        )
+        """The query engine (caches the candidate views of every configuration asked)."""
+
+    @property
+    def scene(self) -> GaussianScene:
+        """The 3DGS scene (on the agent's device)."""
+        return self.engine.scene
+
+    @property
+    def cameras(self) -> Cameras:
+        """The training cameras the agent renders and picks views from."""
+        return self.engine.cameras
+
+    @property
+    def field(self) -> IdentityField:
+        """The identity field."""
+        return self.engine.field
+
+    def query(
+        self,
+        sentence: str,
+        *,
+        cfg: QueryConfig | None = None,
+        on_stage: Callable[[str], None] | None = None,
+    ) -> QueryResult:
+        """Ground ``sentence`` in the scene; ``cfg`` (default: the agent's) applies to this query only."""
+        return self.engine.run(sentence, self.grounder, self.segmenter, cfg=cfg, on_stage=on_stage)
+
+    def with_models(
+        self, *, grounder: Grounder | None = None, segmenter: BoxSegmenter | None = None
+    ) -> Agent:
+        """A copy that asks other model objects and shares this agent's engine (and its caches)."""
+        other = copy.copy(self)
+        other.grounder = grounder or self.grounder
+        other.segmenter = segmenter or self.segmenter
+        other.simulated = is_simulated(other.grounder) or is_simulated(other.segmenter)
+        return other
+
+
+def _loaded(scene: str | Path | LoadedScene) -> LoadedScene:
+    if isinstance(scene, LoadedScene):
+        return scene
+    from realm.scene import load_scene
+
+    return load_scene(scene)

@@ -1,0 +1,116 @@
+"""One spec syntax for every 2D model: grounders, segmenters, mask sources and the chat client.
+
+Grammar (the part before the first ``:`` or ``://`` is matched case-insensitively; the rest is kept
+exactly as written, so paths, model names and option values keep their case)::
+
+    sim | sim:KEY=VALUE[,KEY=VALUE...]      SIMULATED model reading a synthetic scene's ground truth
+                                            (an evaluation tool, ``realm.sim``), e.g. "sim:p=0.3,seed=1"
+    http(s)://HOST[:PORT][/PATH][#MODEL]    OpenAI-compatible chat-completions server
+    qwen:DIR                                local Qwen2.5-VL transformers checkpoint
+    sam:DIR                                 local SAM / SAM 2 transformers checkpoint
+    builtin                                 the rule-based text parser of the edit commands (no model)
+    DIR                                     anything else: a folder (a SAM checkpoint for segmenters,
+                                            a mask folder for mask sources)
+
+:func:`parse_spec` is the only parser; the builders (``realm.models.build_grounder``,
+``build_segmenter``, ``build_chat_client``, ``realm.field``'s mask sources) dispatch on its ``kind``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from realm.errors import ConfigError
+
+SpecKind = Literal["sim", "http", "qwen", "sam", "builtin", "path"]
+
+_PREFIXES: tuple[tuple[str, SpecKind], ...] = (("qwen:", "qwen"), ("sam:", "sam"), ("sim:", "sim"))
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """A parsed model spec."""
+
+    kind: SpecKind
+    """Which family of model the spec names (see the module docstring)."""
+    target: str
+    """What follows the prefix: the URL (scheme included, '#MODEL' removed), the directory, or the
+    simulated model's 'KEY=VALUE,...' options ('' when none)."""
+    fragment: str = ""
+    """The model name after '#' in an http(s) spec ('' when none)."""
+    text: str = ""
+    """The spec as given (stripped)."""
+
+    @property
+    def simulated(self) -> bool:
+        """True for 'sim' specs (evaluation tools reading ground truth)."""
+        return self.kind == "sim"
+
+
+def parse_spec(spec: str | ModelSpec) -> ModelSpec:
+    """Parse ``spec`` (see the module docstring); the builders reject kinds they cannot build."""
+    if isinstance(spec, ModelSpec):
+        return spec
+    text = str(spec).strip()
+    low = text.lower()
+    if low.startswith(("http://", "https://")):
+        url, _, fragment = text.partition("#")
+        return ModelSpec("http", url, fragment.strip(), text)
+    if low == "sim":
+        return ModelSpec("sim", "", "", text)
+    if low == "builtin":
+        return ModelSpec("builtin", "", "", text)
+    for prefix, kind in _PREFIXES:
+        if low.startswith(prefix):
+            return ModelSpec(kind, text[len(prefix) :].strip(), "", text)
+    return ModelSpec("path", text, "", text)
+
+
+def is_simulated(spec_or_model: Any) -> bool:
+    """True when ``spec_or_model`` (a spec string, a :class:`ModelSpec`, or a model object) is a
+    SIMULATED model: an evaluation tool of ``realm.sim`` that reads ground truth."""
+    if isinstance(spec_or_model, str | ModelSpec):
+        return parse_spec(spec_or_model).simulated
+    from realm.sim import SimulatedGrounder, SimulatedSegmenter
+
+    return isinstance(spec_or_model, SimulatedGrounder | SimulatedSegmenter)
+
+
+def sim_options(spec: str | ModelSpec, fields: dict[str, type], what: str) -> dict[str, Any]:
+    """The typed ``KEY=VALUE`` options of a 'sim' spec (``fields``: allowed key -> int, float or str);
+    :class:`ConfigError` naming the bad part."""
+    ms = parse_spec(spec)
+    if ms.kind != "sim":
+        raise ConfigError(f"{what} spec {ms.text!r}: must be 'sim' or 'sim:key=value,...'")
+    out: dict[str, Any] = {}
+    if not ms.target:
+        if ":" in ms.text:
+            raise ConfigError(f"{what} spec {ms.text!r}: nothing after ':' (e.g. 'sim:p=0.3,seed=1')")
+        return out
+    for part in ms.target.split(","):
+        k, eq, v = (s.strip() for s in part.partition("="))
+        if not eq or not k or not v:
+            raise ConfigError(f"{what} spec {ms.text!r}: {part.strip()!r} is not key=value")
+        if k not in fields:
+            raise ConfigError(
+                f"{what} spec {ms.text!r}: unknown key {k!r} (known: {', '.join(sorted(fields))})"
+            )
+        if k in out:
+            raise ConfigError(f"{what} spec {ms.text!r}: key {k!r} given twice")
+        out[k] = _typed(ms.text, what, k, v, fields[k])
+    return out
+
+
+def _typed(spec: str, what: str, key: str, value: str, typ: type) -> Any:
+    try:
+        if typ is int:
+            fv = float(value)
+            if not fv.is_integer():
+                raise ValueError(value)
+            return int(fv)
+        if typ is float:
+            return float(value)
+        return value
+    except ValueError as e:
+        raise ConfigError(f"{what} spec {spec!r}: {key}={value!r} is not a valid {typ.__name__}") from e
