@@ -37,7 +37,7 @@ def test_sim_specs_go_to_the_simulation_factory():
     g = build_grounder("sim:p=0.25,seed=3", instances=instances, prompts=prompts)
     assert isinstance(g, sim.SimulatedGrounder) and g.p == 0.25 and g.seed == 3
     assert isinstance(build_grounder("sim", instances=instances, prompts=prompts), sim.SimulatedGrounder)
-    with pytest.raises(ConfigError, match="needs instances= and prompts="):
+    with pytest.raises(ConfigError, match="needs a synthetic scene's ground truth"):
         build_grounder("sim:p=0.3")
     with pytest.raises(ConfigError, match="bogus"):
         build_grounder("sim:bogus=1", instances=instances, prompts=prompts)
@@ -47,3 +47,21 @@ def test_sim_specs_go_to_the_simulation_factory():
 def test_unknown_specs_name_the_spec(spec):
     with pytest.raises(ConfigError, match=f"unknown grounder spec {spec!r}"):
         build_grounder(spec)
+
+
+def test_one_spec_parser_for_every_model():
+    from realm.models import build_chat_client, build_segmenter, is_simulated, parse_spec
+
+    assert parse_spec("SIM:p=0.3,seed=1").kind == "sim" and parse_spec("SIM:p=0.3,seed=1").target == "p=0.3,seed=1"
+    assert parse_spec("HTTP://Host:8000/v1#Qwen/Model").fragment == "Qwen/Model"
+    assert parse_spec("Sam:/Models/SAM").target == "/Models/SAM"  # the prefix folds case, the rest not
+    assert parse_spec("/models/sam-vit-b").kind == "path" and parse_spec("builtin").kind == "builtin"
+    assert is_simulated("sim") and is_simulated("Sim:seed=2") and not is_simulated("simulated")
+    assert not is_simulated("http://127.0.0.1:1/v1")
+    seg = build_segmenter("sim:seed=4,leak_rate=0")
+    assert is_simulated(seg) and seg.seed == 4 and seg.cfg.leak_rate == 0
+    with pytest.raises(ConfigError, match="unknown segmenter spec"):
+        build_segmenter("http://127.0.0.1:1/v1")
+    with pytest.raises(ConfigError, match="chat client spec"):
+        build_chat_client("sim")
+    assert build_chat_client("http://127.0.0.1:9/v1#tiny").model == "tiny"

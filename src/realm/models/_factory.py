@@ -63,12 +63,12 @@ def build_grounder(
 
         if ground_truth is not None:
             options = {"instances": ground_truth.instances, "prompts": ground_truth.prompts, **options}
-        try:
-            return make_simulated_grounder(ms.text, **options)
-        except TypeError as e:
+        if "instances" not in options or "prompts" not in options:
             raise ConfigError(
-                f"grounder spec {ms.text!r}: {e} (a simulated grounder needs a synthetic scene's ground truth)"
-            ) from None
+                f"grounder spec {ms.text!r}: a simulated grounder needs a synthetic scene's ground truth "
+                "(ground_truth=, or instances= and prompts=)"
+            )
+        return make_simulated_grounder(ms.text, **options)
     raise ConfigError(
         f"unknown grounder spec {ms.text!r}: expected http(s)://HOST[:PORT][/PATH][#MODEL], qwen:DIR or sim[:KEY=VALUE,...]"
     )
