@@ -125,7 +125,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Run the benchmark; returns the report (also printed by :func:`main`)."""
-    from realm._util import resize_nearest
+    from realm._io import resize_nearest
     from realm.field import (
         AssociationConfig,
         TrainConfig,
@@ -163,7 +163,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     with clock("masks (simulated)"):
         masks = [
-            resize_nearest(_masks(g, args, big.train.names[i]), int(small.width[i]), int(small.height[i]))
+            resize_nearest(
+                _masks(g, args, big.train.names[i]), height=int(small.height[i]), width=int(small.width[i])
+            )
             for i, g in enumerate(gt_train)
         ]
     # as build_field does: on the CPU (TrainConfig.renderer 'auto') the views' sparse blend weights are
@@ -195,7 +197,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         quality = _quality(field, big, gt_test, batch=args.gt_batch, backend=args.backend)
     # diagnostics, not timed: the associated training masks against GT, and (--reference) a field
     # trained on the GT ids themselves (perfect masks and association: what training alone can reach)
-    gt_small = [resize_nearest(g, int(small.width[i]), int(small.height[i])) for i, g in enumerate(gt_train)]
+    gt_small = [
+        resize_nearest(g, height=int(small.height[i]), width=int(small.width[i]))
+        for i, g in enumerate(gt_train)
+    ]
     assoc_iou = best_match_iou(assoc.id_maps, gt_small)
     quality["association_iou_mean_train_views"] = (
         float(np.mean(list(assoc_iou.values()))) if assoc_iou else 0.0

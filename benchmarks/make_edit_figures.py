@@ -18,6 +18,7 @@ import numpy as np
 import torch
 import tyro
 
+from realm._io import png_bytes
 from realm._util import write_bytes_atomic, write_json_atomic
 from realm.edit import (
     BuiltinRecolourParser,
@@ -31,7 +32,7 @@ from realm.edit import (
     replace,
 )
 from realm.edit._optimize import views_covering
-from realm.edit._write import before_after_grid, png_bytes
+from realm.edit._write import before_after_grid
 from realm.sim import SynthConfig, generate_scene
 
 
@@ -110,7 +111,7 @@ def main(args: Args) -> int:
         views = views.resized_to(args.width, round(h0 * args.width / w0))
         grid = before_after_grid(scene, result.scene, views)
         path = args.out / f"{name}.png"
-        data = png_bytes(grid)
+        data = png_bytes(grid, optimize=True)
         write_bytes_atomic(path, data)
         rec = dict(result.record)
         rec.pop("inputs", None)

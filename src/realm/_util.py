@@ -87,12 +87,3 @@ def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
         while b := f.read(chunk):
             h.update(b)
     return h.hexdigest()
-
-
-def resize_nearest(a: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Nearest-neighbour resize of a (H, W, ...) array to (height, width, ...), pixel centres aligned."""
-    if a.shape[:2] == (height, width):
-        return a
-    ys = np.minimum((np.arange(height) + 0.5) * a.shape[0] / height, a.shape[0] - 1).astype(np.int64)
-    xs = np.minimum((np.arange(width) + 0.5) * a.shape[1] / width, a.shape[1] - 1).astype(np.int64)
-    return a[ys][:, xs]

@@ -172,36 +172,36 @@ def test_optimize_style_fits_only_the_target_sh(scene, target_mask, cameras):
     assert err_before > 0.5 and err_after < 0.15 * err_before, (err_before, err_after)
 
 
-def test_openai_chat_ask_and_parser_factory(monkeypatch):
-    import httpx
+def test_mllm_recolour_parser_uses_the_models_client(fake_openai, monkeypatch):
+    """The edit commands' text parsing goes through realm.models' OpenAI-compatible client (a local
+    fake server here): the model named after '#', the key from the environment, the tolerant reader."""
+    from realm.edit import make_recolour_parser
 
-    from realm.edit import OpenAIChatAsk, make_recolour_parser
-
-    seen = {}
-
-    def handler(request: httpx.Request) -> httpx.Response:
-        seen["url"] = str(request.url)
-        seen["auth"] = request.headers.get("authorization")
-        body = json.loads(request.content)
-        seen["model"] = body["model"]
-        assert "make it teal-ish" in body["messages"][0]["content"]
-        reply = '{"rgb": [0, 128, 128], "finish": "matte", "lightness": 0}'
-        return httpx.Response(200, json={"choices": [{"message": {"content": reply}}]})
-
-    monkeypatch.setenv("REALM_TEST_KEY", "sekret")
-    ask = OpenAIChatAsk(
-        "http://llm.local:8000#tiny", api_key_env="REALM_TEST_KEY", transport=httpx.MockTransport(handler)
+    replies = iter(
+        [
+            '{"rgb": [0, 128, 128], "finish": "matte", "lightness": 0}',
+            "Sure! ```json\n{'rgb': [255, 215, 0], 'finish': 'metallic',}\n``` hope that helps",
+            "I cannot do colours.",
+        ]
     )
-    spec = MLLMRecolourParser(ask).parse("make it teal-ish")
+    server = fake_openai(lambda body: next(replies), model="tiny")
+    monkeypatch.setenv("REALM_TEST_KEY", "sekret")
+    parser = make_recolour_parser(server.url + "#tiny", api_key_env="REALM_TEST_KEY")
+    spec = parser.parse("make it teal-ish")
     assert (
         spec.source == "mllm" and spec.finish == "matte" and np.allclose(spec.rgb, (0, 128 / 255, 128 / 255))
     )
-    assert seen == {
-        "url": "http://llm.local:8000/v1/chat/completions",
-        "auth": "Bearer sekret",
-        "model": "tiny",
-    }
+    req = server.requests[0]
+    assert req["path"] == "/v1/chat/completions" and req["auth"] == "Bearer sekret"
+    assert req["json"]["model"] == "tiny" and "make it teal-ish" in req["json"]["messages"][0]["content"]
+    gold = parser.parse("make it gold")  # Python-literal JSON in a code fence, a trailing comma
+    assert (
+        gold.source == "mllm" and gold.finish == "metallic" and np.allclose(gold.rgb, (1.0, 215 / 255, 0.0))
+    )
+    fallback = parser.parse("paint it matte blue")  # no JSON: the builtin rules answer
+    assert fallback.source.startswith("mllm->") and parser.last_error is not None
     assert isinstance(make_recolour_parser(None), BuiltinRecolourParser)
     assert isinstance(make_recolour_parser("sim"), BuiltinRecolourParser)
+    assert isinstance(make_recolour_parser("BUILTIN"), BuiltinRecolourParser)
     with pytest.raises(ConfigError):
         make_recolour_parser("ftp://nope")

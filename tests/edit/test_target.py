@@ -73,18 +73,23 @@ def test_instance_mask(scene):
 
 def test_resolve_target_query_mode_calls_the_agent(scene, monkeypatch):
     import realm.agent
+    from realm.agent import QueryResult
 
     calls = {}
     n = len(scene)
+    picked = {"mask": np.arange(n) < 7}
 
-    class Result:
-        mask3d = np.arange(n) < 7
+    class FakeAgent:
+        def __init__(self, scene_path, field, **kw):
+            calls.update(scene_path=scene_path, field=field, **kw)
 
-    def fake_run_query(scene_path, query, *, field, **kw):
-        calls.update(scene_path=scene_path, query=query, field=field, **kw)
-        return Result()
+        def query(self, sentence):
+            calls["query"] = sentence
+            return QueryResult(
+                query=sentence, found=True, target_id=1, mask3d=picked["mask"], coarse_mask3d=picked["mask"]
+            )
 
-    monkeypatch.setattr(realm.agent, "run_query", fake_run_query)
+    monkeypatch.setattr(realm.agent, "Agent", FakeAgent)
     t = resolve_target("scene_dir", query="the red box", field="f.npz", mllm="sim", scene=scene)
     assert t.count == 7 and t.source == {
         "kind": "query",
@@ -92,7 +97,17 @@ def test_resolve_target_query_mode_calls_the_agent(scene, monkeypatch):
         "field": "f.npz",
         "mllm": "sim",
     }
-    assert calls == {"scene_path": "scene_dir", "query": "the red box", "field": "f.npz", "mllm": "sim"}
-    monkeypatch.setattr(realm.agent, "run_query", lambda *a, **k: {"mask3d": np.zeros(n, bool)})
+    assert calls == {
+        "scene_path": "scene_dir",
+        "query": "the red box",
+        "field": "f.npz",
+        "grounder": "sim",
+        "segmenter": None,
+    }
+    t = resolve_target(
+        "scene_dir", query="the red box", field="f.npz", mllm="http://h/v1", sam="sim", scene=scene
+    )
+    assert calls["grounder"] == "http://h/v1" and calls["segmenter"] == "sim" and t.source["sam"] == "sim"
+    picked["mask"] = np.zeros(n, bool)
     with pytest.raises(ConfigError, match="not found"):
         resolve_target("scene_dir", query="the unicorn", field="f.npz", scene=scene)

@@ -21,7 +21,7 @@ from realm.eval import (
     mask_iou,
     mask_to_boundary,
     read_mask,
-    resize_nearest,
+    resize_mask,
     score_view,
     score_views,
     write_mask,
@@ -102,14 +102,14 @@ def test_resize_is_pil_nearest_pixel_centres():
         #.
         ..
     """)
-    np.testing.assert_array_equal(resize_nearest(small, 4, 4), pic("##..\n##..\n....\n...."))
+    np.testing.assert_array_equal(resize_mask(small, height=4, width=4), pic("##..\n##..\n....\n...."))
     # 4x4 -> 2x2 samples the source pixel centres 1 and 3 (x_src = floor((x + 0.5) * 2)), not 0 and 2.
     at11 = np.zeros((4, 4), bool)
     at11[1, 1] = True
     at00 = np.zeros((4, 4), bool)
     at00[0, 0] = True
-    np.testing.assert_array_equal(resize_nearest(at11, 2, 2), small)
-    assert not resize_nearest(at00, 2, 2).any()
+    np.testing.assert_array_equal(resize_mask(at11, height=2, width=2), small)
+    assert not resize_mask(at00, height=2, width=2).any()
     # Different sizes: the prediction is brought to the ground truth's size.
     assert mask_iou(at11, small) == 1.0
     assert mask_iou(at00, small) == 0.0

@@ -52,7 +52,10 @@ def test_unknown_specs_name_the_spec(spec):
 def test_one_spec_parser_for_every_model():
     from realm.models import build_chat_client, build_segmenter, is_simulated, parse_spec
 
-    assert parse_spec("SIM:p=0.3,seed=1").kind == "sim" and parse_spec("SIM:p=0.3,seed=1").target == "p=0.3,seed=1"
+    assert (
+        parse_spec("SIM:p=0.3,seed=1").kind == "sim"
+        and parse_spec("SIM:p=0.3,seed=1").target == "p=0.3,seed=1"
+    )
     assert parse_spec("HTTP://Host:8000/v1#Qwen/Model").fragment == "Qwen/Model"
     assert parse_spec("Sam:/Models/SAM").target == "/Models/SAM"  # the prefix folds case, the rest not
     assert parse_spec("/models/sam-vit-b").kind == "path" and parse_spec("builtin").kind == "builtin"

@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from realm._util import atomic_path, save_npy_atomic, write_json_atomic
+from realm._io import write_png
+from realm._util import save_npy_atomic, write_json_atomic
 from realm.agent._query import QueryEngine, QueryResult
 
 OVERLAY_COLOR = np.array([255, 40, 40], np.float32)
@@ -22,13 +23,6 @@ def overlay(image: np.ndarray, mask: np.ndarray, *, strength: float = 0.55) -> n
     edge = mask & ~ndimage.binary_erosion(mask, iterations=1)
     out[edge] = (255, 255, 0)
     return out.clip(0, 255).astype(np.uint8)
-
-
-def save_png(path: Path, image: np.ndarray) -> None:
-    from PIL import Image
-
-    with atomic_path(path, suffix=".png") as tmp:
-        Image.fromarray(image).save(tmp, format="PNG")
 
 
 @torch.no_grad()
@@ -68,7 +62,7 @@ def write_query_outputs(
         pics = result_overlays(engine, result)
         if pics:
             grid = np.concatenate([p for _, p in pics], axis=1)
-            save_png(out / "overlays.png", grid)
+            write_png(out / "overlays.png", grid)
             files["overlays"] = "overlays.png"
     doc = result.to_json()
     doc["files"] = files

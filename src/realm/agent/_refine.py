@@ -8,10 +8,10 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from realm._util import resize_nearest
+from realm._io import resize_nearest
 from realm.agent._config import QueryConfig
 from realm.field import IdentityField
-from realm.field._association import project_points
+from realm.render import project_means
 from realm.scene import Cameras, GaussianScene
 
 
@@ -41,47 +41,24 @@ def refine_mask(
     # rescale to the refinement resolution
     s = min(1.0, cfg.refine_max_side / float(max(int(cams.width.max()), int(cams.height.max()))))
     small = cams.scaled(s) if s < 1.0 else cams
-    tm = [resize_nearest(m, int(small.width[i]), int(small.height[i])) for i, m in enumerate(masks)]
-    tr = [resize_nearest(r, int(small.width[i]), int(small.height[i])) for i, r in enumerate(regions)]
-    # common crop window around (mask | coarse region) of every view
-    boxes = []
-    for m, r in zip(tm, tr, strict=True):
-        ys, xs = np.nonzero(m | r)
-        if len(xs) == 0:
-            boxes.append(None)
-            continue
-        boxes.append((xs.min(), ys.min(), xs.max() + 1, ys.max() + 1))
-    valid = [i for i, b in enumerate(boxes) if b is not None]
-    if not valid:
-        return coarse.copy()
+    tm = [
+        resize_nearest(m, height=int(small.height[i]), width=int(small.width[i])) for i, m in enumerate(masks)
+    ]
+    tr = [
+        resize_nearest(r, height=int(small.height[i]), width=int(small.width[i]))
+        for i, r in enumerate(regions)
+    ]
     mg = cfg.candidate_margin_px
-    cw = min(int(small.width.min()), max(boxes[i][2] - boxes[i][0] for i in valid) + 2 * mg)
-    ch = min(int(small.height.min()), max(boxes[i][3] - boxes[i][1] for i in valid) + 2 * mg)
-    crops, targets = [], []
-    for i in valid:
-        x0, y0, x1, y1 = boxes[i]
-        w, h = int(small.width[i]), int(small.height[i])
-        ox = int(np.clip((x0 + x1) // 2 - cw // 2, 0, w - cw))
-        oy = int(np.clip((y0 + y1) // 2 - ch // 2, 0, h - ch))
-        c = small[i]
-        crops.append(
-            Cameras(
-                world_to_cam=c.world_to_cam,
-                fx=c.fx,
-                fy=c.fy,
-                cx=c.cx - ox,
-                cy=c.cy - oy,
-                width=np.array([cw]),
-                height=np.array([ch]),
-                names=c.names,
-            )
-        )
-        targets.append(tm[i][oy : oy + ch, ox : ox + cw])
-    crop_cams = Cameras.concat(crops)
+    window = _crop_windows(small, tm, tr, margin=mg)
+    if window is None:
+        return coarse.copy()
+    crop_cams, targets = window
+    ch, cw = targets[0].shape
     target = torch.as_tensor(np.stack(targets).astype(np.float32), device=dev)  # (C, ch, cw)
 
     # Gaussians that can matter: centre projects into a window (with margin)
-    uv, z = project_points(scene.means.detach(), crop_cams)
+    with torch.no_grad():
+        uv, z = project_means(scene, crop_cams)
     inside = (
         (uv[..., 0] >= -mg) & (uv[..., 0] < cw + mg) & (uv[..., 1] >= -mg) & (uv[..., 1] < ch + mg) & (z > 0)
     ).any(0)
@@ -132,3 +109,47 @@ def refine_mask(
     keep = ~frozen
     refined[cand[keep].cpu().numpy()] = (torch.sigmoid(logit[keep]) > cfg.threshold).detach().cpu().numpy()
     return refined
+
+
+def _crop_windows(
+    small: Cameras, masks: list[np.ndarray], regions: list[np.ndarray], *, margin: int
+) -> tuple[Cameras, list[np.ndarray]] | None:
+    """One common window size around (mask | coarse region) of every view (plus ``margin`` pixels),
+    centred on each view's box: the cropped cameras and mask crops of the views that show anything
+    (None when none does)."""
+    tm, tr = masks, regions
+    # common crop window around (mask | coarse region) of every view
+    boxes = []
+    for m, r in zip(tm, tr, strict=True):
+        ys, xs = np.nonzero(m | r)
+        if len(xs) == 0:
+            boxes.append(None)
+            continue
+        boxes.append((xs.min(), ys.min(), xs.max() + 1, ys.max() + 1))
+    valid = [i for i, b in enumerate(boxes) if b is not None]
+    if not valid:
+        return None
+    mg = margin
+    cw = min(int(small.width.min()), max(boxes[i][2] - boxes[i][0] for i in valid) + 2 * mg)
+    ch = min(int(small.height.min()), max(boxes[i][3] - boxes[i][1] for i in valid) + 2 * mg)
+    crops, targets = [], []
+    for i in valid:
+        x0, y0, x1, y1 = boxes[i]
+        w, h = int(small.width[i]), int(small.height[i])
+        ox = int(np.clip((x0 + x1) // 2 - cw // 2, 0, w - cw))
+        oy = int(np.clip((y0 + y1) // 2 - ch // 2, 0, h - ch))
+        c = small[i]
+        crops.append(
+            Cameras(
+                world_to_cam=c.world_to_cam,
+                fx=c.fx,
+                fy=c.fy,
+                cx=c.cx - ox,
+                cy=c.cy - oy,
+                width=np.array([cw]),
+                height=np.array([ch]),
+                names=c.names,
+            )
+        )
+        targets.append(tm[i][oy : oy + ch, ox : ox + cw])
+    return Cameras.concat(crops), targets

@@ -29,6 +29,9 @@ class TargetArgs:
     mllm: str | None = None
     """Grounder spec for the query (sim, http(s)://HOST[:PORT][/PATH][#MODEL], qwen:DIR); for style also
     parses the instruction when it is an http(s) server."""
+    sam: str | None = None
+    """Segmenter spec for the query: 'sim' (simulated, synthetic scenes only), 'sam:DIR' or a SAM / SAM 2
+    folder (default: 'sim' with a simulated grounder)."""
 
 
 @dataclass(frozen=True)
@@ -62,7 +65,14 @@ def _run(path: Path, target: TargetArgs, out_args: OutputArgs, out: Path, edit_f
 
     scene, cameras, inputs = _load(path, out_args.device)
     tgt = resolve_target(
-        path, mask=target.mask, query=target.query, field=target.field, mllm=target.mllm, scene=scene
+        path,
+        mask=target.mask,
+        query=target.query,
+        field=target.field,
+        mllm=target.mllm,
+        sam=target.sam,
+        scene=scene,
+        query_options={"device": out_args.device, "backend": out_args.backend},
     )
     result = edit_fn(scene, tgt.mask.to(scene.device), cameras)
     result.record["inputs"].update(inputs)

@@ -40,13 +40,13 @@ def lmseg(
     """
     import json
 
-    import numpy as np
     from rich.console import Console
 
+    from realm._io import write_png
     from realm.agent import Agent
     from realm.agent._config import QueryConfig
     from realm.agent._lmseg import lmseg as run_lmseg
-    from realm.agent._output import draw_box, overlay, save_png
+    from realm.agent._output import draw_box, overlay
     from realm.cli._query import note_simulated
     from realm.errors import ConfigError
 
@@ -79,6 +79,6 @@ def lmseg(
         pic = overlay(pic, r.mask)
     if r.grounding.box_xyxy is not None:
         pic = draw_box(pic, r.grounding.box_xyxy, f"id {r.target_id}: {r.grounding.label}")
-    save_png(Path(out), np.ascontiguousarray(pic))
+    write_png(out, pic)
     print(f"wrote {out}")
     return 0

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 import tyro
 
-from realm._util import atomic_path, resolve_device
+from realm._util import resolve_device
 from realm.errors import ConfigError
 from realm.scene import Cameras, GaussianScene
 
@@ -92,14 +92,6 @@ def render_picture(
     return (out.colors[0].clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
 
 
-def write_png(path: Path, image: np.ndarray) -> None:
-    """Write an (H, W, 3) uint8 image as PNG, atomically."""
-    from PIL import Image
-
-    with atomic_path(path, suffix=".png") as tmp:
-        Image.fromarray(np.ascontiguousarray(image)).save(tmp, format="PNG")
-
-
 def render_cmd(
     path: Annotated[Path, tyro.conf.Positional],
     /,
@@ -146,6 +138,8 @@ def render_cmd(
     image = render_picture(
         scene, cam, features=features, show=show, background=background, backend=backend, sh_degree=sh_degree
     )
+    from realm._io import write_png
+
     write_png(out, image)
     h, w = image.shape[:2]
     print(f"wrote {out} ({w}x{h}, view {i} '{cam.names[0]}', {scene.num_gaussians} Gaussians)")

@@ -3,7 +3,6 @@ text recolouring ("make it gold", "paint it matte blue"). Only the target's SH r
 
 from __future__ import annotations
 
-import json
 import re
 import time
 from collections.abc import Callable
@@ -306,65 +305,19 @@ class MLLMRecolourParser:
             return RecolourSpec(spec.rgb, spec.finish, spec.lightness, "mllm->" + spec.source, spec.words)
 
 
-class OpenAIChatAsk:
-    """prompt -> reply text through an OpenAI-compatible chat-completions server (text only).
-
-    ``spec``: ``http(s)://HOST[:PORT][/PATH][#MODEL]`` (the model after '#', else the one the server
-    lists). The API key is read from the environment variable ``api_key_env`` and never logged.
-    """
-
-    def __init__(
-        self,
-        spec: str,
-        *,
-        api_key_env: str = "OPENAI_API_KEY",
-        timeout_s: float = 60.0,
-        max_tokens: int = 200,
-        transport: Any = None,
-    ):
-        from realm.models._openai import chat_completions_url
-
-        url, _, model = spec.partition("#")
-        self.url = chat_completions_url(url)
-        self.api_key_env = api_key_env
-        self.timeout_s = timeout_s
-        self.max_tokens = max_tokens
-        self._transport = transport
-        if not model.strip():
-            from realm.models._factory import discover_model
-
-            model = discover_model(url, api_key_env=api_key_env)
-        self.model = model.strip()
-        self.name = f"openai:{self.model}"
-
-    def __call__(self, prompt: str) -> str:
-        import os
-
-        import httpx
-
-        from realm.models._openai import _content_text
-
-        key = os.environ.get(self.api_key_env, "") if self.api_key_env else ""
-        headers = {"Authorization": f"Bearer {key}"} if key.strip() else {}
-        body = {
-            "model": self.model,
-            "messages": [{"role": "user", "content": prompt}],
-            "temperature": 0.0,
-            "max_tokens": self.max_tokens,
-        }
-        with httpx.Client(transport=self._transport, timeout=self.timeout_s) as client:
-            resp = client.post(self.url, json=body, headers=headers)
-        resp.raise_for_status()
-        return _content_text(resp.json()["choices"][0]["message"]["content"])
-
-
 def make_recolour_parser(mllm: str | None, *, api_key_env: str = "OPENAI_API_KEY") -> RecolourParser:
-    """``None``/``"builtin"``/``"sim"`` -> the builtin rules; an ``http(s)://...[#MODEL]`` spec -> the
-    MLLM parser over that server (falling back to the rules on bad replies)."""
-    if mllm is None or mllm.strip().lower() in ("builtin", "sim") or mllm.strip().lower().startswith("sim:"):
+    """``None``/``"builtin"``/``"sim[:...]"`` -> the builtin rules; an ``http(s)://...[#MODEL]`` spec ->
+    the MLLM parser over the models' OpenAI-compatible client (:func:`realm.models.build_chat_client`:
+    its timeouts, retries and secret handling), falling back to the rules on bad replies."""
+    from realm.models._spec import parse_spec
+
+    ms = parse_spec(mllm or "builtin")
+    if ms.kind in ("builtin", "sim"):
         return BuiltinRecolourParser()
-    if mllm.strip().lower().startswith(("http://", "https://")):
-        return MLLMRecolourParser(OpenAIChatAsk(mllm.strip(), api_key_env=api_key_env))
+    if ms.kind == "http":
+        from realm.models._factory import build_chat_client
+
+        return MLLMRecolourParser(build_chat_client(ms, api_key_env=api_key_env))
     raise ConfigError(
         f"recolour parser {mllm!r}: expected builtin, sim or http(s)://HOST[:PORT][/PATH][#MODEL]"
     )
@@ -384,11 +337,13 @@ def _as_ask(client: Any) -> Callable[[str], str]:
 
 
 def _spec_from_reply(reply: Any) -> RecolourSpec:
+    from realm.models._parse import json_objects
+
     text = reply if isinstance(reply, str) else getattr(reply, "text", str(reply))
-    m = re.search(r"\{.*\}", text, re.S)
-    if m is None:
+    objects = json_objects(text)
+    if not objects:
         raise ValueError("no JSON object in the reply")
-    obj = json.loads(m.group(0))
+    obj = objects[0]
     rgb = obj.get("rgb")
     if rgb is not None:
         if not (

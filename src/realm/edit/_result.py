@@ -45,17 +45,47 @@ class EditResult:
         return (self.source_index >= 0) & ~self.modified
 
 
-def check_mask(scene: GaussianScene, mask: Tensor) -> Tensor:
-    """-> (N,) bool mask on the scene's device; ConfigError if it does not fit or is empty."""
-    if not isinstance(mask, Tensor):
-        mask = torch.as_tensor(np.asarray(mask))
-    if mask.shape != (len(scene),):
-        raise ConfigError(f"target mask has shape {tuple(mask.shape)}, the scene has {len(scene)} Gaussians")
-    if mask.dtype != torch.bool:
-        raise ConfigError(f"target mask has dtype {mask.dtype}, expected torch.bool")
-    if not bool(mask.any()):
+def _as_bool_mask(array: Any, num_gaussians: int, *, what: str) -> tuple[np.ndarray | None, str]:
+    """-> (mask, "") or (None, problem)."""
+    if isinstance(array, Tensor):
+        array = array.detach().cpu().numpy()
+    a = np.asarray(array)
+    if a.shape != (num_gaussians,):
+        return (
+            None,
+            f"{what} has shape {a.shape}, expected ({num_gaussians},) for a scene of {num_gaussians} Gaussians",
+        )
+    if a.dtype == np.bool_:
+        return a.copy(), ""
+    if a.dtype.kind in "iuf":
+        ok = (a == 0) | (a == 1)
+        if not ok.all():
+            bad = a[~ok][0]
+            return None, f"{what} has dtype {a.dtype} with values other than 0/1 (e.g. {bad})"
+        return a.astype(bool), ""
+    return None, f"{what} has dtype {a.dtype}, expected bool or 0/1 integers"
+
+
+def validate_mask(mask: Any, num_gaussians: int) -> Tensor:
+    """An in-memory mask ((N,) bool or 0/1 array or tensor, or a query's result: its ``mask3d``) ->
+    (N,) bool CPU tensor; ConfigError if it does not fit."""
+    from realm.agent._query import QueryResult
+
+    if isinstance(mask, QueryResult):
+        mask = mask.mask3d
+    m, problem = _as_bool_mask(mask, num_gaussians, what="target mask")
+    if m is None:
+        raise ConfigError(problem)
+    return torch.from_numpy(m)
+
+
+def check_mask(scene: GaussianScene, mask: Any) -> Tensor:
+    """The target of an edit (see :func:`validate_mask`) -> (N,) bool mask on the scene's device;
+    ConfigError if it does not fit or is empty."""
+    m = validate_mask(mask, len(scene))
+    if not bool(m.any()):
         raise ConfigError("the target mask selects no Gaussian")
-    return mask.to(scene.device)
+    return m.to(scene.device)
 
 
 def scene_sha256(scene: GaussianScene) -> str:

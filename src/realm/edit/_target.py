@@ -11,6 +11,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from realm.edit._result import _as_bool_mask, validate_mask
 from realm.errors import ConfigError, SceneFormatError
 from realm.scene import GaussianScene
 
@@ -31,35 +32,6 @@ class Target:
     @property
     def count(self) -> int:
         return int(self.mask.sum())
-
-
-def _as_bool_mask(array: Any, num_gaussians: int, *, what: str) -> tuple[np.ndarray | None, str]:
-    """-> (mask, "") or (None, problem)."""
-    if isinstance(array, Tensor):
-        array = array.detach().cpu().numpy()
-    a = np.asarray(array)
-    if a.shape != (num_gaussians,):
-        return (
-            None,
-            f"{what} has shape {a.shape}, expected ({num_gaussians},) for a scene of {num_gaussians} Gaussians",
-        )
-    if a.dtype == np.bool_:
-        return a.copy(), ""
-    if a.dtype.kind in "iuf":
-        ok = (a == 0) | (a == 1)
-        if not ok.all():
-            bad = a[~ok][0]
-            return None, f"{what} has dtype {a.dtype} with values other than 0/1 (e.g. {bad})"
-        return a.astype(bool), ""
-    return None, f"{what} has dtype {a.dtype}, expected bool or 0/1 integers"
-
-
-def validate_mask(mask: Any, num_gaussians: int) -> Tensor:
-    """An in-memory mask (array/tensor) -> (N,) bool CPU tensor; ConfigError if it does not fit."""
-    m, problem = _as_bool_mask(mask, num_gaussians, what="target mask")
-    if m is None:
-        raise ConfigError(problem)
-    return torch.from_numpy(m)
 
 
 def load_mask(path: str | Path, num_gaussians: int) -> Tensor:
@@ -101,15 +73,16 @@ def resolve_target(
     query: str | None = None,
     field: str | Path | None = None,
     mllm: Any = None,
+    sam: Any = None,
     scene: GaussianScene | None = None,
     query_options: dict[str, Any] | None = None,
 ) -> Target:
-    """Exactly one of ``mask`` (a ``mask3d.npy`` path or an array) or ``query`` (a sentence).
+    """Exactly one of ``mask`` (a ``mask3d.npy`` path, an array or a query's result) or ``query`` (a
+    sentence).
 
-    Query mode calls ``realm.agent.run_query(scene_path, query, field=field, mllm=mllm, **query_options)``
-    (``mllm`` left to its default when None)
-    (imported only here) and takes its ``mask3d`` (the return value itself when it is an array, else its
-    ``mask3d`` attribute/key). ``scene`` (already loaded) gives N; otherwise the scene is loaded.
+    Query mode asks ``realm.Agent(scene_path, field, grounder=mllm, segmenter=sam, **query_options)``
+    (``mllm`` None: 'sim'; ``sam`` None: 'sim' with a simulated grounder) and takes the result's
+    ``mask3d``. ``scene`` (already loaded) gives N; otherwise the scene is loaded.
     """
     if (mask is None) == (query is None):
         raise ConfigError("give exactly one target: a mask (--mask mask3d.npy) or a query (--query '...')")
@@ -129,25 +102,18 @@ def resolve_target(
         raise ConfigError("the query is empty")
     if field is None:
         raise ConfigError("query mode needs an identity field (--field FIELD, from `realm field build`)")
-    try:
-        from realm.agent import run_query  # type: ignore[attr-defined]
-    except ImportError:
-        raise ConfigError(
-            "query mode needs realm.agent.run_query, which this installation does not have; pass --mask"
-        ) from None
-    opts = dict(query_options or {})
-    if mllm is not None:
-        opts["mllm"] = mllm
-    out = run_query(scene_path, query, field=field, **opts)
-    raw = out
-    if not isinstance(out, np.ndarray | Tensor):
-        raw = out.get("mask3d") if isinstance(out, dict) else getattr(out, "mask3d", None)
-    if raw is None:
-        raise ConfigError(f"realm.agent.run_query returned {type(out).__name__} without a mask3d")
-    m = validate_mask(raw, n)
+    from realm.agent import Agent
+
+    agent = Agent(
+        scene_path, field, grounder="sim" if mllm is None else mllm, segmenter=sam, **(query_options or {})
+    )
+    m = validate_mask(agent.query(query), n)
     if not bool(m.any()):
         raise ConfigError(f"the query {query!r} selected no Gaussian (the object was not found)")
-    return Target(m, {"kind": "query", "query": query, "field": str(field), "mllm": _describe(mllm)})
+    source = {"kind": "query", "query": query, "field": str(field), "mllm": _describe(mllm)}
+    if sam is not None:
+        source["sam"] = _describe(sam)
+    return Target(m, source)
 
 
 def _gaussians_of(loaded: Any) -> GaussianScene:

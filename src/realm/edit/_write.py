@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,6 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from realm._io import png_bytes
 from realm._util import write_bytes_atomic, write_json_atomic
 from realm.edit._optimize import pick_views, views_covering
 from realm.edit._result import EditResult
@@ -56,14 +56,6 @@ def before_after_grid(
         grid[y : y + h, :w] = before[i]
         grid[y : y + h, w + gap :] = after[i]
     return grid
-
-
-def png_bytes(image: np.ndarray) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(image).save(buf, format="PNG", optimize=True)
-    return buf.getvalue()
 
 
 def write_edit(
@@ -118,7 +110,7 @@ def write_edit(
         cams = pick_views(cands, views, resolution)
         grid = before_after_grid(original, result.scene, cams, **(render_kw or {}))
         png = out / BEFORE_AFTER_PNG
-        write_bytes_atomic(png, png_bytes(grid))
+        write_bytes_atomic(png, png_bytes(grid, optimize=True))
     t_png = time.perf_counter()
     record = dict(result.record)
     for key, value in (extra_record or {}).items():  # dicts (e.g. "inputs") are merged one level deep

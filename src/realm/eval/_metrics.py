@@ -111,8 +111,9 @@ def binarize(mask: MaskLike, *, threshold: int = GG_THRESHOLD) -> np.ndarray:
     )
 
 
-def resize_nearest(mask: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(height, width) bool: ``mask`` (h, w) bool resized with PIL's nearest filter (GG's ``resize_mask``)."""
+def resize_mask(mask: np.ndarray, *, height: int, width: int) -> np.ndarray:
+    """(height, width) bool: ``mask`` (h, w) bool resized with PIL's nearest filter (GG's ``resize_mask``;
+    the protocol's own rounding, which differs from :func:`realm._io.resize_nearest` at some sizes)."""
     assert mask.dtype == np.bool_ and mask.ndim == 2, (mask.dtype, mask.shape)
     if mask.shape == (height, width):
         return mask
@@ -123,7 +124,7 @@ def resize_nearest(mask: np.ndarray, height: int, width: int) -> np.ndarray:
 def _pair(pred: MaskLike, gt: MaskLike, threshold: int) -> tuple[np.ndarray, np.ndarray]:
     """Binarise both and bring the prediction to the ground truth's size."""
     g = binarize(gt, threshold=threshold)
-    p = resize_nearest(binarize(pred, threshold=threshold), *g.shape)
+    p = resize_mask(binarize(pred, threshold=threshold), height=g.shape[0], width=g.shape[1])
     return p, g
 
 
@@ -197,7 +198,7 @@ def score_view(
     p = (
         np.zeros_like(g)
         if pred is None
-        else resize_nearest(binarize(pred, threshold=config.threshold), *g.shape)
+        else resize_mask(binarize(pred, threshold=config.threshold), height=g.shape[0], width=g.shape[1])
     )
     bp, bg = mask_to_boundary(p, config.dilation_ratio), mask_to_boundary(g, config.dilation_ratio)
     return ViewScore(

@@ -11,12 +11,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from realm._util import file_sha256, resize_nearest, resolve_device
+from realm._io import read_id_map, resize_nearest, view_stem
+from realm._util import file_sha256, resolve_device
 from realm.errors import ConfigError
 from realm.field._association import associate, compact_ids
 from realm.field._config import AssociationConfig, TrainConfig
 from realm.field._field import IdentityField, best_match_iou, label_purity
-from realm.field._sources import _read_png_ids, _stem, load_masks
+from realm.field._sources import load_masks
 from realm.field._train import train_field, training_cameras
 from realm.scene import Cameras, LoadedScene
 
@@ -52,9 +53,9 @@ def split_cameras(cameras: Cameras, root: Path) -> tuple[Cameras, Cameras | None
     split = read_split(root)
     if split is None:
         return cameras, None
-    stems = [_stem(n) for n in cameras.names]
-    tr = {_stem(n) for n in split["train"]}
-    te = {_stem(n) for n in split["test"]}
+    stems = [view_stem(n) for n in cameras.names]
+    tr = {view_stem(n) for n in split["train"]}
+    te = {view_stem(n) for n in split["test"]}
     itr = [i for i, s in enumerate(stems) if s in tr]
     ite = [i for i, s in enumerate(stems) if s in te]
     if not itr:
@@ -72,10 +73,10 @@ def held_out_quality(
         return None
     gts, preds = [], []
     for i in range(len(test)):
-        p = gt_dir / f"{_stem(test.names[i])}.png"
+        p = gt_dir / f"{view_stem(test.names[i])}.png"
         if not p.is_file():
             continue
-        gt = _read_png_ids(p)
+        gt = read_id_map(p)
         cam = test[i].resized_to(gt.shape[1], gt.shape[0])
         pred = field.render_ids(scene, cam, backend=backend)[0].cpu().numpy()
         gts.append(gt)
@@ -128,7 +129,8 @@ def build_field(
     ms = load_masks(masks, root, train_cams, progress=progress, device=str(dev))
     small = training_cameras(train_cams, train.max_side)
     id_maps = [
-        resize_nearest(m.ids, int(small.width[i]), int(small.height[i])) for i, m in enumerate(ms.masks)
+        resize_nearest(m.ids, height=int(small.height[i]), width=int(small.width[i]))
+        for i, m in enumerate(ms.masks)
     ]
     t["masks"] = time.perf_counter() - t0
 

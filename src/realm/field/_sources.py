@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from realm._io import read_id_map, view_stem
 from realm.errors import ConfigError, SceneFormatError
 from realm.models._types import InstanceMasks
 from realm.scene import Cameras
@@ -32,23 +33,6 @@ class MaskSet:
     associated: bool
     description: str
     """Human-readable source (e.g. 'simulated-masks(seed=0)'), recorded in the field's provenance."""
-
-
-def _read_png_ids(path: Path) -> np.ndarray:
-    from PIL import Image
-
-    try:
-        with Image.open(path) as im:
-            a = np.asarray(im)
-    except (OSError, ValueError) as e:
-        raise SceneFormatError(path, f"unreadable mask image ({e})") from None
-    if a.ndim == 3:  # RGB(A) grey masks: take the first channel
-        a = a[..., 0]
-    return a.astype(np.int32)
-
-
-def _stem(name: str) -> str:
-    return Path(name.replace("\\", "/")).stem
 
 
 def load_masks(
@@ -70,10 +54,10 @@ def load_masks(
             )
         maps = {}
         for n in names:
-            p = gt_dir / f"{_stem(n)}.png"
+            p = gt_dir / f"{view_stem(n)}.png"
             if not p.is_file():
                 raise SceneFormatError(p, "ground-truth id map missing for this training view")
-            maps[n] = lambda p=p: _read_png_ids(p)
+            maps[n] = lambda p=p: read_id_map(p)
         src = SimulatedMaskSource(maps, seed=seed)
         return MaskSet(list(src), False, src.name)
     if ms.kind == "sam":
@@ -110,14 +94,14 @@ def load_masks(
             raise SceneFormatError(meta, f"malformed JSON ({e.msg})") from None
     masks = []
     for n in names:
-        png, folder = d / f"{_stem(n)}.png", d / _stem(n)
+        png, folder = d / f"{view_stem(n)}.png", d / view_stem(n)
         if png.is_file():
-            masks.append(InstanceMasks(view=n, ids=_read_png_ids(png), associated=associated))
+            masks.append(InstanceMasks(view=n, ids=read_id_map(png), associated=associated))
         elif folder.is_dir():
             files = sorted(folder.glob("*.png"))
             ids = None
             for k, f in enumerate(files, start=1):
-                m = _read_png_ids(f) > 127
+                m = read_id_map(f) > 127
                 ids = np.zeros(m.shape, np.int32) if ids is None else ids
                 if ids.shape != m.shape:
                     raise SceneFormatError(

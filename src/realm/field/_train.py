@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -11,7 +13,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from realm._util import atomic_path, resize_nearest
+from realm._io import resize_nearest
+from realm._util import atomic_path
+from realm.errors import ConfigError
 from realm.field._config import TrainConfig
 from realm.field._field import IdentityField
 from realm.scene import Cameras, GaussianScene
@@ -62,154 +66,223 @@ def train_field(
     :func:`realm.render._weights.blend_weights`); with ``cfg.renderer`` 'weights'/'auto' on the CPU the
     feature maps are then sparse products instead of renders (computed here when not given).
     """
-    from realm.render import render
-
     assert len(id_maps) == len(cameras), (len(id_maps), len(cameras))
     if num_ids < 1:
-        raise ValueError("no instance ids to train on (all masks were empty or dropped)")
+        raise ConfigError("no instance ids to train on (all masks were empty or dropped)")
     dev = scene.device
     gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
     n = scene.num_gaussians
     cams = training_cameras(cameras, cfg.max_side)
-    targets = [
+    targets = _class_targets(cams, id_maps, dev)
+    usable = [i for i, t in enumerate(targets) if bool((t >= 0).any())]
+    maps = _FeatureMaps(scene, cams, cfg, backend, weights)
+    if not usable:
+        raise ConfigError("no view has any labelled pixel")
+    model = _FieldModel.init(n, num_ids, cfg, gen, dev)
+    reg = _Neighbours.of(scene, cfg)
+    ckpt = _Checkpoint(Path(checkpoint) if checkpoint else None)
+    start = ckpt.load(model, gen, dev) if resume else 0
+    t0 = time.perf_counter()
+    with _progress_bar(progress, cfg.steps, start) as report:
+        for step in range(start, cfg.steps):
+            pick = torch.randint(len(usable), (cfg.views_per_step,), generator=gen).tolist()
+            loss = torch.zeros((), device=dev)
+            for j in pick:
+                v = usable[j]
+                logits = model.classifier(maps.render(v, model.features))  # (H, W, K)
+                loss = loss + F.cross_entropy(
+                    logits.reshape(-1, num_ids), targets[v].reshape(-1), ignore_index=-1
+                )
+            loss = loss / len(pick)
+            if cfg.reg_weight > 0 and reg.knn.shape[1] > 0 and step % cfg.reg_every == 0:
+                s = torch.randint(n, (min(cfg.reg_samples, n),), generator=gen).to(dev)
+                loss = loss + cfg.reg_weight * reg.kl(model, s)
+            model.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            model.opt.step()
+            # reading the loss synchronises with the device: only when someone looks at it
+            last = step + 1 == cfg.steps
+            if on_step is not None or (report is not None and (step % cfg.progress_every == 0 or last)):
+                lv = float(loss.detach())
+                if on_step is not None:
+                    on_step(step, lv)
+                if report is not None:
+                    report(step + 1, lv)
+            if cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0:
+                ckpt.save(model, gen, step + 1)
+    ckpt.save(model, gen, cfg.steps)
+    train_s = time.perf_counter() - t0
+    return IdentityField(
+        features=model.features.detach(),
+        weight=model.classifier.weight.detach().clone(),
+        bias=model.classifier.bias.detach().clone(),
+        ids=[],
+        provenance={"train_seconds": train_s, "steps": cfg.steps, "resumed_from": start},
+    )
+
+
+def _class_targets(cams: Cameras, id_maps: Sequence[np.ndarray], dev: torch.device) -> list[torch.Tensor]:
+    """Per view, (H, W) int64 classes at the training resolution: id - 1, -1 = ignored."""
+    return [
         torch.as_tensor(
-            resize_nearest(m, int(cams.width[i]), int(cams.height[i])).astype(np.int64) - 1, device=dev
+            resize_nearest(m, height=int(cams.height[i]), width=int(cams.width[i])).astype(np.int64) - 1,
+            device=dev,
         )
         for i, m in enumerate(id_maps)
-    ]  # class = id - 1, -1 = ignore
-    usable = [i for i, t in enumerate(targets) if bool((t >= 0).any())]
-    mode = cfg.renderer if cfg.renderer != "auto" else ("frozen" if dev.type == "cuda" else "weights")
-    rasters: dict[int, Any] = {}  # 'frozen': per view, rasterisation set up once (geometry is frozen)
-    if mode == "weights" and weights is None:
-        from realm.render._weights import view_blend_weights
+    ]
 
-        weights = view_blend_weights(scene, cams, backend=backend)
-    if not usable:
-        raise ValueError("no view has any labelled pixel")
 
-    features = (torch.randn(n, cfg.feature_dim, generator=gen) * 0.1).to(dev).requires_grad_(True)
-    classifier = torch.nn.Linear(cfg.feature_dim, num_ids)
-    with torch.no_grad():
-        classifier.weight.copy_(
-            torch.randn(num_ids, cfg.feature_dim, generator=gen) * (1.0 / cfg.feature_dim**0.5)
-        )
-        classifier.bias.zero_()
-    classifier = classifier.to(dev)
-    opt = torch.optim.Adam(
-        [
-            {"params": [features], "lr": cfg.lr_features},
-            {"params": classifier.parameters(), "lr": cfg.lr_classifier},
-        ]
-    )
-    knn = torch.as_tensor(knn_indices(scene.means.detach().cpu().numpy(), cfg.reg_k), device=dev)
-    if cfg.reg_max_distance > 0 and knn.numel():
-        far = (scene.means[knn] - scene.means[:, None]).norm(dim=-1) > cfg.reg_max_distance
-    else:
-        far = None
+@dataclass
+class _FieldModel:
+    """What training optimises: per-Gaussian features, the linear classifier, their Adam."""
 
-    start = 0
-    ckpt = Path(checkpoint) if checkpoint else None
-    if resume and ckpt is not None and ckpt.is_file():
-        state = torch.load(ckpt, map_location=dev, weights_only=True)
+    features: torch.Tensor
+    """(N, D) leaf tensor."""
+    classifier: torch.nn.Linear
+    opt: torch.optim.Adam
+
+    @staticmethod
+    def init(n: int, num_ids: int, cfg: TrainConfig, gen: torch.Generator, dev: torch.device) -> _FieldModel:
+        """Seeded start: small random features, a scaled random classifier with zero bias."""
+        features = (torch.randn(n, cfg.feature_dim, generator=gen) * 0.1).to(dev).requires_grad_(True)
+        classifier = torch.nn.Linear(cfg.feature_dim, num_ids)
         with torch.no_grad():
-            features.copy_(state["features"])
-        classifier.load_state_dict(state["classifier"])
-        opt.load_state_dict(state["optimizer"])
-        gen.set_state(state["generator"])
-        start = int(state["step"])
+            classifier.weight.copy_(
+                torch.randn(num_ids, cfg.feature_dim, generator=gen) * (1.0 / cfg.feature_dim**0.5)
+            )
+            classifier.bias.zero_()
+        classifier = classifier.to(dev)
+        opt = torch.optim.Adam(
+            [
+                {"params": [features], "lr": cfg.lr_features},
+                {"params": classifier.parameters(), "lr": cfg.lr_classifier},
+            ]
+        )
+        return _FieldModel(features, classifier, opt)
 
-    def save_ckpt(step: int) -> None:
-        if ckpt is None:
+
+class _FeatureMaps:
+    """The (H, W, D) feature map of a training view: a sparse product of its blend weights
+    ('weights'), gsplat's rasterisation set up once per view ('frozen'), or a full render."""
+
+    def __init__(self, scene: GaussianScene, cams: Cameras, cfg: TrainConfig, backend: str, weights: Any):
+        self.scene, self.cams, self.backend = scene, cams, backend
+        dev = scene.device
+        self.mode = (
+            cfg.renderer if cfg.renderer != "auto" else ("frozen" if dev.type == "cuda" else "weights")
+        )
+        if self.mode == "weights" and weights is None:
+            from realm.render._weights import view_blend_weights
+
+            weights = view_blend_weights(scene, cams, backend=backend)
+        self.weights = weights
+        self._rasters: dict[int, Any] = {}
+
+    def render(self, v: int, features: torch.Tensor) -> torch.Tensor:
+        if self.mode == "weights":
+            return self.weights[v].render(features)
+        if self.mode == "frozen":
+            if v not in self._rasters:
+                from realm.render._frozen import FrozenRaster
+
+                self._rasters[v] = FrozenRaster.build(self.scene, self.cams[v], backend=self.backend)
+            return self._rasters[v].render(features)[0]
+        from realm.render import render
+
+        out = render(
+            self.scene, self.cams[v], features=features, rgb=False, depth="none", backend=self.backend
+        )
+        return out.features[0]
+
+
+@dataclass
+class _Neighbours:
+    """The 3D regularisation's neighbour graph."""
+
+    knn: torch.Tensor
+    """(N, k) indices of each Gaussian's nearest others."""
+    far: torch.Tensor | None
+    """(N, k) bool: neighbours beyond ``reg_max_distance`` (their KL is not counted), or None."""
+
+    @staticmethod
+    def of(scene: GaussianScene, cfg: TrainConfig) -> _Neighbours:
+        knn = torch.as_tensor(knn_indices(scene.means.detach().cpu().numpy(), cfg.reg_k), device=scene.device)
+        far = None
+        if cfg.reg_max_distance > 0 and knn.numel():
+            far = (scene.means[knn] - scene.means[:, None]).norm(dim=-1) > cfg.reg_max_distance
+        return _Neighbours(knn, far)
+
+    def kl(self, model: _FieldModel, s: torch.Tensor) -> torch.Tensor:
+        """Mean KL between the sampled Gaussians' ``s`` id distributions and their neighbours'."""
+        # index_select, not features[idx]: advanced indexing's backward (index_put_ with accumulate)
+        # sums duplicate indices in a thread-dependent order on the CPU, so two runs would differ;
+        # index_select's (index_add_) does not
+        nb = self.knn[s]  # (S, k)
+        logp = F.log_softmax(model.classifier(model.features.index_select(0, s)), -1)  # (S, K)
+        f_nb = model.features.index_select(0, nb.reshape(-1)).reshape(*nb.shape, -1)  # (S, k, D)
+        logq = F.log_softmax(model.classifier(f_nb), -1)  # (S, k, K)
+        kl = (logp.exp()[:, None] * (logp[:, None] - logq)).sum(-1)  # (S, k)
+        if self.far is not None:
+            kl = kl.masked_fill(self.far[s], 0.0)
+        return kl.mean()
+
+
+@dataclass
+class _Checkpoint:
+    """Training state saved atomically every ``checkpoint_every`` steps (None: no checkpoints)."""
+
+    path: Path | None
+
+    def load(self, model: _FieldModel, gen: torch.Generator, dev: torch.device) -> int:
+        """Restore the state when the file exists; returns the step to continue from (0: none)."""
+        if self.path is None or not self.path.is_file():
+            return 0
+        state = torch.load(self.path, map_location=dev, weights_only=True)
+        with torch.no_grad():
+            model.features.copy_(state["features"])
+        model.classifier.load_state_dict(state["classifier"])
+        model.opt.load_state_dict(state["optimizer"])
+        gen.set_state(state["generator"])
+        return int(state["step"])
+
+    def save(self, model: _FieldModel, gen: torch.Generator, step: int) -> None:
+        if self.path is None:
             return
-        with atomic_path(ckpt) as tmp:
+        with atomic_path(self.path) as tmp:
             torch.save(
                 {
-                    "features": features.detach(),
-                    "classifier": classifier.state_dict(),
-                    "optimizer": opt.state_dict(),
+                    "features": model.features.detach(),
+                    "classifier": model.classifier.state_dict(),
+                    "optimizer": model.opt.state_dict(),
                     "generator": gen.get_state(),
                     "step": step,
                 },
                 tmp,
             )
 
-    prog = None
-    task = None
-    if progress:
-        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-        prog = Progress(
-            TextColumn("identity field"),
-            BarColumn(),
-            TextColumn("{task.completed}/{task.total}"),
-            TextColumn("loss {task.fields[loss]:.4f}"),
-            TimeRemainingColumn(),
-            transient=False,
-        )
-        prog.start()
-        task = prog.add_task("train", total=cfg.steps, completed=start, loss=float("nan"))
-    t0 = time.perf_counter()
-    try:
-        for step in range(start, cfg.steps):
-            pick = torch.randint(len(usable), (cfg.views_per_step,), generator=gen).tolist()
-            loss = torch.zeros((), device=dev)
-            for j in pick:
-                v = usable[j]
-                if mode == "weights":
-                    fmap = weights[v].render(features)  # (H, W, D)
-                elif mode == "frozen":
-                    if v not in rasters:
-                        from realm.render._frozen import FrozenRaster
+@contextmanager
+def _progress_bar(show: bool, steps: int, start: int) -> Iterator[Callable[[int, float], None] | None]:
+    """A rich progress bar of the training steps; yields ``report(completed, loss)`` (None: no bar)."""
+    if not show:
+        yield None
+        return
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-                        rasters[v] = FrozenRaster.build(scene, cams[v], backend=backend)
-                    fmap = rasters[v].render(features)[0]
-                else:
-                    fmap = render(
-                        scene, cams[v], features=features, rgb=False, depth="none", backend=backend
-                    ).features[0]
-                logits = classifier(fmap)  # (H, W, K)
-                loss = loss + F.cross_entropy(
-                    logits.reshape(-1, num_ids), targets[v].reshape(-1), ignore_index=-1
-                )
-            loss = loss / len(pick)
-            if cfg.reg_weight > 0 and knn.shape[1] > 0 and step % cfg.reg_every == 0:
-                s = torch.randint(n, (min(cfg.reg_samples, n),), generator=gen).to(dev)
-                # index_select, not features[idx]: advanced indexing's backward (index_put_ with
-                # accumulate) sums duplicate indices in a thread-dependent order on the CPU, so two
-                # runs would differ; index_select's (index_add_) does not
-                nb = knn[s]  # (S, k)
-                logp = F.log_softmax(classifier(features.index_select(0, s)), -1)  # (S, K)
-                f_nb = features.index_select(0, nb.reshape(-1)).reshape(*nb.shape, -1)  # (S, k, D)
-                logq = F.log_softmax(classifier(f_nb), -1)  # (S, k, K)
-                kl = (logp.exp()[:, None] * (logp[:, None] - logq)).sum(-1)  # (S, k)
-                if far is not None:
-                    kl = kl.masked_fill(far[s], 0.0)
-                loss = loss + cfg.reg_weight * kl.mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            # reading the loss synchronises with the device: only when someone looks at it
-            last = step + 1 == cfg.steps
-            if on_step is not None or (prog is not None and (step % cfg.progress_every == 0 or last)):
-                lv = float(loss.detach())
-                if on_step is not None:
-                    on_step(step, lv)
-                if prog is not None:
-                    prog.update(task, completed=step + 1, loss=lv)
-            if cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0:
-                save_ckpt(step + 1)
-    finally:
-        if prog is not None:
-            prog.stop()
-    save_ckpt(cfg.steps)
-    train_s = time.perf_counter() - t0
-    return IdentityField(
-        features=features.detach(),
-        weight=classifier.weight.detach().clone(),
-        bias=classifier.bias.detach().clone(),
-        ids=[],
-        provenance={"train_seconds": train_s, "steps": cfg.steps, "resumed_from": start},
+    prog = Progress(
+        TextColumn("identity field"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TextColumn("loss {task.fields[loss]:.4f}"),
+        TimeRemainingColumn(),
+        transient=False,
     )
+    prog.start()
+    task = prog.add_task("train", total=steps, completed=start, loss=float("nan"))
+    try:
+        yield lambda completed, loss: prog.update(task, completed=completed, loss=loss)
+    finally:
+        prog.stop()
 
 
 def gaussian_id_table(field: IdentityField) -> list[dict]:

@@ -39,11 +39,11 @@ def activated(scene: GaussianScene) -> tuple[Tensor, Tensor]:
     if ls.requires_grad or ol.requires_grad:
         return scene.scales, scene.opacities
     key = (id(ls), ls._version, id(ol), ol._version)
-    hit = scene.__dict__.get("_realm_activated")
+    hit = scene.activated_cache
     if hit is not None and hit[0] == key:
         return hit[1], hit[2]
     scales, opac = scene.scales, scene.opacities
-    scene.__dict__["_realm_activated"] = (key, scales, opac)
+    scene.activated_cache = (key, scales, opac)
     return scales, opac
 
 

@@ -43,6 +43,9 @@ class GaussianScene:
     sh: Tensor
     attributes: dict[str, Tensor] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
+    activated_cache: tuple[Any, ...] | None = field(default=None, init=False, repr=False, compare=False)
+    """Renderer cache: (key, scales, opacities) of the current log-scales and opacity logits (see
+    ``realm.render._gsplat_backend.activated``); never saved."""
 
     def __post_init__(self) -> None:
         n = self.means.shape[0]

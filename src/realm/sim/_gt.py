@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from realm._io import view_stem
 from realm.errors import SceneFormatError
 from realm.scene import Cameras, GaussianScene
 
@@ -117,12 +118,6 @@ def render_views(
             yield i, rgb[j], ids[j]
 
 
-def save_png(path: Path, image: np.ndarray) -> None:
-    """uint8 (H, W, 3) / (H, W) or uint16 (H, W) array -> PNG (deterministic bytes)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(image).save(path, format="PNG")
-
-
 def read_id_png(path: Path) -> np.ndarray:
     """(H, W) uint16 ids of a ``gt_ids`` PNG."""
     if not path.is_file():
@@ -141,10 +136,6 @@ def _json(path: Path) -> Any:
         return json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as e:
         raise SceneFormatError(path, f"invalid JSON: {e.msg} at line {e.lineno}") from None
-
-
-def _stem(view: str) -> str:
-    return view[:-4] if view.lower().endswith(".png") else view
 
 
 @dataclass(frozen=True)
@@ -176,11 +167,11 @@ class GroundTruth:
 
     def id_map(self, view: str) -> np.ndarray:
         """(H, W) uint16 instance ids of ``view`` (image name, with or without ``.png``)."""
-        return read_id_png(self.root / "gt_ids" / f"{_stem(view)}.png")
+        return read_id_png(self.root / "gt_ids" / f"{view_stem(view)}.png")
 
     def test_masks(self, view: str) -> dict[str, np.ndarray]:
         """object name -> (H, W) bool mask for a test view, from ``test_mask/<view>/``."""
-        folder = self.root / "test_mask" / _stem(view)
+        folder = self.root / "test_mask" / view_stem(view)
         if not folder.is_dir():
             raise SceneFormatError(folder, "no test masks for this view")
         out = {}

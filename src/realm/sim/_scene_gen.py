@@ -21,12 +21,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from realm._io import write_png
 from realm._util import resolve_device, rng
 from realm.errors import ConfigError
 from realm.scene import Cameras, GaussianScene
 from realm.sim import _layout as lay
 from realm.sim._catalog import CATEGORIES, Part, build_parts, draw_spec
-from realm.sim._gt import QUERYABLE_KIND, Instance, render_views, save_png
+from realm.sim._gt import QUERYABLE_KIND, Instance, render_views
 from realm.sim._prompts import ObjectFacts, make_prompts
 from realm.sim._shapes import flat_gaussians
 from realm.sim._textures import shade
@@ -541,15 +542,15 @@ def write_scene(
             for i, rgb_img, id_map in views:
                 name = cams.names[i]
                 stem = name[:-4]
-                save_png(tmp / "images" / name, rgb_img)
+                write_png(tmp / "images" / name, rgb_img)
                 if i < n_train:
                     shutil.copyfile(tmp / "images" / name, _mkparent(tmp / "images_train" / name))
-                save_png(tmp / "gt_ids" / name, id_map)
+                write_png(tmp / "gt_ids" / name, id_map)
                 if i >= n_train:
                     present, counts = np.unique(id_map, return_counts=True)
                     for k, c in zip(present.tolist(), counts.tolist(), strict=True):
                         if k in objects and c >= cfg.min_mask_pixels:
-                            save_png(
+                            write_png(
                                 tmp / "test_mask" / stem / f"{objects[k]}.png",
                                 np.where(id_map == k, 255, 0).astype(np.uint8),
                             )
