@@ -256,7 +256,9 @@ def run_device(args: argparse.Namespace, dev: torch.device, sizes: dict[str, Any
 
     def engine() -> tuple[Any, TimedOracle]:
         oracle = TimedOracle(GroundTruthOracle(big.scene, big.gt_ids, backend=args.backend))
-        return QueryEngine(big.scene, field, big.train, cfg=cfg, backend=args.backend, oracle=oracle), oracle
+        return QueryEngine(
+            big.scene, field, big.train, cfg=cfg, backend=args.backend, ground_truth=oracle
+        ), oracle
 
     def one(eng: Any, oracle: TimedOracle, q: tuple[str, int]) -> dict[str, Any]:
         oracle.calls = []

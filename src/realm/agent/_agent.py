@@ -7,6 +7,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import torch
+
 from realm._util import resolve_device
 from realm.agent._config import QueryConfig
 from realm.agent._oracle import GroundTruthOracle, GroundTruthSource
@@ -102,7 +104,9 @@ class Agent:
         ):
             truth = read_ground_truth(self.root)
             if ground_truth is None:
-                ground_truth = GroundTruthOracle(gaussians, truth.gaussian_ids, backend=backend)
+                ground_truth = GroundTruthOracle(
+                    gaussians, torch.as_tensor(truth.gaussian_ids), backend=backend
+                )
         self.grounder: Grounder = (
             build_grounder(grounder, model=model, api_key_env=api_key_env, ground_truth=truth)
             if isinstance(grounder, str)

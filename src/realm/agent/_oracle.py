@@ -54,6 +54,7 @@ class GroundTruthOracle:
         valid = self._col >= 0
         onehot[valid, self._col[valid]] = 1.0
         out = render(self.scene, cameras, features=onehot, rgb=False, depth="none", backend=self.backend)
+        assert out.features is not None
         best = out.features.argmax(-1)
         ids = self._ids.to(best.device)[best] if k else torch.zeros_like(best)
         ids[out.alpha[..., 0] < self.min_alpha] = 0

@@ -38,6 +38,7 @@ def result_overlays(
     cams = cand.cameras[idx]
     m = torch.as_tensor(result.mask3d, dtype=torch.float32, device=engine.scene.device)[:, None]
     out = render(engine.scene, cams, features=m, rgb=True, depth="none", backend=engine.backend)
+    assert out.colors is not None and out.features is not None
     pics = []
     for j in range(len(cams)):
         rgb = (out.colors[j].clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()

@@ -204,6 +204,7 @@ class QueryEngine:
                 depth="none",
                 backend=self.backend,
             )
+            assert out.features is not None and out.colors is not None
             lab = self.field.classify(out.features).argmax(-1) + 1
             lab[out.alpha[..., 0] < cfg.min_alpha] = 0
             rgb = (out.colors.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()

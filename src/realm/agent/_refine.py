@@ -101,6 +101,7 @@ def refine_mask(
         loss = (care * (forward() - target).abs()).sum() / norm
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        assert logit.grad is not None
         logit.grad.index_fill_(0, frozen_idx, 0.0)
         opt.step()
     if timings is not None:  # the optimisation loop alone (the rest of ours_refine is set-up)
@@ -119,7 +120,7 @@ def _crop_windows(
     (None when none does)."""
     tm, tr = masks, regions
     # common crop window around (mask | coarse region) of every view
-    boxes = []
+    boxes: list[tuple[int, int, int, int] | None] = []
     for m, r in zip(tm, tr, strict=True):
         ys, xs = np.nonzero(m | r)
         if len(xs) == 0:

@@ -723,7 +723,9 @@ def _run_in_process(
                 if loaded.gaussians is None:  # pragma: no cover - realm.sim scenes have their PLY
                     raise ConfigError(f"{info.scene_dir}: no 3DGS PLY")
                 oracle = GroundTruthOracle(
-                    loaded.gaussians.to(resolve_device(device)), truth.gaussian_ids, backend=backend
+                    loaded.gaussians.to(resolve_device(device)),
+                    torch.as_tensor(truth.gaussian_ids),
+                    backend=backend,
                 )
                 agent = Agent(
                     loaded,

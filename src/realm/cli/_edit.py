@@ -161,7 +161,8 @@ def replace_cmd(
 
     def edit(scene, mask, _cams):
         if asset is not None:
-            a, src = load_asset(asset), {"kind": "ply", "path": str(asset), "sha256": file_sha256(asset)}
+            a = load_asset(asset)
+            src: dict[str, Any] = {"kind": "ply", "path": str(asset), "sha256": file_sha256(asset)}
         elif asset_instance is not None:
             a = asset_from_mask(scene, instance_mask(scene, asset_instance).to(scene.device))
             src = {"kind": "instance", "instance_id": asset_instance}
@@ -215,6 +216,7 @@ def style_cmd(
             if ref is not None:
                 editor = ClassicalImageEditor(reference=ref)
             else:
+                assert parser is not None and instruction is not None
                 spec = parser.parse(instruction)
                 if spec.rgb is None:
                     raise ConfigError(f"--optimize needs a colour; {instruction!r} names none")
@@ -229,6 +231,7 @@ def style_cmd(
             return res
         if ref is not None:
             return color_transfer(scene, mask, ref, cfg=transfer_cfg)
+        assert instruction is not None
         return recolour(scene, mask, instruction, parser=parser, cfg=recolour_cfg)
 
     return _run(path, target, output, out, edit)

@@ -42,7 +42,7 @@ def per_gaussian_values(scene: GaussianScene, name: str) -> torch.Tensor:
     n = scene.num_gaussians
     if name in scene.attributes:
         return scene.attributes[name]
-    cols = []
+    cols: list[torch.Tensor] = []
     while f"{name}_{len(cols)}" in scene.attributes:
         cols.append(scene.attributes[f"{name}_{len(cols)}"])
     if cols:
@@ -79,9 +79,11 @@ def render_picture(
             return colorize_ids(ids[0])
         feat = attr.reshape(attr.shape[0], -1).float()
         out = render(scene, camera, features=feat, rgb=False, depth="none", backend=backend)
+        assert out.features is not None
         return colorize_features(out.features[0], mask=out.alpha[0, ..., 0] > ALPHA_MASK)
     if show == "depth":
         out = render(scene, camera, rgb=False, depth="expected", backend=backend)
+        assert out.depth is not None
         return colorize_depth(out.depth[0], mask=out.alpha[0, ..., 0] > ALPHA_MASK)
     if show == "alpha":
         out = render(scene, camera, rgb=False, depth="none", backend=backend)
@@ -89,6 +91,7 @@ def render_picture(
         return np.repeat(a[..., None], 3, axis=-1)
     bg = torch.tensor(background, dtype=torch.float32)
     out = render(scene, camera, backgrounds=bg, sh_degree=sh_degree, depth="none", backend=backend)
+    assert out.colors is not None
     return (out.colors[0].clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
 
 

@@ -191,6 +191,7 @@ def target_weight(scene: GaussianScene, mask: Tensor, cameras: Cameras, **render
     feat = mask.to(scene.means.dtype)[:, None]
     with torch.no_grad():
         out = render(scene, cameras, features=feat, rgb=False, depth="none", **render_kw)
+    assert out.features is not None
     return out.features[..., 0]
 
 
@@ -218,7 +219,9 @@ def optimize_style(
         )
     cams = pick_views(cameras, cfg.num_views, cfg.resolution)
     with torch.no_grad():
-        before = render(frozen, cams, depth="none", **kw).colors.clamp(0, 1)  # (C, H, W, 3)
+        colors = render(frozen, cams, depth="none", **kw).colors
+        assert colors is not None
+        before = colors.clamp(0, 1)  # (C, H, W, 3)
     weight = target_weight(frozen, mask, cams, **kw)
     foot = weight > cfg.footprint_threshold  # (C, H, W)
     seen = (foot.sum((1, 2)) >= cfg.min_footprint_pixels).cpu().numpy()
@@ -250,6 +253,7 @@ def optimize_style(
         target_sh = torch.cat([dc, rest], 1)
         sh = frozen.sh.index_put((idx,), target_sh)  # out of place: only target rows carry gradients
         out = render(frozen.replace(sh=sh), cams[views], depth="none", **kw).colors
+        assert out is not None
         wm = wmask[views]
         return (((out - goal[views]) ** 2) * wm).sum() / (wm.sum() * 3).clamp_min(1)
 

@@ -40,6 +40,7 @@ def render_rows(scene: GaussianScene, cameras: Cameras, **render_kw: Any) -> np.
 
     with torch.no_grad():
         colors = render(scene, cameras, depth="none", **render_kw).colors
+    assert colors is not None
     return (colors.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
 
 

@@ -143,7 +143,7 @@ def mask_to_boundary(mask: np.ndarray, dilation_ratio: float = GG_DILATION_RATIO
     """(H, W) bool inner boundary of (H, W) bool ``mask``: mask minus its zero-padded erosion (see module doc)."""
     mask = np.asarray(mask)
     assert mask.dtype == np.bool_ and mask.ndim == 2, (mask.dtype, mask.shape)
-    d = boundary_width(*mask.shape, dilation_ratio)
+    d = boundary_width(mask.shape[0], mask.shape[1], dilation_ratio)
     eroded = ndimage.minimum_filter(mask.view(np.uint8), size=2 * d + 1, mode="constant", cval=0)
     return mask & (eroded == 0)
 

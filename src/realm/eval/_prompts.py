@@ -18,7 +18,7 @@ from typing import Any, Literal
 from realm.errors import ConfigError
 
 QueryKind = Literal["explicit", "implicit"]
-QUERY_KINDS: tuple[str, ...] = ("explicit", "implicit")
+QUERY_KINDS: tuple[QueryKind, ...] = ("explicit", "implicit")
 
 
 @dataclass(frozen=True)

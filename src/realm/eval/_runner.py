@@ -87,6 +87,7 @@ def render_mask(engine, mask3d: np.ndarray, cameras) -> list[np.ndarray]:
         sizes.setdefault((int(cameras.width[i]), int(cameras.height[i])), []).append(i)
     for idx in sizes.values():
         r = render(engine.scene, cameras[idx], features=m, rgb=False, depth="none", backend=engine.backend)
+        assert r.features is not None
         f = r.features[..., 0].cpu().numpy() > 0.5
         for j, i in enumerate(idx):
             out[i] = f[j]
@@ -132,7 +133,7 @@ def evaluate(
         views = [v for v in dataset.test_views if (v, obj) in gts]
         pos = [dataset.test_views.index(v) for v in views]
         mine, mine_c = [], []
-        if views:
+        if views and test_cams is not None:
             sub = test_cams[pos]
             preds = render_mask(engine, r.mask3d, sub)
             predc = render_mask(engine, r.coarse_mask3d, sub)

@@ -64,7 +64,7 @@ def split_cameras(cameras: Cameras, root: Path) -> tuple[Cameras, Cameras | None
 
 
 def held_out_quality(
-    field: IdentityField, scene, test: Cameras, root: Path, *, backend: str = "auto"
+    field: IdentityField, scene, test: Cameras | None, root: Path, *, backend: str = "auto"
 ) -> dict[str, Any] | None:
     """Rendered id maps on held-out views against ground truth (mean best-match IoU per GT instance)
     and per-Gaussian label purity, when ``gt_ids/`` and ``gaussian_ids.npy`` exist."""

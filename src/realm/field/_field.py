@@ -93,6 +93,7 @@ class IdentityField:
                 depth="none",
                 backend=backend,
             )
+            assert out.features is not None
             logits = self.classify(out.features)
             ids = logits.argmax(-1) + 1
             ids[out.alpha[..., 0] < min_alpha] = 0
@@ -197,7 +198,7 @@ def best_match_iou(
             inter[key] = inter.get(key, 0) + int(c)
     wanted = [k for k in gt_area if k > 0] if gt_ids is None else gt_ids
     out = {}
-    for gid in wanted:
+    for gid in map(int, wanted):
         best = 0.0
         for (g, p), i in inter.items():
             if g == gid:

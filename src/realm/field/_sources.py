@@ -14,6 +14,7 @@ Specs (``realm field build --masks``):
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -69,16 +70,18 @@ def load_masks(
         from PIL import Image
 
         masks = []
-        it = range(len(cameras))
+        it: Iterable[int] = range(len(cameras))
         if progress:
             from rich.progress import track
 
             it = track(it, description="SAM automatic masks")
         for i in it:
-            p = cameras.image_paths[i]
-            if p is None or not Path(p).is_file():
-                raise SceneFormatError(p or names[i], "training image missing (SAM masks need the images)")
-            with Image.open(p) as im:
+            image_path = cameras.image_paths[i]
+            if image_path is None or not Path(image_path).is_file():
+                raise SceneFormatError(
+                    image_path or names[i], "training image missing (SAM masks need the images)"
+                )
+            with Image.open(image_path) as im:
                 img = np.asarray(im.convert("RGB"))
             masks.append(InstanceMasks(view=names[i], ids=amg.generate_id_map(img), associated=False))
         return MaskSet(masks, False, f"sam:{Path(model_dir).name}")

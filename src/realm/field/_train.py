@@ -192,6 +192,7 @@ class _FeatureMaps:
         out = render(
             self.scene, self.cams[v], features=features, rgb=False, depth="none", backend=self.backend
         )
+        assert out.features is not None
         return out.features[0]
 
 

@@ -1,4 +1,12 @@
-"""realm.models."""
+"""2D model adapters behind two protocols, ``Grounder`` (sentence -> box) and ``BoxSegmenter``
+(box -> mask), all built from one spec syntax (``_spec.py``: ``sim[:KEY=VALUE,...]``,
+``http(s)://HOST[:PORT][/PATH][#MODEL]``, ``qwen:DIR``, ``sam:DIR`` or a folder) by
+:func:`build_grounder`, :func:`build_segmenter` and :func:`build_chat_client`.
+
+Real adapters: an OpenAI-compatible chat-completions client (grounding and text prompts), a local
+Qwen2.5-VL, SAM / SAM 2 box segmentation and automatic masks. Simulated models (``realm.sim``,
+evaluation tools) get a view's ground truth only through :class:`ViewContext`.
+"""
 
 # One spec syntax for every model ('sim[:k=v,..]', http(s)://..., 'qwen:DIR', 'sam:DIR' or a folder).
 from realm.models._factory import build_chat_client as build_chat_client

@@ -98,7 +98,7 @@ def load_local_model(
     tf = require_transformers()
     model_dir = resolve_model_dir(name_or_path)
     model_type = read_model_config(model_dir).get("model_type")
-    if model_type not in supported:
+    if not isinstance(model_type, str) or model_type not in supported:
         raise ModelError(
             f"{model_dir}: model_type {model_type!r} is not a {what} (supported: {', '.join(supported)})"
         )

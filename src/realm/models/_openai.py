@@ -457,8 +457,8 @@ class OpenAIGrounder:
             and isinstance(data.get("choices"), list)
             and data["choices"]
         ):
-            choice = data["choices"][0] if isinstance(data["choices"][0], dict) else {}
-            msg = choice.get("message") if isinstance(choice.get("message"), dict) else {}
+            choice: dict[str, Any] = data["choices"][0] if isinstance(data["choices"][0], dict) else {}
+            msg: dict[str, Any] = choice["message"] if isinstance(choice.get("message"), dict) else {}
             content = _content_text(msg.get("content"))
             if not content.strip() and isinstance(msg.get("refusal"), str):
                 content = msg["refusal"]
@@ -506,7 +506,7 @@ class OpenAIGrounder:
         image_part: dict[str, Any] = {"type": "image_url", "image_url": {"url": url}}
         if cfg.image_detail != "none":
             image_part["image_url"]["detail"] = cfg.image_detail
-        messages = [
+        messages: list[dict[str, Any]] = [
             {"role": "system", "content": grounding_system_prompt(self.frame, input_wh)},
             {"role": "user", "content": [image_part, {"type": "text", "text": grounding_user_prompt(query)}]},
         ]

@@ -17,6 +17,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -82,8 +83,8 @@ class QwenImagePatcher:
             temporal_patch_size=int(prep.get("temporal_patch_size", 2)),
             min_pixels=int(min_pixels),
             max_pixels=int(max_pixels),
-            image_mean=tuple(float(v) for v in prep.get("image_mean", CLIP_MEAN)),
-            image_std=tuple(float(v) for v in prep.get("image_std", CLIP_STD)),
+            image_mean=_rgb_triple(prep.get("image_mean", CLIP_MEAN)),
+            image_std=_rgb_triple(prep.get("image_std", CLIP_STD)),
         )
 
     @property
@@ -116,7 +117,7 @@ class QwenImagePatcher:
         h, w = resized.shape[:2]
         p, m, t = self.patch_size, self.merge_size, self.temporal_patch_size
         assert h % (p * m) == 0 and w % (p * m) == 0, (h, w, p, m)
-        x = resized.astype(np.float32) / 255.0
+        x: np.ndarray = resized.astype(np.float32) / 255.0
         x = (x - np.asarray(self.image_mean, np.float32)) / np.asarray(self.image_std, np.float32)
         x = x.transpose(2, 0, 1)  # (C, H, W)
         c = x.shape[0]
@@ -345,3 +346,9 @@ def _stop_token_ids(model, tokenizer) -> list[int]:
     if not ids:
         raise ModelError("tokenizer and generation config define no end-of-answer token")
     return ids
+
+
+def _rgb_triple(values: Any) -> tuple[float, float, float]:
+    """Three floats (a processor config's per-channel mean or std)."""
+    r, g, b = (float(v) for v in values)
+    return r, g, b

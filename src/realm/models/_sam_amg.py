@@ -321,7 +321,12 @@ class SamAutomaticMaskGenerator:
             AmgMask(
                 mask=masks_np[i],
                 area=int(masks_np[i].sum()),
-                bbox_xyxy=tuple(float(v) for v in boxes_np[i]),
+                bbox_xyxy=(
+                    float(boxes_np[i][0]),
+                    float(boxes_np[i][1]),
+                    float(boxes_np[i][2]),
+                    float(boxes_np[i][3]),
+                ),
                 predicted_iou=float(iou_np[i]),
                 stability_score=float(stab_np[i]),
                 point_xy=(float(pts_np[i, 0]), float(pts_np[i, 1])),

@@ -1,4 +1,11 @@
-"""realm.sim."""
+"""Synthetic scenes with ground truth, and SIMULATED 2D models that read it.
+
+:func:`generate_scene` / :func:`write_scene` make a procedural tabletop room (a 3DGS PLY, cameras,
+renders, ground-truth id maps, instance table, prompts; docs/SYNTH.md). The simulated grounder,
+segmenter and mask source are EVALUATION TOOLS, not models: they read a view's ground truth (a
+:class:`SimView`, i.e. ``realm.models.ViewContext``) and err under a documented, seeded error model
+(docs/SIMULATED_MODELS.md), so that the 3D pipeline can be measured without weights.
+"""
 
 from realm.sim._gt import GroundTruth as GroundTruth
 from realm.sim._gt import Instance as Instance
