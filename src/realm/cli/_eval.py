@@ -42,25 +42,13 @@ def eval_cmd(
     """
     from rich.console import Console
 
-    from realm.agent import Agent
-    from realm.cli._query import note_simulated
+    from realm.cli._query import open_agent
     from realm.eval._datasets import read_dataset
     from realm.eval._runner import evaluate, write_eval
 
     con = Console(stderr=True)
     ds = read_dataset(path, prompts=prompts)
-    s = Agent(
-        path,
-        field,
-        grounder=mllm,
-        segmenter=sam,
-        model=model,
-        api_key_env=api_key_env,
-        cfg=cfg,
-        device=device,
-        backend=backend,
-    )
-    note_simulated(con, s)
+    s = open_agent(con, path, field, mllm, sam, model, api_key_env, cfg, device, backend)
     kinds = ("explicit", "implicit") if kind == "all" else (kind,)
     with con.status("evaluating") as st:
 

@@ -43,24 +43,14 @@ def lmseg(
     from rich.console import Console
 
     from realm._io import write_png
-    from realm.agent import Agent
     from realm.agent._config import QueryConfig
     from realm.agent._lmseg import lmseg as run_lmseg
     from realm.agent._output import draw_box, overlay
-    from realm.cli._query import note_simulated
+    from realm.cli._query import open_agent
     from realm.errors import ConfigError
 
-    s = Agent(
-        path,
-        field,
-        grounder=mllm,
-        segmenter=sam,
-        model=model,
-        api_key_env=api_key_env,
-        cfg=QueryConfig(render_max_side=max_side),
-        device=device,
-        backend=backend,
-    )
+    cfg = QueryConfig(render_max_side=max_side)
+    s = open_agent(Console(stderr=True), path, field, mllm, sam, model, api_key_env, cfg, device, backend)
     cams = s.engine.cameras
     names = list(cams.names)
     if view in names:
@@ -71,7 +61,6 @@ def lmseg(
         raise ConfigError(f"--view {view!r}: not a camera index (0..{len(names) - 1}) or name")
     rv = s.engine.render_views(cams[[i]], [i])
     context = s.engine.view_contexts(rv)[0]
-    note_simulated(Console(stderr=True), s)
     r = run_lmseg(names[i], rv.images[0], rv.id_maps[0], query, s.grounder, s.segmenter, context=context)
     print(json.dumps(r.summary(), indent=2))
     pic = rv.images[0]

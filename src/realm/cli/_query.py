@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import tyro
 
 from realm.agent._config import QueryConfig
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+    from realm.agent import Agent
 
 
 def query(
@@ -39,23 +44,11 @@ def query(
     """
     from rich.console import Console
 
-    from realm.agent import Agent
     from realm.agent._output import write_query_outputs
 
     con = Console(stderr=True)
     with con.status("opening scene, field and models") as status:
-        s = Agent(
-            path,
-            field,
-            grounder=mllm,
-            segmenter=sam,
-            model=model,
-            api_key_env=api_key_env,
-            cfg=cfg,
-            device=device,
-            backend=backend,
-        )
-        note_simulated(con, s)
+        s = open_agent(con, path, field, mllm, sam, model, api_key_env, cfg, device, backend)
         r = s.query(sentence, on_stage=lambda st: status.update(st))
     write_query_outputs(
         s.engine,
@@ -79,10 +72,36 @@ def query(
     return 0
 
 
-def note_simulated(con, agent) -> None:
-    """Say, in yellow on the console ``con``, when the agent's 2D models are SIMULATED."""
+def open_agent(
+    con: Console,
+    path: Path,
+    field: Path,
+    mllm: str,
+    sam: str | None,
+    model: str | None,
+    api_key_env: str,
+    cfg: QueryConfig,
+    device: str,
+    backend: str,
+) -> Agent:
+    """``realm.Agent`` from the command-line options shared by query, eval and lmseg (``--mllm`` is the
+    grounder spec, ``--sam`` the segmenter spec); says on the console ``con`` when a model is SIMULATED."""
+    from realm.agent import Agent
+
+    agent = Agent(
+        path,
+        field,
+        grounder=mllm,
+        segmenter=sam,
+        model=model,
+        api_key_env=api_key_env,
+        cfg=cfg,
+        device=device,
+        backend=backend,
+    )
     if agent.simulated:
         con.print(
             "[yellow]using SIMULATED 2D models (evaluation tools reading ground truth): "
             f"{agent.grounder.name}, {agent.segmenter.name}"
         )
+    return agent
