@@ -120,22 +120,18 @@ def _crop_windows(
     (None when none does)."""
     tm, tr = masks, regions
     # common crop window around (mask | coarse region) of every view
-    boxes: list[tuple[int, int, int, int] | None] = []
-    for m, r in zip(tm, tr, strict=True):
+    boxes: dict[int, tuple[int, int, int, int]] = {}  # view position -> XYXY box of what it shows
+    for i, (m, r) in enumerate(zip(tm, tr, strict=True)):
         ys, xs = np.nonzero(m | r)
-        if len(xs) == 0:
-            boxes.append(None)
-            continue
-        boxes.append((xs.min(), ys.min(), xs.max() + 1, ys.max() + 1))
-    valid = [i for i, b in enumerate(boxes) if b is not None]
-    if not valid:
+        if len(xs):
+            boxes[i] = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+    if not boxes:
         return None
     mg = margin
-    cw = min(int(small.width.min()), max(boxes[i][2] - boxes[i][0] for i in valid) + 2 * mg)
-    ch = min(int(small.height.min()), max(boxes[i][3] - boxes[i][1] for i in valid) + 2 * mg)
+    cw = min(int(small.width.min()), max(b[2] - b[0] for b in boxes.values()) + 2 * mg)
+    ch = min(int(small.height.min()), max(b[3] - b[1] for b in boxes.values()) + 2 * mg)
     crops, targets = [], []
-    for i in valid:
-        x0, y0, x1, y1 = boxes[i]
+    for i, (x0, y0, x1, y1) in boxes.items():
         w, h = int(small.width[i]), int(small.height[i])
         ox = int(np.clip((x0 + x1) // 2 - cw // 2, 0, w - cw))
         oy = int(np.clip((y0 + y1) // 2 - ch // 2, 0, h - ch))

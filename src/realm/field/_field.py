@@ -200,8 +200,8 @@ def best_match_iou(
     out = {}
     for gid in map(int, wanted):
         best = 0.0
-        for (g, p), i in inter.items():
-            if g == gid:
-                best = max(best, i / (gt_area[g] + pred_area[p] - i))
+        for (g_id, p_id), i in inter.items():
+            if g_id == gid:
+                best = max(best, i / (gt_area[g_id] + pred_area[p_id] - i))
         out[int(gid)] = best
     return out

@@ -410,7 +410,8 @@ def _best_bbox_instance(gt: np.ndarray, box: tuple[int, int, int, int], inside: 
     best, best_key = 0, (-1.0, -1)
     for k in np.flatnonzero(inside).tolist():
         sy, sx = slices[k - 1]
-        fit = box_iou_xyxy(tuple(float(v) for v in box), (sx.start, sy.start, sx.stop, sy.stop))
+        x0, y0, x1, y1 = (float(v) for v in box)
+        fit = box_iou_xyxy((x0, y0, x1, y1), (sx.start, sy.start, sx.stop, sy.stop))
         if (fit, int(inside[k])) > best_key:
             best, best_key = int(k), (fit, int(inside[k]))
     return best
