@@ -186,7 +186,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         grounder = ServedSimGrounder(inner, server.url)
         segmenter = LatencySegmenter(make_simulated_segmenter("sim"), args.sam_latency, seed=args.seed)
         oracle = GroundTruthOracle(big.scene, big.gt_ids, backend=backend)
-        engine = QueryEngine(big.scene, field, big.train, cfg=cfg, backend=backend, oracle=oracle)
+        engine = QueryEngine(big.scene, field, big.train, cfg=cfg, backend=backend, ground_truth=oracle)
         t0 = time.perf_counter()
         engine.candidate_views()
         _ = engine.labels

@@ -61,7 +61,7 @@ def run(
         boxed: dict[int, int] = {}
         seen: dict[int, int] = {}
         for name, ids in views:
-            m = g.ground_multi(None, q["text"], view=SimView(f"{name}", ids))
+            m = g.ground_multi(None, q["text"], context=SimView(f"{name}", ids))
             calls += 1
             visible = {t for t in targets if m.extra["sim_target_outcomes"][t] != "not_visible"}
             answered = set(m.extra["sim_answer_ids"]) if m.error is None else set()

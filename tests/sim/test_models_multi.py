@@ -44,26 +44,26 @@ def test_is_a_multi_grounder_and_resolves_set_queries():
     assert g.targets_of("the umbrella") == [] and g.targets_of("nonsense") is None
     assert [r["id"] for r in g.targets_of("the red mug")] == [3]
     assert g.ground_multi(None, "all the mugs").error == NEEDS_GT_ERROR
-    assert "not in the simulation" in g.ground_multi(None, "nonsense", view=SimView("v", GT)).error
+    assert "not in the simulation" in g.ground_multi(None, "nonsense", context=SimView("v", GT)).error
 
 
 def test_p0_boxes_every_visible_target_and_nothing_else():
     g = grounder(p=0.0)
     for v in range(20):
-        m = g.ground_multi(None, "all the mugs", view=SimView(f"v{v}", GT))
+        m = g.ground_multi(None, "all the mugs", context=SimView(f"v{v}", GT))
         assert m.error is None and sorted(answer_ids(m)) == [3, 4] and len(m.boxes) == 2
         assert sorted(b.label for b in m.boxes) == ["blue mug", "red mug"]
-        m = g.ground_multi(None, "the umbrella", view=SimView(f"v{v}", GT))
+        m = g.ground_multi(None, "the umbrella", context=SimView(f"v{v}", GT))
         assert m.absent and not m.boxes and m.error is None and m.explanation
         # both targets barely visible / absent from the view: a clean "none"
-        assert g.ground_multi(None, "the tiny cup and the vase", view=SimView(f"v{v}", GT)).absent
+        assert g.ground_multi(None, "the tiny cup and the vase", context=SimView(f"v{v}", GT)).absent
 
 
 def test_wrong_answers_per_target_never_name_another_target():
     g = grounder(p=0.5)
     n_wrong, n = 0, 0
     for v in range(300):
-        m = g.ground_multi(None, "the red mug and the green book", view=SimView(f"v{v}", GT))
+        m = g.ground_multi(None, "the red mug and the green book", context=SimView(f"v{v}", GT))
         assert m.error is None
         outs = m.extra["sim_target_outcomes"]
         assert set(outs) == {3, 5}
@@ -79,7 +79,7 @@ def test_absent_answer_rate_boxes_something_for_absent_objects():
     for rate in (0.0, 0.1, 0.5):
         g = grounder(cfg=SimGrounderConfig(malformed_rate=0.0, absent_answer_rate=rate))
         hits = [
-            bool(g.ground_multi(None, "the umbrella", view=SimView(f"v{v}", GT)).boxes) for v in range(600)
+            bool(g.ground_multi(None, "the umbrella", context=SimView(f"v{v}", GT)).boxes) for v in range(600)
         ]
         assert abs(np.mean(hits) - rate) < 0.04, (rate, np.mean(hits))
     g = make_simulated_grounder(
@@ -93,8 +93,8 @@ def test_single_object_queries_answer_exactly_as_ground():
     for v in range(60):
         gt = GT if v % 2 else np.where(GT == 3, 1, GT)  # red mug hidden in every other view
         for q in [*QUERY_OF.values(), "the red mug"]:
-            one = g.ground(None, q, view=SimView(f"v{v}", gt))
-            m = g.ground_multi(None, q, view=SimView(f"v{v}", gt))
+            one = g.ground(None, q, context=SimView(f"v{v}", gt))
+            m = g.ground_multi(None, q, context=SimView(f"v{v}", gt))
             assert len(m.boxes) <= 1
             first = m.first()
             assert (first.found, first.box_xyxy, first.label) == (one.found, one.box_xyxy, one.label)
@@ -104,8 +104,8 @@ def test_single_object_queries_answer_exactly_as_ground():
 def test_deterministic_and_async_agrees():
     g, h = grounder(seed=2), grounder(seed=2)
     for v in range(10):
-        a = g.ground_multi(None, "all the mugs", view=SimView(f"v{v}", GT))
-        b = asyncio.run(h.aground_multi(None, "all the mugs", view=SimView(f"v{v}", GT)))
+        a = g.ground_multi(None, "all the mugs", context=SimView(f"v{v}", GT))
+        b = asyncio.run(h.aground_multi(None, "all the mugs", context=SimView(f"v{v}", GT)))
         assert dataclasses.replace(a, latency_s=0) == dataclasses.replace(b, latency_s=0)
 
 
@@ -113,7 +113,7 @@ def test_malformed_replies_are_errors_not_absent():
     g = grounder(cfg=SimGrounderConfig(malformed_rate=1.0))
     for v in range(40):
         for q in ("all the mugs", "the umbrella"):
-            m = g.ground_multi(None, q, view=SimView(f"v{v}", GT))
+            m = g.ground_multi(None, q, context=SimView(f"v{v}", GT))
             assert m.extra["sim_malformed"] in ("truncated", "prose")
             assert m.error is not None and not m.boxes and not m.absent, m
 

@@ -151,8 +151,8 @@ def test_served_sim_grounder_registers_views_over_http_and_matches_the_in_proces
         assert served.name.startswith("simulated")
         for k, (img, ids, _) in enumerate(views):
             view = SimView(f"view{k}", ids)
-            a = served.ground(img, "what holds my coffee?", view=view)
-            b = sim.ground(img, "what holds my coffee?", view=view)
+            a = served.ground(img, "what holds my coffee?", context=view)
+            b = sim.ground(img, "what holds my coffee?", context=view)
             assert a.found == b.found
             if a.found:  # same seeded answer, through the model's frame and back
                 assert np.allclose(a.box_xyxy, b.box_xyxy, atol=0.6), (a.box_xyxy, b.box_xyxy)
@@ -169,7 +169,7 @@ def test_latency_segmenter_waits_and_records_sam_calls():
     acc = QueryAccounting()
     t0 = time.perf_counter()
     with acc.stage("local"):
-        out = [seg.segment(img, boxes[1], image_key="v", view=SimView("v", ids)) for _ in range(3)]
+        out = [seg.segment(img, boxes[1], image_key="v", context=SimView("v", ids)) for _ in range(3)]
     assert time.perf_counter() - t0 >= 3 * 0.03
     assert all(m.mask[ids == 1].mean() > 0.8 and m.latency_s >= 0.03 for m in out)
     s = acc.summary()
@@ -194,7 +194,7 @@ def test_launcher_serves_from_a_scene_folder(tmp_path, capsys):
         assert server.cfg.latency.concurrency == 16 and server.cfg.latency.tail_factor == 3.0
         served = ServedSimGrounder(OpenAIGrounder(server.base_url, MODEL), server.base_url)
         served.inner.check()
-        g = served.ground(img, "the blue ball", view=SimView("v5", ids))
+        g = served.ground(img, "the blue ball", context=SimView("v5", ids))
         assert g.error is None and g.extra["usage"]["prompt_tokens"] > 0
     assert launcher.main([str(tmp_path / "missing")]) == 1
     assert capsys.readouterr().err.startswith("latency_server: error:")

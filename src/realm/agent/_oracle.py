@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import torch
 
 from realm.scene import Cameras, GaussianScene
+
+
+class GroundTruthSource(Protocol):
+    """Anything that renders the ground-truth instance ids of cameras (for simulated models only)."""
+
+    def id_maps(self, cameras: Cameras) -> np.ndarray:
+        """(C, H, W) int32 ground-truth id maps (0 = empty)."""
+        ...
 
 
 @dataclass
@@ -45,6 +54,7 @@ class GroundTruthOracle:
         valid = self._col >= 0
         onehot[valid, self._col[valid]] = 1.0
         out = render(self.scene, cameras, features=onehot, rgb=False, depth="none", backend=self.backend)
+        assert out.features is not None
         best = out.features.argmax(-1)
         ids = self._ids.to(best.device)[best] if k else torch.zeros_like(best)
         ids[out.alpha[..., 0] < self.min_alpha] = 0

@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from realm._util import atomic_path, output_set, save_npy_atomic, write_json_atomic
+from realm._io import write_png
+from realm._util import output_set, save_npy_atomic, write_json_atomic
 from realm.agent._query import QueryEngine, QueryResult
 
 OVERLAY_COLOR = np.array([255, 40, 40], np.float32)
@@ -24,13 +25,6 @@ def overlay(image: np.ndarray, mask: np.ndarray, *, strength: float = 0.55) -> n
     return out.clip(0, 255).astype(np.uint8)
 
 
-def save_png(path: Path, image: np.ndarray) -> None:
-    from PIL import Image
-
-    with atomic_path(path, suffix=".png") as tmp:
-        Image.fromarray(image).save(tmp, format="PNG")
-
-
 @torch.no_grad()
 def result_overlays(
     engine: QueryEngine, result: QueryResult, *, max_views: int = 4
@@ -44,6 +38,7 @@ def result_overlays(
     cams = cand.cameras[idx]
     m = torch.as_tensor(result.mask3d, dtype=torch.float32, device=engine.scene.device)[:, None]
     out = render(engine.scene, cams, features=m, rgb=True, depth="none", backend=engine.backend)
+    assert out.colors is not None and out.features is not None
     pics = []
     for j in range(len(cams)):
         rgb = (out.colors[j].clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
@@ -71,7 +66,7 @@ def write_query_outputs(
             pics = result_overlays(engine, result)
             if pics:
                 grid = np.concatenate([p for _, p in pics], axis=1)
-                save_png(tmp / "overlays.png", grid)
+                write_png(tmp / "overlays.png", grid)
                 files["overlays"] = "overlays.png"
         doc = result.to_json()
         doc["files"] = files

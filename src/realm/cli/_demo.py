@@ -46,7 +46,7 @@ def demo(
     import torch
     from rich.console import Console
 
-    from realm.agent import QueryConfig, open_session
+    from realm.agent import Agent, QueryConfig, read_ground_truth
     from realm.agent._output import write_query_outputs
     from realm.edit import recolour, remove, write_edit
     from realm.field import TrainConfig
@@ -102,10 +102,10 @@ def demo(
     timings["field"] = time.perf_counter() - t0
 
     con.print(f"[3/4] queries with the SIMULATED grounder (p={p}) and segmenter")
-    s = open_session(
+    s = Agent(
         scene_dir,
         out / "field",
-        mllm=f"sim:p={p},seed={seed}",
+        grounder=f"sim:p={p},seed={seed}",
         cfg=QueryConfig(seed=seed),
         device=device,
         backend=backend,
@@ -117,7 +117,7 @@ def demo(
     for k, (obj, kind) in enumerate(picks, start=1):
         q = prompts[obj][kind][0]
         t0 = time.perf_counter()
-        r = s.engine.run(q, s.grounder, s.segmenter)
+        r = s.query(q)
         timings[f"query_{k}"] = time.perf_counter() - t0
         write_query_outputs(
             s.engine,
@@ -129,12 +129,12 @@ def demo(
                 "models": {"grounder": s.grounder.name, "segmenter": s.segmenter.name, "simulated": True},
             },
         )
-        gt = s.engine.oracle.gaussian_ids.cpu().numpy() if s.engine.oracle is not None else None
+        gt = read_ground_truth(scene_dir).gaussian_ids
         inst = next(
             (i for i in json.loads((scene_dir / "instances.json").read_text()) if i["name"] == obj), None
         )
         iou = None
-        if gt is not None and inst is not None:
+        if inst is not None:
             want = gt == inst["id"]
             iou = float((want & r.mask3d).sum() / max(1, (want | r.mask3d).sum()))
         results.append((obj, kind, q, r, iou))
@@ -245,6 +245,8 @@ def transfer_ground_truth(capture: Path, trained: Path) -> None:
             shutil.copytree(capture / name, trained / name, dirs_exist_ok=True)
     source = read_ply(capture / "point_cloud.ply").means.numpy()
     ids = np.load(capture / "gaussian_ids.npy")
-    means = load_scene(trained).gaussians.means.numpy()
+    gaussians = load_scene(trained).gaussians
+    assert gaussians is not None, trained  # written by realm train just before
+    means = gaussians.means.numpy()
     _, nearest = cKDTree(source).query(means, k=1)
     save_npy_atomic(trained / "gaussian_ids.npy", ids[nearest].astype(np.int32))

@@ -29,6 +29,9 @@ class TargetArgs:
     mllm: str | None = None
     """Grounder spec for the query (sim, http(s)://HOST[:PORT][/PATH][#MODEL], qwen:DIR); for style also
     parses the instruction when it is an http(s) server."""
+    sam: str | None = None
+    """Segmenter spec for the query: 'sim' (simulated, synthetic scenes only), 'sam:DIR' or a SAM / SAM 2
+    folder (default: 'sim' with a simulated grounder)."""
 
 
 @dataclass(frozen=True)
@@ -62,7 +65,14 @@ def _run(path: Path, target: TargetArgs, out_args: OutputArgs, out: Path, edit_f
 
     scene, cameras, inputs = _load(path, out_args.device)
     tgt = resolve_target(
-        path, mask=target.mask, query=target.query, field=target.field, mllm=target.mllm, scene=scene
+        path,
+        mask=target.mask,
+        query=target.query,
+        field=target.field,
+        mllm=target.mllm,
+        sam=target.sam,
+        scene=scene,
+        query_options={"device": out_args.device, "backend": out_args.backend},
     )
     result = edit_fn(scene, tgt.mask.to(scene.device), cameras)
     result.record["inputs"].update(inputs)
@@ -151,7 +161,8 @@ def replace_cmd(
 
     def edit(scene, mask, _cams):
         if asset is not None:
-            a, src = load_asset(asset), {"kind": "ply", "path": str(asset), "sha256": file_sha256(asset)}
+            a = load_asset(asset)
+            src: dict[str, Any] = {"kind": "ply", "path": str(asset), "sha256": file_sha256(asset)}
         elif asset_instance is not None:
             a = asset_from_mask(scene, instance_mask(scene, asset_instance).to(scene.device))
             src = {"kind": "instance", "instance_id": asset_instance}
@@ -205,6 +216,7 @@ def style_cmd(
             if ref is not None:
                 editor = ClassicalImageEditor(reference=ref)
             else:
+                assert parser is not None and instruction is not None
                 spec = parser.parse(instruction)
                 if spec.rgb is None:
                     raise ConfigError(f"--optimize needs a colour; {instruction!r} names none")
@@ -219,6 +231,7 @@ def style_cmd(
             return res
         if ref is not None:
             return color_transfer(scene, mask, ref, cfg=transfer_cfg)
+        assert instruction is not None
         res = recolour(scene, mask, instruction, parser=parser, cfg=recolour_cfg)
         _say_if_fell_back(parser)
         return res

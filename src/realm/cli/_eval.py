@@ -56,7 +56,7 @@ def eval_cmd(
     """
     from rich.console import Console
 
-    from realm.agent._session import open_session
+    from realm.cli._query import open_agent
     from realm.errors import ConfigError
     from realm.eval._datasets import read_dataset
     from realm.eval._runner import evaluate, write_eval
@@ -79,21 +79,7 @@ def eval_cmd(
         raise ConfigError(f"{path}: --ray runs the scenes of a dataset root; this is one scene")
     con = Console(stderr=True)
     ds = read_dataset(path, prompts=prompts)
-    s = open_session(
-        path,
-        field,
-        mllm=mllm,
-        model=model,
-        sam=sam,
-        api_key_env=api_key_env,
-        cfg=cfg,
-        device=device,
-        backend=backend,
-    )
-    if s.simulated:
-        con.print(
-            f"[yellow]using SIMULATED 2D models (evaluation tools reading ground truth): {s.grounder.name}, {s.segmenter.name}"
-        )
+    s = open_agent(con, path, field, mllm, sam, model, api_key_env, cfg, device, backend)
     with con.status("evaluating") as st:
 
         def on_query(k: int, n: int, q: str) -> None:

@@ -41,6 +41,7 @@ def build(
     """
     from realm.exec import FieldSpec, is_dataset_root
     from realm.field._build import build_field
+    from realm.models import is_simulated
 
     if is_dataset_root(path):
         from realm.cli._dataset import field_dataset
@@ -51,7 +52,7 @@ def build(
         from realm.errors import ConfigError
 
         raise ConfigError(f"{path}: --ray runs the scenes of a dataset root; this is one scene")
-    if masks == "sim" or masks.startswith("sim:"):
+    if is_simulated(masks):
         print(
             "note: --masks sim uses SIMULATED masks (an evaluation tool reading ground truth), not a real model"
         )

@@ -41,25 +41,17 @@ def lmseg(
         max_side: the view is rendered with its longer side at most this many pixels.
     """
 
-    import numpy as np
+    from rich.console import Console
 
+    from realm._io import write_png
     from realm.agent._config import QueryConfig
     from realm.agent._lmseg import lmseg as run_lmseg
-    from realm.agent._output import draw_box, overlay, save_png
-    from realm.agent._session import open_session
+    from realm.agent._output import draw_box, overlay
+    from realm.cli._query import open_agent
     from realm.errors import ConfigError
 
-    s = open_session(
-        path,
-        field,
-        mllm=mllm,
-        model=model,
-        sam=sam,
-        api_key_env=api_key_env,
-        cfg=QueryConfig(render_max_side=max_side),
-        device=device,
-        backend=backend,
-    )
+    cfg = QueryConfig(render_max_side=max_side)
+    s = open_agent(Console(stderr=True), path, field, mllm, sam, model, api_key_env, cfg, device, backend)
     cams = s.engine.cameras
     names = list(cams.names)
     if view in names:
@@ -69,18 +61,14 @@ def lmseg(
     else:
         raise ConfigError(f"--view {view!r}: not a camera index (0..{len(names) - 1}) or name")
     rv = s.engine.render_views(cams[[i]], [i])
-    sim_view = s.engine._sim_views(rv)[0]
-    if s.simulated:
-        print(
-            f"note: SIMULATED 2D models (evaluation tools reading ground truth): {s.grounder.name}, {s.segmenter.name}"
-        )
-    r = run_lmseg(names[i], rv.images[0], rv.id_maps[0], query, s.grounder, s.segmenter, sim_view=sim_view)
+    context = s.engine.view_contexts(rv)[0]
+    r = run_lmseg(names[i], rv.images[0], rv.id_maps[0], query, s.grounder, s.segmenter, context=context)
     print(json_dumps(r.summary(), indent=2))
     pic = rv.images[0]
     if r.mask is not None:
         pic = overlay(pic, r.mask)
     if r.grounding.box_xyxy is not None:
         pic = draw_box(pic, r.grounding.box_xyxy, f"id {r.target_id}: {r.grounding.label}")
-    save_png(Path(out), np.ascontiguousarray(pic))
+    write_png(out, pic)
     print(f"wrote {out}")
     return 0

@@ -10,7 +10,7 @@ import torch
 import tyro
 
 from realm._limits import check_camera_size, load_npy
-from realm._util import atomic_path, resolve_device
+from realm._util import resolve_device
 from realm.errors import ConfigError, SceneFormatError
 from realm.scene import Cameras, GaussianScene
 
@@ -43,7 +43,7 @@ def per_gaussian_values(scene: GaussianScene, name: str) -> torch.Tensor:
     n = scene.num_gaussians
     if name in scene.attributes:
         return scene.attributes[name]
-    cols = []
+    cols: list[torch.Tensor] = []
     while f"{name}_{len(cols)}" in scene.attributes:
         cols.append(scene.attributes[f"{name}_{len(cols)}"])
     if cols:
@@ -89,9 +89,11 @@ def render_picture(
             return colorize_ids(ids[0])
         feat = attr.reshape(attr.shape[0], -1).float()
         out = render(scene, camera, features=feat, rgb=False, depth="none", backend=backend)
+        assert out.features is not None
         return colorize_features(out.features[0], mask=out.alpha[0, ..., 0] > ALPHA_MASK)
     if show == "depth":
         out = render(scene, camera, rgb=False, depth="expected", backend=backend)
+        assert out.depth is not None
         return colorize_depth(out.depth[0], mask=out.alpha[0, ..., 0] > ALPHA_MASK)
     if show == "alpha":
         out = render(scene, camera, rgb=False, depth="none", backend=backend)
@@ -99,15 +101,8 @@ def render_picture(
         return np.repeat(a[..., None], 3, axis=-1)
     bg = torch.tensor(background, dtype=torch.float32)
     out = render(scene, camera, backgrounds=bg, sh_degree=sh_degree, depth="none", backend=backend)
+    assert out.colors is not None
     return (out.colors[0].clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
-
-
-def write_png(path: Path, image: np.ndarray) -> None:
-    """Write an (H, W, 3) uint8 image as PNG, atomically."""
-    from PIL import Image
-
-    with atomic_path(path, suffix=".png") as tmp:
-        Image.fromarray(np.ascontiguousarray(image)).save(tmp, format="PNG")
 
 
 def render_cmd(
@@ -157,6 +152,8 @@ def render_cmd(
     image = render_picture(
         scene, cam, features=features, show=show, background=background, backend=backend, sh_degree=sh_degree
     )
+    from realm._io import write_png
+
     write_png(out, image)
     h, w = image.shape[:2]
     print(f"wrote {out} ({w}x{h}, view {i} '{cam.names[0]}', {scene.num_gaussians} Gaussians)")

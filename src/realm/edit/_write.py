@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,6 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from realm._io import png_bytes
 from realm._util import output_set, write_bytes_atomic, write_json_atomic
 from realm.edit._optimize import pick_views, views_covering
 from realm.edit._result import EditResult
@@ -40,6 +40,7 @@ def render_rows(scene: GaussianScene, cameras: Cameras, **render_kw: Any) -> np.
 
     with torch.no_grad():
         colors = render(scene, cameras, depth="none", **render_kw).colors
+    assert colors is not None
     return (colors.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
 
 
@@ -56,14 +57,6 @@ def before_after_grid(
         grid[y : y + h, :w] = before[i]
         grid[y : y + h, w + gap :] = after[i]
     return grid
-
-
-def png_bytes(image: np.ndarray) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(image).save(buf, format="PNG", optimize=True)
-    return buf.getvalue()
 
 
 def write_edit(
@@ -150,7 +143,7 @@ def _write_edit_files(
         cams = pick_views(cands, views, resolution)
         grid = before_after_grid(original, result.scene, cams, **(render_kw or {}))
         png = out / BEFORE_AFTER_PNG
-        write_bytes_atomic(png, png_bytes(grid))
+        write_bytes_atomic(png, png_bytes(grid, optimize=True))
     t_png = time.perf_counter()
     record = dict(result.record)
     for key, value in (extra_record or {}).items():  # dicts (e.g. "inputs") are merged one level deep

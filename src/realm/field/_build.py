@@ -12,25 +12,34 @@ from typing import Any
 import numpy as np
 import torch
 
+from realm._io import read_id_map, resize_nearest, view_stem
 from realm._limits import load_npy
-from realm._util import file_sha256, json_dumps, resize_nearest, resolve_device
+from realm._util import file_sha256, json_dumps, resolve_device
 from realm.errors import ConfigError
 from realm.field._association import associate, compact_ids
 from realm.field._config import AssociationConfig, TrainConfig
 from realm.field._field import IdentityField, best_match_iou, label_purity
-from realm.field._sources import _read_png_ids, _stem, load_masks
+from realm.field._sources import load_masks
 from realm.field._train import train_field, training_cameras
-from realm.scene import Cameras
+from realm.scene import Cameras, LoadedScene
 
 
 @dataclass(frozen=True)
 class BuildReport:
+    """What :func:`build_field` made."""
+
     field_path: Path
+    """The saved field folder (field.json + tensors.pt)."""
     num_ids: int
+    """Global instance ids of the field."""
     num_views: int
+    """Training views whose masks it learnt from."""
     timings: dict[str, float]
+    """Seconds per step (load, masks, weights, association, train, quality)."""
     quality: dict[str, Any] | None
     """Held-out figures when the scene has ground truth (synthetic scenes), else None."""
+    field: IdentityField | None = None
+    """The field itself (as saved)."""
 
 
 def read_split(root: Path) -> dict[str, list[str]] | None:
@@ -46,9 +55,9 @@ def split_cameras(cameras: Cameras, root: Path) -> tuple[Cameras, Cameras | None
     split = read_split(root)
     if split is None:
         return cameras, None
-    stems = [_stem(n) for n in cameras.names]
-    tr = {_stem(n) for n in split["train"]}
-    te = {_stem(n) for n in split["test"]}
+    stems = [view_stem(n) for n in cameras.names]
+    tr = {view_stem(n) for n in split["train"]}
+    te = {view_stem(n) for n in split["test"]}
     itr = [i for i, s in enumerate(stems) if s in tr]
     ite = [i for i, s in enumerate(stems) if s in te]
     if not itr:
@@ -57,7 +66,7 @@ def split_cameras(cameras: Cameras, root: Path) -> tuple[Cameras, Cameras | None
 
 
 def held_out_quality(
-    field: IdentityField, scene, test: Cameras, root: Path, *, backend: str = "auto"
+    field: IdentityField, scene, test: Cameras | None, root: Path, *, backend: str = "auto"
 ) -> dict[str, Any] | None:
     """Rendered id maps on held-out views against ground truth (mean best-match IoU per GT instance)
     and per-Gaussian label purity, when ``gt_ids/`` and ``gaussian_ids.npy`` exist."""
@@ -66,10 +75,10 @@ def held_out_quality(
         return None
     gts, preds = [], []
     for i in range(len(test)):
-        p = gt_dir / f"{_stem(test.names[i])}.png"
+        p = gt_dir / f"{view_stem(test.names[i])}.png"
         if not p.is_file():
             continue
-        gt = _read_png_ids(p)
+        gt = read_id_map(p)
         cam = test[i].resized_to(gt.shape[1], gt.shape[0])
         pred = field.render_ids(scene, cam, backend=backend)[0].cpu().numpy()
         gts.append(gt)
@@ -98,7 +107,7 @@ def checkpoint_path(out: str | Path) -> Path:
 
 
 def build_field(
-    path: str | Path,
+    path: str | Path | LoadedScene,
     masks: str,
     out: str | Path,
     *,
@@ -112,11 +121,13 @@ def build_field(
 ) -> BuildReport:
     from realm.scene import load_scene
 
+    """Build the identity field of the 3DGS scene ``path`` (a scene path or a loaded scene) from the mask
+    source ``masks`` ('sim[:seed=S]', 'sam:DIR' or a mask folder) and save it to ``out``."""
     t: dict[str, float] = {}
     t0 = time.perf_counter()
-    loaded = load_scene(path)
+    loaded = path if isinstance(path, LoadedScene) else load_scene(path)
     if loaded.gaussians is None:
-        raise ConfigError(f"{path}: no 3DGS PLY found; the identity field needs a trained 3DGS scene")
+        raise ConfigError(f"{loaded.root}: no 3DGS PLY found; the identity field needs a trained 3DGS scene")
     dev = resolve_device(device)
     scene = loaded.gaussians.to(dev)
     root = Path(loaded.root)
@@ -127,7 +138,8 @@ def build_field(
     ms = load_masks(masks, root, train_cams, progress=progress, device=str(dev))
     small = training_cameras(train_cams, train.max_side)
     id_maps = [
-        resize_nearest(m.ids, int(small.width[i]), int(small.height[i])) for i, m in enumerate(ms.masks)
+        resize_nearest(m.ids, height=int(small.height[i]), width=int(small.width[i]))
+        for i, m in enumerate(ms.masks)
     ]
     t["masks"] = time.perf_counter() - t0
 
@@ -200,7 +212,7 @@ def build_field(
         for k in range(1, num_ids + 1)
     ]
     field.provenance = {
-        "scene": str(Path(path).resolve().name),
+        "scene": str(Path(loaded.root if isinstance(path, LoadedScene) else path).resolve().name),
         "scene_format": loaded.format,
         "scene_sha256": scene_sha,
         "num_gaussians": scene.num_gaussians,
@@ -224,4 +236,4 @@ def build_field(
         log(f"held-out best-match IoU: {quality['best_match_iou_mean']:.3f}")
         if "label_purity" in quality:
             log(f"per-Gaussian label purity: {quality['label_purity']:.3f}")
-    return BuildReport(out, num_ids, len(id_maps), t, quality)
+    return BuildReport(out, num_ids, len(id_maps), t, quality, field)

@@ -92,6 +92,7 @@ class IdentityField:
                 depth="none",
                 backend=backend,
             )
+            assert out.features is not None
             logits = self.classify(out.features)
             ids = logits.argmax(-1) + 1
             ids[out.alpha[..., 0] < min_alpha] = 0
@@ -218,10 +219,10 @@ def best_match_iou(
             inter[key] = inter.get(key, 0) + int(c)
     wanted = [k for k in gt_area if k > 0] if gt_ids is None else gt_ids
     out = {}
-    for gid in wanted:
+    for gid in map(int, wanted):
         best = 0.0
-        for (g, p), i in inter.items():
-            if g == gid:
-                best = max(best, i / (gt_area[g] + pred_area[p] - i))
+        for (g_id, p_id), i in inter.items():
+            if g_id == gid:
+                best = max(best, i / (gt_area[g_id] + pred_area[p_id] - i))
         out[int(gid)] = best
     return out

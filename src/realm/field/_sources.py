@@ -13,11 +13,13 @@ Specs (``realm field build --masks``):
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from realm._io import read_id_map, view_stem
 from realm._limits import read_image, read_json
 from realm.errors import ConfigError, SceneFormatError
 from realm.models._types import InstanceMasks
@@ -34,40 +36,18 @@ class MaskSet:
     """Human-readable source (e.g. 'simulated-masks(seed=0)'), recorded in the field's provenance."""
 
 
-def _read_png_ids(path: Path) -> np.ndarray:
-    from realm._limits import read_image
-
-    a = read_image(path)  # size-checked before decoding
-    if a.ndim == 3:  # RGB(A) grey masks: take the first channel
-        a = a[..., 0]
-    return a.astype(np.int32)
-
-
-def _stem(name: str) -> str:
-    return Path(name.replace("\\", "/")).stem
-
-
-def parse_kv(spec: str) -> dict[str, str]:
-    """'a=1,b=x' -> {'a': '1', 'b': 'x'}."""
-    out = {}
-    for part in filter(None, spec.split(",")):
-        if "=" not in part:
-            raise ConfigError(f"bad option {part!r} in {spec!r}: expected key=value")
-        k, v = part.split("=", 1)
-        out[k.strip()] = v.strip()
-    return out
-
-
 def load_masks(
     spec: str, root: Path, cameras: Cameras, *, progress: bool = True, device: str = "auto"
 ) -> MaskSet:
     """Open the mask source ``spec`` for ``cameras`` of the scene at ``root``."""
+    from realm.models._spec import parse_spec, sim_options
+
     names = list(cameras.names)
-    if spec == "sim" or spec.startswith("sim:"):
+    ms = parse_spec(spec)
+    if ms.kind == "sim":
         from realm.sim import SimulatedMaskSource
 
-        opts = parse_kv(spec[4:]) if spec.startswith("sim:") else {}
-        seed = int(opts.get("seed", 0))
+        seed = int(sim_options(ms, {"seed": int}, "mask source").get("seed", 0))
         gt_dir = root / "gt_ids"
         if not gt_dir.is_dir():
             raise ConfigError(
@@ -75,33 +55,35 @@ def load_masks(
             )
         maps = {}
         for n in names:
-            p = gt_dir / f"{_stem(n)}.png"
+            p = gt_dir / f"{view_stem(n)}.png"
             if not p.is_file():
                 raise SceneFormatError(p, "ground-truth id map missing for this training view")
-            maps[n] = lambda p=p: _read_png_ids(p)
+            maps[n] = lambda p=p: read_id_map(p)
         src = SimulatedMaskSource(maps, seed=seed)
         return MaskSet(list(src), False, src.name)
-    if spec.startswith("sam:"):
+    if ms.kind == "sam":
         from realm.models import SamAutomaticMaskGenerator, SamBoxSegmenter
 
-        model_dir = spec[4:]
+        model_dir = ms.target
         seg = SamBoxSegmenter(model_dir, device=device)
         amg = SamAutomaticMaskGenerator(seg)
         masks = []
-        it = range(len(cameras))
+        it: Iterable[int] = range(len(cameras))
         if progress:
             from rich.progress import track
 
             it = track(it, description="SAM automatic masks")
         for i in it:
-            p = cameras.image_paths[i]
-            if p is None or not Path(p).is_file():
-                raise SceneFormatError(p or names[i], "training image missing (SAM masks need the images)")
-            img = read_image(p, "RGB")
+            image_path = cameras.image_paths[i]
+            if image_path is None or not Path(image_path).is_file():
+                raise SceneFormatError(
+                    image_path or names[i], "training image missing (SAM masks need the images)"
+                )
+            img = read_image(image_path, "RGB")
             masks.append(InstanceMasks(view=names[i], ids=amg.generate_id_map(img), associated=False))
         return MaskSet(masks, False, f"sam:{Path(model_dir).name}")
-    d = Path(spec)
-    if not d.is_dir():
+    d = Path(ms.target)
+    if ms.kind != "path" or not d.is_dir():
         raise ConfigError(f"--masks {spec!r}: expected 'sim', 'sam:MODEL_DIR' or a folder of masks")
     associated = True
     meta = d / "masks.json"
@@ -112,14 +94,14 @@ def load_masks(
         associated = bool(doc.get("associated", True))
     masks = []
     for n in names:
-        png, folder = d / f"{_stem(n)}.png", d / _stem(n)
+        png, folder = d / f"{view_stem(n)}.png", d / view_stem(n)
         if png.is_file():
-            masks.append(InstanceMasks(view=n, ids=_read_png_ids(png), associated=associated))
+            masks.append(InstanceMasks(view=n, ids=read_id_map(png), associated=associated))
         elif folder.is_dir():
             files = sorted(folder.glob("*.png"))
             ids = None
             for k, f in enumerate(files, start=1):
-                m = _read_png_ids(f) > 127
+                m = read_id_map(f) > 127
                 ids = np.zeros(m.shape, np.int32) if ids is None else ids
                 if ids.shape != m.shape:
                     raise SceneFormatError(

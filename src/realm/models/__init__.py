@@ -1,11 +1,23 @@
-"""realm.models."""
+"""2D model adapters behind two protocols, ``Grounder`` (sentence -> box) and ``BoxSegmenter``
+(box -> mask), all built from one spec syntax (``_spec.py``: ``sim[:KEY=VALUE,...]``,
+``http(s)://HOST[:PORT][/PATH][#MODEL]``, ``qwen:DIR``, ``sam:DIR`` or a folder) by
+:func:`build_grounder`, :func:`build_segmenter` and :func:`build_chat_client`.
+
+Real adapters: an OpenAI-compatible chat-completions client (grounding and text prompts), a local
+Qwen2.5-VL, SAM / SAM 2 box segmentation and automatic masks. Simulated models (``realm.sim``,
+evaluation tools) get a view's ground truth only through :class:`ViewContext`.
+"""
 
 # Per-query accounting of model calls (calls, rounds, images, tokens, stage times).
 from realm.models._accounting import ModelCall as ModelCall
 from realm.models._accounting import QueryAccounting as QueryAccounting
 
-# MLLM grounding: box frames, prompt, tolerant reply parser, OpenAI-compatible HTTP backend, spec factory.
+# One spec syntax for every model ('sim[:k=v,..]', http(s)://..., 'qwen:DIR', 'sam:DIR' or a folder).
+from realm.models._factory import build_chat_client as build_chat_client
 from realm.models._factory import build_grounder as build_grounder
+from realm.models._factory import build_segmenter as build_segmenter
+
+# MLLM grounding: box frames, prompt, tolerant reply parser, OpenAI-compatible HTTP backend.
 from realm.models._frames import BoxFrame as BoxFrame
 from realm.models._frames import frame_for_model as frame_for_model
 from realm.models._frames import from_model_frame as from_model_frame
@@ -36,6 +48,9 @@ from realm.models._sam_amg import box_nms as box_nms
 from realm.models._sam_amg import masks_to_instance_ids as masks_to_instance_ids
 from realm.models._sam_amg import remove_small_regions as remove_small_regions
 from realm.models._sam_amg import sam_instance_masks as sam_instance_masks
+from realm.models._spec import ModelSpec as ModelSpec
+from realm.models._spec import is_simulated as is_simulated
+from realm.models._spec import parse_spec as parse_spec
 
 # Shared types of every 2D model adapter.
 from realm.models._types import BoxMask as BoxMask
@@ -46,6 +61,7 @@ from realm.models._types import Grounding as Grounding
 from realm.models._types import InstanceMasks as InstanceMasks
 from realm.models._types import MultiGrounder as MultiGrounder
 from realm.models._types import MultiGrounding as MultiGrounding
+from realm.models._types import ViewContext as ViewContext
 from realm.models._types import aground_many as aground_many
 from realm.models._types import aground_multi_many as aground_multi_many
 from realm.models._types import ground_many as ground_many

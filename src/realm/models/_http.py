@@ -140,7 +140,9 @@ def async_client(
 
 def connect_reason(exc: Exception) -> str:
     """A short safe reason for a failed connection (the exception and its causes are looked at)."""
-    parts, e, seen = [], exc, 0
+    parts: list[str] = []
+    e: BaseException | None = exc
+    seen = 0
     while e is not None and seen < 8:
         parts.append(f"{e} {getattr(e, 'errno', '')}")
         if isinstance(e, ConnectionRefusedError) or getattr(e, "errno", None) == errno.ECONNREFUSED:

@@ -70,7 +70,7 @@ from realm.models._prompt import (
     multi_grounding_system_prompt,
     multi_grounding_user_prompt,
 )
-from realm.models._types import Grounding, MultiGrounding
+from realm.models._types import Grounding, MultiGrounding, ViewContext
 
 log = logging.getLogger("realm.models.openai")
 
@@ -207,6 +207,10 @@ class _Request:
     """Asked with the multi-target prompt (answered as a :class:`MultiGrounding`)."""
     image_bytes: int = 0
     """Encoded size of the sent image."""
+    schema: bool = True
+    """Send the answer's JSON schema as ``response_format`` (when the server takes it)."""
+    max_tokens: int | None = None
+    """Reply token limit; None: ``OpenAIGrounderConfig.max_tokens``."""
 
 
 @dataclass
@@ -324,19 +328,16 @@ class OpenAIGrounder:
                 f"model {self.model!r} is not served at {where} (it serves: {self._clean(shown)})"
             )
 
-    def ground(self, image: np.ndarray, query: str) -> Grounding:
-        """Box the object ``query`` means in ``image`` ((H, W, 3) uint8 RGB); see the module docstring."""
+    def ground(self, image: np.ndarray, query: str, *, context: ViewContext | None = None) -> Grounding:
+        """Box the object ``query`` means in ``image`` ((H, W, 3) uint8 RGB); see the module docstring.
+        ``context`` (ground truth, for simulated models) is ignored."""
         issued = time.perf_counter()
         with self._thread_sem:
-            try:
-                asyncio.get_running_loop()
-            except RuntimeError:
-                return asyncio.run(self._aground_unlimited(image, query, issued=issued))
-            with concurrent.futures.ThreadPoolExecutor(1) as pool:  # called from async code: own thread
-                coro = self._aground_unlimited(image, query, issued=issued)
-                return pool.submit(contextvars.copy_context().run, asyncio.run, coro).result()
+            return _run_coroutine(self._aground_unlimited(image, query, issued=issued))
 
-    async def aground(self, image: np.ndarray, query: str) -> Grounding:
+    async def aground(
+        self, image: np.ndarray, query: str, *, context: ViewContext | None = None
+    ) -> Grounding:
         """Async :meth:`ground` (at most ``concurrency`` in flight per event loop)."""
         issued = time.perf_counter()
         loop = asyncio.get_running_loop()
@@ -351,13 +352,17 @@ class OpenAIGrounder:
             record_call("mllm", issued=issued, ok=False, cancelled=True)
             raise
 
-    def ground_multi(self, image: np.ndarray, query: str) -> MultiGrounding:
+    def ground_multi(
+        self, image: np.ndarray, query: str, *, context: ViewContext | None = None
+    ) -> MultiGrounding:
         """Box EVERY object ``query`` means (zero, one or several) with the multi-target prompt
         (:func:`~realm.models._prompt.multi_grounding_system_prompt`); failures as for :meth:`ground`."""
         with self._thread_sem:
             return _run_coroutine(self._aground_unlimited(image, query, multi=True))
 
-    async def aground_multi(self, image: np.ndarray, query: str) -> MultiGrounding:
+    async def aground_multi(
+        self, image: np.ndarray, query: str, *, context: ViewContext | None = None
+    ) -> MultiGrounding:
         """Async :meth:`ground_multi` (shares the ``concurrency`` limit with :meth:`aground`)."""
         loop = asyncio.get_running_loop()
         with self._lock:
@@ -379,19 +384,52 @@ class OpenAIGrounder:
     async def _aground_unlimited(
         self, image: np.ndarray, query: str, multi: bool = False, issued: float | None = None
     ) -> Any:
-        cfg = self.config
         t0 = time.monotonic()
-        st = _ViewState(start=t0, deadline=t0 + cfg.total_timeout_s, issued=issued or time.perf_counter())
+        st = _ViewState(
+            start=t0, deadline=t0 + self.config.total_timeout_s, issued=issued or time.perf_counter()
+        )
         req = await asyncio.to_thread(self._prepare, image, query, multi)
+        outcome, with_schema = await self._exchange(req, st)
+        if outcome.kind == "ok":
+            return self._answer(req, st, outcome, with_schema)
+        return self._failure(req, st, outcome.message)
+
+    def complete(self, prompt: str, *, max_tokens: int | None = None) -> str:
+        """The reply text to a text-only ``prompt`` (for the edit commands' instruction parsing), with
+        the same transport, timeouts, retries, ``Retry-After`` handling and secret redaction as
+        grounding; :class:`ModelError` (one line) when no usable reply came."""
+        req = _Request(
+            [{"role": "user", "content": prompt}], (0, 0), (0, 0), schema=False, max_tokens=max_tokens
+        )
+
+        async def run() -> str:
+            t0 = time.monotonic()
+            st = _ViewState(start=t0, deadline=t0 + self.config.total_timeout_s, issued=time.perf_counter())
+            outcome, _ = await self._exchange(req, st)
+            if outcome.kind != "ok":
+                attempts = f"after {st.attempts} attempt{'s' if st.attempts != 1 else ''}"
+                raise ModelError(
+                    f"{self.name} at {self.display_url}: {self._clean(outcome.message)} ({attempts})"
+                )
+            return outcome.text
+
+        with self._thread_sem:
+            return _run_coroutine(run())
+
+    async def _exchange(self, req: _Request, st: _ViewState) -> tuple[_Outcome, bool]:
+        """The request loop of one answer: attempts, retries with backoff within ``st.deadline``, and
+        (with ``req.schema``) the JSON-schema fallback. Returns the 'ok' outcome or the last failing
+        one, and whether the schema was sent; raises :class:`ModelError` on a fatal answer."""
+        cfg = self.config
         async with _http.async_client(
             deadline_s=cfg.request_timeout_s, connect_s=cfg.connect_timeout_s
         ) as client:
             while True:
-                with_schema = self._use_schema
+                with_schema = req.schema and self._use_schema
                 outcome = await self._attempt(client, req, st, with_schema)
                 st.attempts += 1
                 if outcome.kind == "ok":
-                    return self._answer(req, st, outcome, with_schema)
+                    return outcome, with_schema
                 if outcome.kind == "fatal":
                     raise ModelError(outcome.message)
                 if outcome.kind == "schema" and cfg.use_json_schema == "auto" and not st.schema_dropped:
@@ -401,7 +439,7 @@ class OpenAIGrounder:
                         self._use_schema = False
                     continue
                 if outcome.kind != "retry" or st.retries >= cfg.max_retries:
-                    return self._failure(req, st, outcome.message)
+                    return outcome, with_schema
                 delay = self.backoff_delay(st.retries, outcome.retry_after)
                 left = st.deadline - time.monotonic()
                 if delay >= left:
@@ -410,11 +448,8 @@ class OpenAIGrounder:
                         if outcome.retry_after is not None and outcome.retry_after >= left
                         else "backoff"
                     )
-                    return self._failure(
-                        req,
-                        st,
-                        f"{outcome.message}; {why} wait {delay:.2f} s exceeds the time left ({max(left, 0):.2f} s)",
-                    )
+                    msg = f"{outcome.message}; {why} wait {delay:.2f} s exceeds the time left ({max(left, 0):.2f} s)"
+                    return _Outcome("fail", msg), with_schema
                 st.retries += 1
                 log.debug(
                     "retry %d/%d in %.2f s after: %s", st.retries, cfg.max_retries, delay, outcome.message
@@ -465,8 +500,8 @@ class OpenAIGrounder:
             and isinstance(data.get("choices"), list)
             and data["choices"]
         ):
-            choice = data["choices"][0] if isinstance(data["choices"][0], dict) else {}
-            msg = choice.get("message") if isinstance(choice.get("message"), dict) else {}
+            choice: dict[str, Any] = data["choices"][0] if isinstance(data["choices"][0], dict) else {}
+            msg: dict[str, Any] = choice["message"] if isinstance(choice.get("message"), dict) else {}
             content = _content_text(msg.get("content"))
             if not content.strip() and isinstance(msg.get("refusal"), str):
                 content = msg["refusal"]
@@ -521,7 +556,7 @@ class OpenAIGrounder:
         user = (multi_grounding_user_prompt if multi else grounding_user_prompt)(query)
         # the text precedes the image: servers with prefix caching (vLLM) reuse the system prompt and the
         # query's tokens across every view of the same size and query
-        messages = [
+        messages: list[dict[str, Any]] = [
             {"role": "system", "content": system},
             {"role": "user", "content": [{"type": "text", "text": user}, image_part]},
         ]
@@ -533,7 +568,7 @@ class OpenAIGrounder:
             "model": self.model,
             "messages": req.messages,
             "temperature": cfg.temperature,
-            "max_tokens": cfg.max_tokens,
+            "max_tokens": cfg.max_tokens if req.max_tokens is None else req.max_tokens,
             "stream": False,
         }
         if with_schema:
@@ -650,13 +685,14 @@ def _check_config(cfg: OpenAIGrounderConfig) -> None:
 
 
 def _run_coroutine(coro: Any) -> Any:
-    """Run ``coro`` to completion from synchronous code (in its own thread when a loop is running here)."""
+    """Run ``coro`` to completion from synchronous code (in its own thread when a loop is running here,
+    with this context's variables, so the active accounting sees its calls)."""
     try:
         asyncio.get_running_loop()
     except RuntimeError:
         return asyncio.run(coro)
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
-        return pool.submit(asyncio.run, coro).result()
+        return pool.submit(contextvars.copy_context().run, asyncio.run, coro).result()
 
 
 def _default_ssl_context() -> ssl.SSLContext:

@@ -17,6 +17,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -34,7 +35,7 @@ from realm.models._prompt import (
     multi_grounding_user_prompt,
 )
 from realm.models._resize import check_rgb_image
-from realm.models._types import Grounding, MultiGrounding
+from realm.models._types import Grounding, MultiGrounding, ViewContext
 
 QWEN_MODEL_CLASSES: dict[str, tuple[str, BoxFrame]] = {
     "qwen2_5_vl": ("Qwen2_5_VLForConditionalGeneration", BoxFrame.QWEN25),
@@ -87,8 +88,8 @@ class QwenImagePatcher:
             temporal_patch_size=int(prep.get("temporal_patch_size", 2)),
             min_pixels=int(min_pixels),
             max_pixels=int(max_pixels),
-            image_mean=tuple(float(v) for v in prep.get("image_mean", CLIP_MEAN)),
-            image_std=tuple(float(v) for v in prep.get("image_std", CLIP_STD)),
+            image_mean=_rgb_triple(prep.get("image_mean", CLIP_MEAN)),
+            image_std=_rgb_triple(prep.get("image_std", CLIP_STD)),
         )
 
     @property
@@ -121,7 +122,7 @@ class QwenImagePatcher:
         h, w = resized.shape[:2]
         p, m, t = self.patch_size, self.merge_size, self.temporal_patch_size
         assert h % (p * m) == 0 and w % (p * m) == 0, (h, w, p, m)
-        x = resized.astype(np.float32) / 255.0
+        x: np.ndarray = resized.astype(np.float32) / 255.0
         x = (x - np.asarray(self.image_mean, np.float32)) / np.asarray(self.image_std, np.float32)
         x = x.transpose(2, 0, 1)  # (C, H, W)
         c = x.shape[0]
@@ -288,13 +289,16 @@ class QwenVLGrounder:
         text = self.tokenizer.decode(kept, skip_special_tokens=False, clean_up_tokenization_spaces=False)
         return text.strip(), input_wh, len(new)
 
-    def ground(self, image: np.ndarray, query: str) -> Grounding:
-        """Box ``query`` in ``image`` (H, W, 3) uint8. Never raises for bad model output."""
+    def ground(self, image: np.ndarray, query: str, *, context: ViewContext | None = None) -> Grounding:
+        """Box ``query`` in ``image`` (H, W, 3) uint8. Never raises for bad model output. ``context``
+        (ground truth, for simulated models) is ignored."""
         return self._answer(image, query, multi=False)
 
-    def ground_multi(self, image: np.ndarray, query: str) -> MultiGrounding:
+    def ground_multi(
+        self, image: np.ndarray, query: str, *, context: ViewContext | None = None
+    ) -> MultiGrounding:
         """Box EVERY object ``query`` means (zero, one or several) with the multi-target prompt; never
-        raises for bad model output."""
+        raises for bad model output. ``context`` is ignored."""
         return self._answer(image, query, multi=True)
 
     def _answer(self, image: np.ndarray, query: str, *, multi: bool):
@@ -305,7 +309,7 @@ class QwenVLGrounder:
             text, input_wh, n_new = self.generate_text(image, query, multi=multi)
         except Exception as e:  # generation failures (OOM, ...) are reported like a server error
             error = f"generation failed: {type(e).__name__}: {e}".splitlines()[0]
-            extra = {"model": self.name, "input_wh": input_wh}
+            extra: dict[str, Any] = {"model": self.name, "input_wh": input_wh}
             if multi:
                 return MultiGrounding((), error=error, latency_s=time.perf_counter() - t0, extra=extra)
             return Grounding(
@@ -363,3 +367,9 @@ def _stop_token_ids(model, tokenizer) -> list[int]:
     if not ids:
         raise ModelError("tokenizer and generation config define no end-of-answer token")
     return ids
+
+
+def _rgb_triple(values: Any) -> tuple[float, float, float]:
+    """Three floats (a processor config's per-channel mean or std)."""
+    r, g, b = (float(v) for v in values)
+    return r, g, b

@@ -22,7 +22,7 @@ from realm.errors import ConfigError, ModelError
 from realm.models._accounting import record_call
 from realm.models._hf import load_local_model, read_optional_json, resolve_dtype
 from realm.models._resize import IMAGENET_MEAN, IMAGENET_STD, ResizeLongestSide, check_rgb_image
-from realm.models._types import BoxMask, BoxXYXY
+from realm.models._types import BoxMask, BoxXYXY, ViewContext
 
 SAM_MODEL_CLASSES: dict[str, str] = {"sam": "SamModel", "sam2": "Sam2Model"}
 """config.json ``model_type`` -> transformers class this module can drive."""
@@ -196,8 +196,16 @@ class SamBoxSegmenter:
     records_calls = True
     """Each box prompt is recorded into the active QueryAccounting (see realm.models._accounting)."""
 
-    def segment(self, image: np.ndarray, box_xyxy: BoxXYXY, *, image_key: str | None = None) -> BoxMask:
-        """Mask (H, W) bool in original pixels for one XYXY box prompt (pixels of ``image``)."""
+    def segment(
+        self,
+        image: np.ndarray,
+        box_xyxy: BoxXYXY,
+        *,
+        image_key: str | None = None,
+        context: ViewContext | None = None,
+    ) -> BoxMask:
+        """Mask (H, W) bool in original pixels for one XYXY box prompt (pixels of ``image``); ``context``
+        (ground truth, for simulated models) is ignored."""
         return self.segment_boxes(image, [box_xyxy], image_key=image_key)[0]
 
     def segment_boxes(

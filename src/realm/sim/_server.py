@@ -333,7 +333,7 @@ class GroundTruthAnswerer:
         query = self.query_of(text)
         if query is None:
             return format_answer(self.frame, None, "", "", "The query names nothing in this scene.")
-        g = self.grounder.ground(None, query, view=SimView(view.key, view.gt_ids))
+        g = self.grounder.ground(None, query, context=SimView(view.key, view.gt_ids))
         if g.found and g.box_xyxy is not None:
             sent_wh = (int(image.shape[1]), int(image.shape[0]))
             values = to_model_frame(g.box_xyxy, self.frame, view.wh, sent_wh)
@@ -669,8 +669,8 @@ class ServedSimGrounder:
     """The simulated grounder as served by a :class:`LatencyServer`, asked through a real
     :class:`~realm.models.OpenAIGrounder` (an EVALUATION TOOL).
 
-    Its name starts with "simulated", so the agent hands it each view's ground truth (``view=``); it
-    registers the view with the server (``POST /sim/views``: key, thumbnail, ground truth) and then asks
+    The agent hands every grounder each view's ground truth as ``context=`` when it has any (real models
+    ignore it); this one registers the view with the server (``POST /sim/views``: key, thumbnail, ground truth) and then asks
     ``inner`` about the image, over HTTP like any real model. Registration costs a few milliseconds per
     view and is inside the call's time.
     """
@@ -688,9 +688,10 @@ class ServedSimGrounder:
         self._ssl: Any = None
         """One TLS context for every registration (building one per client costs ~50 ms)."""
 
-    async def aground(self, image: np.ndarray, query: str, *, view: SimView | None = None) -> Any:
+    async def aground(self, image: np.ndarray, query: str, *, context: SimView | None = None) -> Any:
         import httpx
 
+        view = context
         if view is not None:
             if self._ssl is None:
                 import ssl
@@ -709,7 +710,7 @@ class ServedSimGrounder:
                 )
         return await self.inner.aground(image, query)
 
-    def ground(self, image: np.ndarray, query: str, *, view: SimView | None = None) -> Any:
+    def ground(self, image: np.ndarray, query: str, *, context: SimView | None = None) -> Any:
         import asyncio
 
-        return asyncio.run(self.aground(image, query, view=view))
+        return asyncio.run(self.aground(image, query, context=context))
