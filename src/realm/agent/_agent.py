@@ -13,6 +13,7 @@ from realm._util import resolve_device
 from realm.agent._config import QueryConfig
 from realm.agent._oracle import GroundTruthOracle, GroundTruthSource
 from realm.agent._query import QueryEngine, QueryResult
+from realm.agent._sets import TARGET_MODES, SetConfig, TargetMode, run_set_query, wants_many
 from realm.errors import ConfigError
 from realm.field import IdentityField
 from realm.models._spec import is_simulated
@@ -52,6 +53,7 @@ class Agent:
         segmenter: a spec (``'sim[:..]'``, ``'sam:DIR'`` or a SAM folder) or a segmenter object; None:
             ``'sim'`` with a simulated grounder (a real grounder needs a real segmenter or 'sim').
         cfg: the default :class:`QueryConfig` (a query's own ``cfg=`` applies to it alone).
+        sets: the default set rule of multi-target queries (``query(..., targets="many")``).
         ground_truth: the ground-truth id maps simulated models read (evaluation only). None: rendered
             from the synthetic scene's files when a model is simulated.
         model, api_key_env: model name and API-key variable of an HTTP grounder.
@@ -69,6 +71,7 @@ class Agent:
         grounder: str | Grounder = "sim",
         segmenter: str | BoxSegmenter | None = None,
         cfg: QueryConfig = QueryConfig(),
+        sets: SetConfig = SetConfig(),
         ground_truth: GroundTruthSource | None = None,
         model: str | None = None,
         api_key_env: str = "OPENAI_API_KEY",
@@ -115,6 +118,8 @@ class Agent:
         self.segmenter: BoxSegmenter = (
             build_segmenter(segmenter, device=str(dev)) if isinstance(segmenter, str) else segmenter
         )
+        self.sets = sets
+        """The default set rule of multi-target queries."""
         self.engine = QueryEngine(
             gaussians, field, train, cfg=cfg, backend=backend, ground_truth=ground_truth
         )
@@ -141,8 +146,27 @@ class Agent:
         *,
         cfg: QueryConfig | None = None,
         on_stage: Callable[[str], None] | None = None,
+        targets: TargetMode = "one",
+        sets: SetConfig | None = None,
     ) -> QueryResult:
-        """Ground ``sentence`` in the scene; ``cfg`` (default: the agent's) applies to this query only."""
+        """Ground ``sentence`` in the scene; ``cfg`` (default: the agent's) applies to this query only.
+
+        ``targets``: "one" (default: the single-object REALM path), "many" (set voting over views,
+        zero or more targets, "not found" an answer: a :class:`~realm.agent._sets.SetQueryResult`), or
+        "auto" ("many" when the sentence asks for several objects, :func:`~realm.agent._sets.wants_many`).
+        ``sets``: the set rule (default: the agent's ``sets``)."""
+        if targets not in TARGET_MODES:
+            raise ConfigError(f"targets={targets!r}: expected one of {', '.join(TARGET_MODES)}")
+        if targets == "many" or (targets == "auto" and wants_many(sentence)):
+            return run_set_query(
+                self.engine,
+                sentence,
+                self.grounder,
+                self.segmenter,
+                cfg=cfg,
+                sets=sets or self.sets,
+                on_stage=on_stage,
+            )
         return self.engine.run(sentence, self.grounder, self.segmenter, cfg=cfg, on_stage=on_stage)
 
     def with_models(

@@ -13,9 +13,11 @@ import torch
 from realm._util import output_set, write_bytes_atomic, write_json_atomic
 from realm.eval._datasets import SegDataset
 from realm.eval._metrics import EvalTable, MetricConfig, ViewScore, aggregate, score_view
+from realm.eval._sets import SetQueryTable, SetScoreConfig, aggregate_set_queries
 
 if TYPE_CHECKING:
     from realm.agent import Agent, QueryConfig
+    from realm.agent._sets import SetConfig
 
 
 @dataclass
@@ -94,6 +96,25 @@ def render_mask(engine, mask3d: np.ndarray, cameras) -> list[np.ndarray]:
     return out  # type: ignore[return-value]
 
 
+def _test_truth(dataset: SegDataset) -> tuple[dict[tuple[str, str], np.ndarray], Any]:
+    """The test views' ground-truth masks ``{(view, object): mask}`` and the test cameras at each
+    view's ground-truth resolution (None when there is no test view)."""
+    from realm.scene import Cameras
+
+    cams = dataset.load_cameras()
+    test_idx = dataset.view_indices(dataset.test_views)
+    gts: dict[tuple[str, str], np.ndarray] = {}
+    for v in dataset.test_views:
+        for o in dataset.objects_in(v):
+            gts[(v, o)] = dataset.gt_mask(v, o)
+    sized = []
+    for v, i in zip(dataset.test_views, test_idx, strict=True):
+        objs = dataset.objects_in(v)
+        h, w = gts[(v, objs[0])].shape if objs else (int(cams.height[i]), int(cams.width[i]))
+        sized.append(cams[[i]].resized_to(w, h))
+    return gts, (Cameras.concat(sized) if sized else None)
+
+
 def evaluate(
     agent: Agent,
     dataset: SegDataset,
@@ -107,21 +128,7 @@ def evaluate(
     configuration, default the agent's) and score the rendered 3D masks on the test views where its
     object is annotated."""
     engine = agent.engine
-    cams = dataset.load_cameras()
-    test_idx = dataset.view_indices(dataset.test_views)
-    gts: dict[tuple[str, str], np.ndarray] = {}
-    for v in dataset.test_views:
-        for o in dataset.objects_in(v):
-            gts[(v, o)] = dataset.gt_mask(v, o)
-    # test cameras at the ground-truth resolution of each view
-    sized = []
-    for v, i in zip(dataset.test_views, test_idx, strict=True):
-        objs = dataset.objects_in(v)
-        h, w = gts[(v, objs[0])].shape if objs else (int(cams.height[i]), int(cams.width[i]))
-        sized.append(cams[[i]].resized_to(w, h))
-    from realm.scene import Cameras
-
-    test_cams = Cameras.concat(sized) if sized else None
+    gts, test_cams = _test_truth(dataset)
     pairs = [(o, q) for o, q in dataset.queries() if q.kind in kinds]
     records: list[ViewScore] = []
     coarse_records: list[ViewScore] = []
@@ -160,12 +167,105 @@ def evaluate(
 
 
 def write_eval(
-    run: EvalRun, out: str | Path, *, title: str = "realm eval", extra: dict | None = None
+    run: EvalRun,
+    out: str | Path,
+    *,
+    title: str = "realm eval",
+    extra: dict | None = None,
+    sets: SetEvalRun | None = None,
 ) -> None:
-    """Write ``eval.json`` and ``eval.md`` as one output set ``out`` (:func:`realm._util.output_set`)."""
+    """Write ``eval.json`` and ``eval.md`` as one output set ``out`` (:func:`realm._util.output_set`);
+    ``sets``: the set queries' scores, under ``"set_queries"`` and in a section of ``eval.md``."""
     d = run.to_dict()
     if extra:
         d.update(extra)
+    md = run.to_markdown(title)
+    if sets is not None:
+        d["set_queries"] = sets.to_dict()
+        md += "\n" + sets.to_markdown()
     with output_set(out, command="realm eval", replaces=("eval.json", "eval.md")) as tmp:
         write_json_atomic(tmp / "eval.json", d)
-        write_bytes_atomic(tmp / "eval.md", run.to_markdown(title).encode())
+        write_bytes_atomic(tmp / "eval.md", md.encode())
+
+
+# ------------------------------------------------------------------------------------------ set queries
+
+
+@dataclass
+class SetEvalRun:
+    """Set queries (``queries.json``: several objects, look-alike pairs, absent objects) run with
+    ``targets="many"`` and scored by :mod:`realm.eval._sets`."""
+
+    table: SetQueryTable
+    records: list[dict[str, Any]] = field(default_factory=list)
+    """Per query: text, type, targets (names), said not found, predicted field ids, scores, timings."""
+
+    def to_dict(self) -> dict[str, Any]:
+        d = self.table.to_dict()
+        d.pop("queries")
+        return {**d, "queries": self.records}
+
+    def to_markdown(self) -> str:
+        lines = ["## Set queries (several objects, absent objects)", "", self.table.to_markdown()]
+        lines += [
+            "| type | query | targets | found | ids | union IoU | precision | recall |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for r in self.records:
+            lines.append(
+                f"| {r['type']} | {r['query']} | {', '.join(r['targets']) or '-'} | "
+                f"{'no' if r['said_absent'] else 'yes'} | {r['ids']} | {100 * r['union_iou']:.1f} | "
+                f"{100 * r['precision']:.0f} | {100 * r['recall']:.0f} |"
+            )
+        return "\n".join(lines) + "\n"
+
+
+def evaluate_set_queries(
+    agent: Agent,
+    dataset: SegDataset,
+    queries: list[dict[str, Any]],
+    *,
+    cfg: QueryConfig | None = None,
+    sets: SetConfig | None = None,
+    config: SetScoreConfig = SetScoreConfig(),
+    on_query: Callable[[int, int, str], None] | None = None,
+) -> SetEvalRun:
+    """Run every set query (``{text, type, targets: [object names]}``, e.g. ``GroundTruth.set_queries``)
+    with ``agent.query(text, targets="many")`` and score each target's rendered 3D mask on the test
+    views against the union of the named objects' masks (:func:`realm.eval.score_set_query`)."""
+    from realm.eval._sets import score_set_query
+
+    gts, test_cams = _test_truth(dataset)
+    views = list(dataset.test_views)
+    scores, records = [], []
+    for k, rec in enumerate(queries):
+        text, names = str(rec["text"]), [str(t) for t in rec.get("targets", [])]
+        if on_query:
+            on_query(k, len(queries), text)
+        r = agent.query(text, cfg=cfg, targets="many", sets=sets)
+        targets = getattr(r, "targets", [])
+        masks = [t.mask3d for t in targets] or ([r.mask3d] if r.found else [])
+        preds = []
+        for m in masks:
+            rendered = render_mask(agent.engine, m, test_cams) if test_cams is not None else []
+            preds.append(dict(zip(views, rendered, strict=True)))
+        truth = {n: {v: gts[(v, n)] for v in views if (v, n) in gts} for n in names}
+        s = score_set_query(preds, truth, query=text, said_absent=not r.found, config=config)
+        scores.append(s)
+        records.append(
+            {
+                "query": text,
+                "type": rec.get("type", ""),
+                "targets": names,
+                "said_absent": s.said_absent,
+                "ids": [t.id for t in targets] if targets else ([r.target_id] if r.found else []),
+                "union_iou": s.union_iou,
+                "union_biou": s.union_biou,
+                "per_target_iou": {t.object: t.iou for t in s.per_target},
+                "precision": s.precision,
+                "recall": s.recall,
+                "message": r.message,
+                "timings": dict(r.timings),
+            }
+        )
+    return SetEvalRun(aggregate_set_queries(scores), records)

@@ -62,7 +62,12 @@ def build_grounder(
         from realm.sim import make_simulated_grounder
 
         if ground_truth is not None:
-            options = {"instances": ground_truth.instances, "prompts": ground_truth.prompts, **options}
+            options = {
+                "instances": ground_truth.instances,
+                "prompts": ground_truth.prompts,
+                "set_queries": ground_truth.set_queries,
+                **options,
+            }
         if "instances" not in options or "prompts" not in options:
             raise ConfigError(
                 f"grounder spec {ms.text!r}: a simulated grounder needs a synthetic scene's ground truth "
