@@ -6,7 +6,8 @@ from realm.agent._lmseg import LMSegResult, ground_views, id_under_mask, lmseg
 from realm.agent._oracle import GroundTruthOracle, GroundTruthSource
 from realm.agent._query import QueryEngine, QueryResult
 from realm.agent._session import Session, open_session, run_query
-from realm.agent._sets import SetConfig, SetQueryResult, SetTarget, set_vote, wants_many
+from realm.agent._set_query import SetQueryResult, SetTarget
+from realm.agent._sets import SetConfig, set_vote, wants_many
 
 __all__ = [
     "Agent",

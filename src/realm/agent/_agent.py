@@ -13,7 +13,8 @@ from realm._util import resolve_device
 from realm.agent._config import QueryConfig
 from realm.agent._oracle import GroundTruthOracle, GroundTruthSource
 from realm.agent._query import QueryEngine, QueryResult
-from realm.agent._sets import TARGET_MODES, SetConfig, TargetMode, run_set_query, wants_many
+from realm.agent._set_query import run_set_query
+from realm.agent._sets import TARGET_MODES, SetConfig, TargetMode, wants_many
 from realm.errors import ConfigError
 from realm.field import IdentityField
 from realm.models._spec import is_simulated
@@ -152,7 +153,7 @@ class Agent:
         """Ground ``sentence`` in the scene; ``cfg`` (default: the agent's) applies to this query only.
 
         ``targets``: "one" (default: the single-object REALM path), "many" (set voting over views,
-        zero or more targets, "not found" an answer: a :class:`~realm.agent._sets.SetQueryResult`), or
+        zero or more targets, "not found" an answer: a :class:`~realm.agent._set_query.SetQueryResult`), or
         "auto" ("many" when the sentence asks for several objects, :func:`~realm.agent._sets.wants_many`).
         ``sets``: the set rule (default: the agent's ``sets``)."""
         if targets not in TARGET_MODES:

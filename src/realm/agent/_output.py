@@ -50,15 +50,22 @@ def write_query_outputs(
     engine: QueryEngine, result: QueryResult, out: str | Path, *, extra: dict | None = None
 ) -> Path:
     """Write ``mask3d.npy``, ``object.ply``, ``overlays.png`` and ``result.json`` as one output set ``out``
-    (:func:`realm._util.output_set`: the folder holds this run's files only, or the earlier run's)."""
+    (:func:`realm._util.output_set`: the folder holds this run's files only, or the earlier run's). A
+    multi-target result adds ``target_masks.npy`` ((T, N) bool, one row per target); ``mask3d.npy`` and
+    ``object.ply`` hold the union. Not found: no PLY, no overlays; ``result.json`` says so."""
+    from realm.agent._set_query import SetQueryResult
     from realm.scene import write_ply
 
     out = Path(out)
-    with output_set(
-        out, command="realm query", replaces=("mask3d.npy", "object.ply", "overlays.png", "result.json")
-    ) as tmp:  # a re-run never leaves an earlier run's files
+    names = ("mask3d.npy", "object.ply", "overlays.png", "result.json", "target_masks.npy")
+    with output_set(out, command="realm query", replaces=names) as tmp:  # never an earlier run's files
         save_npy_atomic(tmp / "mask3d.npy", result.mask3d.astype(bool))
         files = {"mask3d": "mask3d.npy"}
+        if isinstance(result, SetQueryResult) and result.targets:  # (T, N) bool, in targets' order
+            save_npy_atomic(
+                tmp / "target_masks.npy", np.stack([t.mask3d.astype(bool) for t in result.targets])
+            )
+            files["target_masks"] = "target_masks.npy"
         if result.found and result.mask3d.any():
             obj = engine.scene.subset(torch.as_tensor(result.mask3d, device=engine.scene.device)).to("cpu")
             write_ply(tmp / "object.ply", obj)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import tyro
@@ -32,6 +32,9 @@ class TargetArgs:
     sam: str | None = None
     """Segmenter spec for the query: 'sim' (simulated, synthetic scenes only), 'sam:DIR' or a SAM / SAM 2
     folder (default: 'sim' with a simulated grounder)."""
+    targets: Literal["one", "many", "auto"] = "one"
+    """Query mode: 'one' object, or 'many' (every object the query names, e.g. "all the mugs": the edit
+    applies to all of them; see ``realm query --targets``)."""
 
 
 @dataclass(frozen=True)
@@ -73,6 +76,7 @@ def _run(path: Path, target: TargetArgs, out_args: OutputArgs, out: Path, edit_f
         sam=target.sam,
         scene=scene,
         query_options={"device": out_args.device, "backend": out_args.backend},
+        targets=target.targets,
     )
     result = edit_fn(scene, tgt.mask.to(scene.device), cameras)
     result.record["inputs"].update(inputs)

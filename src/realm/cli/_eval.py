@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 import tyro
 
 from realm.agent._config import QueryConfig
+from realm.agent._sets import SetConfig
 from realm.exec import ExecConfig
 from realm.field._config import AssociationConfig, TrainConfig
 
@@ -25,6 +26,8 @@ def eval_cmd(
     kind: Literal["all", "explicit", "implicit"] = "all",
     out: Path = Path("eval_out"),
     cfg: QueryConfig = QueryConfig(),
+    set_queries: bool = False,
+    sets: SetConfig = SetConfig(),
     device: str = "auto",
     backend: str = "auto",
     masks: str = "sim",
@@ -53,6 +56,10 @@ def eval_cmd(
         masks: a dataset root: mask source of the fields it builds (see ``realm field build``).
         assoc: a dataset root: association of the fields it builds.
         train: a dataset root: training of the fields it builds.
+        set_queries: also run the scene's set queries (queries.json of a realm synthetic scene: several
+            objects, look-alike pairs, absent objects) with --targets many, and score them (union-mask
+            mIoU, per-target IoU, target-set precision / recall, absent queries said "not found").
+        sets: the set rule of the set queries.
     """
     from rich.console import Console
 
@@ -63,6 +70,8 @@ def eval_cmd(
     from realm.exec import EvalSpec, FieldSpec, is_dataset_root
 
     kinds = ("explicit", "implicit") if kind == "all" else (kind,)
+    if set_queries and is_dataset_root(path):
+        raise ConfigError(f"{path}: --set-queries scores one synthetic scene; this is a dataset root")
     if is_dataset_root(path):
         from realm.cli._dataset import eval_dataset
 
@@ -75,6 +84,8 @@ def eval_cmd(
         )
     if field is None:
         raise ConfigError("--field FOLDER is needed (the scene's identity field)")
+    if set_queries and is_dataset_root(path):
+        raise ConfigError(f"{path}: --set-queries scores one synthetic scene; this is a dataset root")
     if ex.ray is not None:
         raise ConfigError(f"{path}: --ray runs the scenes of a dataset root; this is one scene")
     con = Console(stderr=True)
@@ -89,6 +100,17 @@ def eval_cmd(
                 con.print(f"query {k + 1}/{n}: {q}", highlight=False, markup=False)
 
         run = evaluate(s, ds, kinds=kinds, on_query=on_query)
+        set_run = None
+        if set_queries:
+            from realm.agent import read_ground_truth
+            from realm.eval._runner import evaluate_set_queries
+
+            sq = read_ground_truth(path).set_queries
+            if not sq:
+                raise ConfigError(
+                    f"{path}: no set queries (queries.json); write the scene with `realm synth`"
+                )
+            set_run = evaluate_set_queries(s, ds, sq, sets=sets, on_query=on_query)
     write_eval(
         run,
         out,
@@ -96,7 +118,15 @@ def eval_cmd(
         extra={
             "models": {"grounder": s.grounder.name, "segmenter": s.segmenter.name, "simulated": s.simulated}
         },
+        sets=set_run,
     )
+    if set_run is not None:
+        t = set_run.table
+        print(
+            f"set queries: mIoU (union) {100 * t.miou:.2f}  precision {100 * t.precision:.1f}  recall "
+            f"{100 * t.recall:.1f} ({t.n_present} queries); absent said not found {100 * t.absent_accuracy:.1f}% "
+            f"({t.n_absent} queries)"
+        )
     print(
         f"mIoU {100 * run.table.miou:.2f}  mBIoU {100 * run.table.mbiou:.2f}  ({len(run.queries)} queries, {len(ds.objects)} objects)"
     )

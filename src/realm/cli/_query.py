@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import tyro
 
 from realm.agent._config import QueryConfig
+from realm.agent._sets import SetConfig
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -27,6 +28,8 @@ def query(
     api_key_env: str = "OPENAI_API_KEY",
     out: Path = Path("query_out"),
     cfg: QueryConfig = QueryConfig(),
+    targets: Literal["one", "many", "auto"] = "one",
+    sets: SetConfig = SetConfig(),
     device: str = "auto",
     backend: str = "auto",
 ) -> int:
@@ -41,15 +44,20 @@ def query(
         sam: segmenter: 'sim' or a SAM/SAM2 model folder (default: 'sim' with a simulated grounder).
         api_key_env: environment variable holding the API key (never printed).
         out: output folder.
+        targets: 'one' (the single-object path), 'many' (every object the sentence names, or "not
+            found": set voting over views; target_masks.npy holds each target), 'auto' ('many' when the
+            sentence asks for several: all, every, both, a number, "and").
+        sets: the set rule of --targets many (votes / views showing an id).
     """
     from rich.console import Console
 
     from realm.agent._output import write_query_outputs
+    from realm.agent._set_query import SetQueryResult
 
     con = Console(stderr=True)
     with con.status("opening scene, field and models") as status:
         s = open_agent(con, path, field, mllm, sam, model, api_key_env, cfg, device, backend)
-        r = s.query(sentence, on_stage=lambda st: status.update(st))
+        r = s.query(sentence, on_stage=lambda st: status.update(st), targets=targets, sets=sets)
     write_query_outputs(
         s.engine,
         r,
@@ -59,7 +67,14 @@ def query(
         },
     )
     t = r.timings
-    if r.found:
+    if isinstance(r, SetQueryResult) and r.found:
+        print(f"{len(r.targets)} target(s): {int(r.mask3d.sum())} Gaussians in all")
+        for tg in r.targets:
+            print(
+                f"  id {tg.id} {tg.label!r}: {int(tg.mask3d.sum())} Gaussians, voted in {tg.votes} of "
+                f"{tg.shown} views showing it"
+            )
+    elif r.found:
         print(
             f"target id {r.target_id}: {int(r.mask3d.sum())} Gaussians (coarse {int(r.coarse_mask3d.sum())}); votes {r.votes}"
         )

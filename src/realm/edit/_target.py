@@ -75,13 +75,15 @@ def resolve_target(
     sam: Any = None,
     scene: GaussianScene | None = None,
     query_options: dict[str, Any] | None = None,
+    targets: str = "one",
 ) -> Target:
     """Exactly one of ``mask`` (a ``mask3d.npy`` path, an array or a query's result) or ``query`` (a
     sentence).
 
     Query mode asks ``realm.Agent(scene_path, field, grounder=mllm, segmenter=sam, **query_options)``
     (``mllm`` None: 'sim'; ``sam`` None: 'sim' with a simulated grounder) and takes the result's
-    ``mask3d``. ``scene`` (already loaded) gives N; otherwise the scene is loaded.
+    ``mask3d``. ``scene`` (already loaded) gives N; otherwise the scene is loaded. ``targets``: the
+    query's mode (``Agent.query(..., targets=)``); with "many" the mask is the union of every target.
     """
     if (mask is None) == (query is None):
         raise ConfigError("give exactly one target: a mask (--mask mask3d.npy) or a query (--query '...')")
@@ -106,10 +108,15 @@ def resolve_target(
     agent = Agent(
         scene_path, field, grounder="sim" if mllm is None else mllm, segmenter=sam, **(query_options or {})
     )
-    m = validate_mask(agent.query(query), n)
+    result = agent.query(query, targets=targets)  # type: ignore[arg-type]
+    m = validate_mask(result, n)
     if not bool(m.any()):
-        raise ConfigError(f"the query {query!r} selected no Gaussian (the object was not found)")
+        why = f": {result.message}" if result.message else ""
+        raise ConfigError(f"the query {query!r} selected no Gaussian (the object was not found{why})")
     source = {"kind": "query", "query": query, "field": str(field), "mllm": _describe(mllm)}
+    if targets != "one":
+        source["targets_mode"] = targets
+        source["target_ids"] = [t.id for t in getattr(result, "targets", [])]
     if sam is not None:
         source["sam"] = _describe(sam)
     return Target(m, source)

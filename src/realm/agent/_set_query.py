@@ -1,0 +1,516 @@
+"""Set queries on the query engine: multi-target LMSeg per view, the set vote (:mod:`realm.agent._sets`),
+verification, one local round for every target, refinement per target (a loop), the result."""
+
+from __future__ import annotations
+
+import asyncio
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from realm.agent._config import QueryConfig
+from realm.agent._lmseg import LMSegResult, finish_lmseg, ground_views
+from realm.agent._query import QueryEngine, QueryResult, RenderedViews, _Query
+from realm.agent._sets import SetConfig, set_vote
+from realm.agent._timing import ORACLE_KEY, StageTimer
+from realm.agent._views import top_by_distinct_ids
+from realm.models._types import BoxSegmenter, Grounder, Grounding, MultiGrounding, ViewContext
+from realm.scene import Cameras
+
+# ------------------------------------------------------------------------------------------ per view
+
+
+@dataclass
+class SetViewAnswer:
+    """One view's multi-target answer: the grounding and one :class:`LMSegResult` per box."""
+
+    view: str
+    grounding: MultiGrounding
+    boxes: list[LMSegResult] = field(default_factory=list)
+    """Box -> mask -> id of each box (in the grounder's order)."""
+
+    @property
+    def ids(self) -> set[int]:
+        """The instance ids this view names (each once)."""
+        return {b.target_id for b in self.boxes if b.target_id is not None}
+
+    def results(self) -> list[LMSegResult]:
+        """Its boxes as LMSeg results (one not-found result carrying the explanation when there is none)."""
+        if self.boxes:
+            return self.boxes
+        return [LMSegResult(view=self.view, grounding=self.grounding.first())]
+
+
+class _MultiAsSingle:
+    """Presents a grounder's multi-target call under ``aground`` so that :func:`ground_views` (its
+    concurrency, event-loop handling and timing) asks the multi-target prompt; answers are
+    :class:`MultiGrounding`. A grounder without ``ground_multi`` answers one box at most."""
+
+    def __init__(self, grounder: Grounder):
+        self.g = grounder
+        self.name = grounder.name
+
+    async def aground(self, image: np.ndarray, query: str, **kw: Any) -> MultiGrounding:
+        native = getattr(self.g, "aground_multi", None)
+        if native is not None:
+            return await native(image, query, **kw)
+        sync = getattr(self.g, "ground_multi", None)
+        if sync is not None:
+            return await asyncio.to_thread(sync, image, query, **kw)
+        return MultiGrounding.from_grounding(await asyncio.to_thread(self.g.ground, image, query, **kw))
+
+
+def _box_grounding(m: MultiGrounding, k: int) -> Grounding:
+    """Box ``k`` of ``m`` as a single-object answer (the latency is booked on the first box only)."""
+    one = MultiGrounding(
+        (m.boxes[k],),
+        explanation=m.explanation,
+        raw_text=m.raw_text,
+        latency_s=m.latency_s if k == 0 else 0.0,
+        extra=m.extra,
+    )
+    return one.first()
+
+
+def ground_views_multi(
+    grounder: Grounder,
+    images: list[np.ndarray],
+    query: str,
+    *,
+    contexts: list[ViewContext | None] | None = None,
+    concurrency: int = 8,
+) -> tuple[list[MultiGrounding], float]:
+    """:func:`realm.agent._lmseg.ground_views` with the multi-target prompt: every view's
+    :class:`MultiGrounding` and the wall-clock seconds."""
+    out, wall = ground_views(
+        _MultiAsSingle(grounder),  # type: ignore[arg-type]
+        images,
+        query,
+        contexts=contexts,
+        concurrency=concurrency,
+    )
+    return [g if isinstance(g, MultiGrounding) else MultiGrounding.from_grounding(g) for g in out], wall
+
+
+def finish_multi_lmseg(
+    view: str,
+    image: np.ndarray,
+    id_map: np.ndarray,
+    grounding: MultiGrounding,
+    segmenter: BoxSegmenter,
+    *,
+    context: ViewContext | None = None,
+) -> SetViewAnswer:
+    """Box -> mask -> id for every box of one view's multi-target answer."""
+    boxes = [
+        finish_lmseg(view, image, id_map, _box_grounding(grounding, k), segmenter, context=context)
+        for k in range(len(grounding.boxes))
+    ]
+    return SetViewAnswer(view, grounding, boxes)
+
+
+# ------------------------------------------------------------------------------------------ the result
+
+
+@dataclass(kw_only=True)
+class SetTarget:
+    """One target of a set query."""
+
+    id: int
+    """The identity field's id."""
+    mask3d: np.ndarray
+    """(N,) bool refined per-Gaussian mask."""
+    coarse_mask3d: np.ndarray
+    """(N,) bool mask from the classifier alone."""
+    votes: int
+    """Views (global, fallback and verification) whose answer named it."""
+    shown: int
+    """Views asked that show it."""
+    label: str = ""
+    """The label the grounder gave it most often."""
+    explanation: str = ""
+    """The grounder's rationale of its first box naming it."""
+    local_views: list[str] = field(default_factory=list)
+    """Local views whose masks refined it."""
+    message: str = ""
+    """A note on a fallback taken (e.g. no local view sees it)."""
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "votes": self.votes,
+            "shown": self.shown,
+            "share": round(self.votes / max(self.shown, 1), 4),
+            "label": self.label,
+            "explanation": self.explanation,
+            "mask_gaussians": int(self.mask3d.sum()),
+            "coarse_mask_gaussians": int(self.coarse_mask3d.sum()),
+            "local_views": self.local_views,
+            "message": self.message,
+        }
+
+
+@dataclass(kw_only=True)
+class SetQueryResult(QueryResult):
+    """A multi-target query's outcome: :class:`QueryResult` (``mask3d`` / ``coarse_mask3d`` the union of
+    the targets', ``target_id`` the first target's, ``global_answers`` one entry per box or per
+    box-less view) plus the targets. ``to_json`` adds ``targets_mode`` "many", ``targets``, ``absent``,
+    ``explanation`` and ``shown``."""
+
+    targets: list[SetTarget] = field(default_factory=list)
+    """The objects the query names (most votes first; empty when not found)."""
+    absent: bool = False
+    """Whether the answer is "not found" (the evidence says no object fits)."""
+    explanation: str = ""
+    """The model's explanation of a not-found answer (or of the first target)."""
+    shown: dict[int, int] = field(default_factory=dict)
+    """Field id -> views asked (global, fallback, verification) that show it."""
+    set_config: dict[str, Any] = field(default_factory=dict)
+    """The :class:`SetConfig` of this query, as a dict."""
+
+    @property
+    def target_ids(self) -> list[int]:
+        return [t.id for t in self.targets]
+
+    def to_json(self) -> dict[str, Any]:
+        doc = super().to_json()
+        doc.update(
+            answer=f"{len(self.targets)} target(s)" if self.found else "not found",
+            targets_mode="many",
+            absent=self.absent,
+            explanation=self.explanation,
+            targets=[t.to_json() for t in self.targets],
+            shown={str(k): v for k, v in self.shown.items()},
+            set_config=self.set_config,
+        )
+        return doc
+
+
+# ------------------------------------------------------------------------------------------ the query
+
+
+def run_set_query(
+    engine: QueryEngine,
+    query: str,
+    grounder: Grounder,
+    segmenter: BoxSegmenter,
+    *,
+    cfg: QueryConfig | None = None,
+    sets: SetConfig = SetConfig(),
+    on_stage: Callable[[str], None] | None = None,
+) -> SetQueryResult:
+    """Ground a query about zero, one or several objects on ``engine`` (see the module notes)."""
+    q = _Query(
+        query, cfg or engine.cfg, grounder, segmenter, on_stage or (lambda _: None), StageTimer(engine._clock)
+    )
+    t_all = engine._clock()
+    result = _SetRun(engine, q, sets).run()
+    q.timer.finish(engine._clock() - t_all)
+    return result
+
+
+class _SetRun:
+    """The stages of one set query on an engine (its caches, renders, close-ups and refinement)."""
+
+    def __init__(self, engine: QueryEngine, q: _Query, sets: SetConfig):
+        self.e, self.q, self.sets = engine, q, sets
+
+    def run(self) -> SetQueryResult:
+        e, q, cfg, sets = self.e, self.q, self.q.cfg, self.sets
+        n = e.scene.num_gaussians
+        q.stage("global views")
+        with q.timer.add("ours_global_views", exclude=ORACLE_KEY):
+            cand = e.candidate_views(cfg)
+            order = (
+                top_by_distinct_ids(cand.id_maps, len(cand.images), min_pixels=cfg.min_id_pixels)
+                if cfg.topk_ids
+                else list(range(len(cand.images)))
+            )
+            pos = order[: cfg.n_global]
+        answers = self._ask(cand.subset(pos), "global", "ours_vote")
+        views = cand.subset(pos)
+        if not any(a.ids for a in answers) and cfg.fallback_views > 0:
+            more = order[cfg.n_global : cfg.n_global + cfg.fallback_views]
+            if more:
+                answers += self._ask(cand.subset(more), "fallback", "ours_vote")
+                pos = pos + more
+                views = cand.subset(pos)
+        with q.timer.add("ours_vote"):
+            votes, scores, shown = _tally(answers, views.id_maps, cfg.min_id_pixels)
+            vote = set_vote(votes, shown, sets)
+        verify: list[SetViewAnswer] = []
+        if vote.undecided and sets.verify_views > 0 and sets.verify_share <= 1.0:
+            q.stage("verification close-ups (MLLM)")
+            verify = self._verify(cand, vote.undecided, votes, scores, shown)
+            with q.timer.add("ours_verify_vote"):
+                vote = set_vote(votes, shown, sets)
+        common: dict[str, Any] = dict(
+            query=q.text,
+            global_answers=[r for a in answers for r in a.results()],
+            verify_answers=[r for a in verify for r in a.results()],
+            global_views=list(views.cameras.names),
+            timings=q.timer.seconds,
+            config=asdict(cfg),
+            set_config=asdict(sets),
+            votes=dict(votes),
+            vote_scores=scores,
+            shown=dict(shown),
+        )
+        if not vote.accepted:
+            empty = np.zeros(n, bool)
+            why = _absent_explanation(answers, votes, shown)
+            return SetQueryResult(
+                **common,
+                found=False,
+                target_id=None,
+                mask3d=empty,
+                coarse_mask3d=empty,
+                absent=True,
+                explanation=why,
+                message=f"not found: {why}",
+            )
+        targets = self._targets(cand, vote.accepted, answers + verify, votes, shown, common)
+        mask = np.zeros(n, bool)
+        coarse = np.zeros(n, bool)
+        for t in targets:
+            mask |= t.mask3d
+            coarse |= t.coarse_mask3d
+        return SetQueryResult(
+            **common,
+            found=True,
+            target_id=targets[0].id,
+            mask3d=mask,
+            coarse_mask3d=coarse,
+            targets=targets,
+            explanation=targets[0].explanation,
+        )
+
+    # -------------------------------------------------------------------------- stages
+    def _ask(self, rv: RenderedViews, key: str, ids_key: str) -> list[SetViewAnswer]:
+        """Multi-target LMSeg on ``rv`` ('mllm_{key}', 'sam_{key}', the rest to ``ids_key``)."""
+        e, q = self.e, self.q
+        with q.timer.add(f"ours_{key}_views" if key != "global" else "ours_global_views", exclude=ORACLE_KEY):
+            contexts = e.view_contexts(rv, q.timer)
+        q.stage(f"{key} grounding (MLLM)")
+        groundings, wall = ground_views_multi(
+            q.grounder, rv.images, q.text, contexts=contexts, concurrency=q.cfg.concurrency
+        )
+        q.timer.book(f"mllm_{key}", wall)
+        q.stage(f"{key} masks")
+        t1 = e._clock()
+        out = [
+            finish_multi_lmseg(
+                rv.cameras.names[i],
+                rv.images[i],
+                rv.id_maps[i],
+                groundings[i],
+                q.segmenter,
+                context=contexts[i],
+            )
+            for i in range(len(rv.images))
+        ]
+        sam = sum(b.timings.get("sam", 0.0) for a in out for b in a.boxes)
+        q.timer.book(f"sam_{key}", sam)
+        q.timer.book(ids_key, e._clock() - t1 - sam)
+        return out
+
+    def _verify(
+        self,
+        cand: RenderedViews,
+        ids: tuple[int, ...],
+        votes: Counter[int],
+        scores: dict[int, float],
+        shown: Counter[int],
+    ) -> list[SetViewAnswer]:
+        """Close-ups around each undecided id, asked again; their showing and naming of that id add to
+        ``shown`` / ``votes`` / ``scores`` in place."""
+        e, q, cfg = self.e, self.q, self.q.cfg
+        with q.timer.add("ours_verify_views", exclude=ORACLE_KEY):
+            cams, owner = [], []
+            for c in ids:
+                close = e._closeups_around(
+                    (e.labels == c).cpu().numpy(),
+                    _seeing(cand, c, cfg.min_id_pixels, None),
+                    self.sets.verify_views,
+                    cfg,
+                )
+                if close is not None:
+                    close.names = [f"setverify_id{c}_{nm}" for nm in close.names]
+                    cams.append(close)
+                    owner += [c] * len(close)
+            if not cams:
+                return []
+            vc = Cameras.concat(cams)
+            if cfg.local_scale != 1.0:
+                vc = vc.scaled(cfg.local_scale)
+            rv = e.render_views(vc, [-1] * len(vc), cfg=cfg)
+        answers = self._ask(rv, "verify", "ours_verify_vote")
+        with q.timer.add("ours_verify_vote"):
+            for c, a, m in zip(owner, answers, rv.id_maps, strict=True):
+                named = c in a.ids
+                if named or int((m == c).sum()) >= cfg.min_id_pixels:
+                    shown[c] += 1
+                if named:
+                    votes[c] += 1
+                    scores[c] = scores.get(c, 0.0) + max(b.score for b in a.boxes if b.target_id == c)
+        return answers
+
+    def _targets(
+        self,
+        cand: RenderedViews,
+        ids: tuple[int, ...],
+        answers: list[SetViewAnswer],
+        votes: Counter[int],
+        shown: Counter[int],
+        common: dict[str, Any],
+    ) -> list[SetTarget]:
+        """Coarse masks, ONE local round for every target, and per-target refinement."""
+        e, q, cfg = self.e, self.q, self.q.cfg
+        with q.timer.add("ours_coarse"):
+            coarse = {t: (e.labels == t).cpu().numpy() for t in ids}
+        local: list[SetViewAnswer] = []
+        lviews: RenderedViews | None = None
+        mine: dict[int, list[int]] = {}
+        if cfg.use_local:
+            q.stage("local views")
+            with q.timer.add("ours_local_views", exclude=ORACLE_KEY):
+                src_all: list[int] = []  # training-camera indices, each rendered once
+                close_cams: list[Cameras] = []
+                per: dict[int, tuple[list[int], int, int]] = {}
+                for t in ids:
+                    src = _seeing(cand, t, cfg.min_id_pixels, cfg.max_local_views)
+                    close = (
+                        e._closeups_around(coarse[t], src, cfg.n_closeups, cfg) if coarse[t].any() else None
+                    )
+                    for s in src:
+                        if s not in src_all:
+                            src_all.append(s)
+                    start = sum(len(c) for c in close_cams)
+                    if close is not None:
+                        close.names = [f"set_id{t}_{nm}" for nm in close.names]
+                        close_cams.append(close)
+                    per[t] = (src, start, start + (len(close) if close is not None else 0))
+                parts = ([e.cameras[src_all]] if src_all else []) + close_cams
+                if parts:
+                    lcams = Cameras.concat(parts)
+                    if cfg.local_scale != 1.0:
+                        lcams = lcams.scaled(cfg.local_scale)
+                    lviews = e.render_views(lcams, src_all + [-1] * (len(lcams) - len(src_all)), cfg=cfg)
+                    for t, (src, c0, c1) in per.items():
+                        mine[t] = [src_all.index(s) for s in src] + [len(src_all) + j for j in range(c0, c1)]
+            if lviews is not None:
+                local = self._ask(lviews, "local", "ours_local_filter")
+        targets = []
+        for t in ids:
+            label, why = _describe(answers, t)
+            tgt = SetTarget(
+                id=t,
+                mask3d=coarse[t].copy(),
+                coarse_mask3d=coarse[t],
+                votes=int(votes[t]),
+                shown=int(max(shown[t], votes[t])),
+                label=label,
+                explanation=why,
+            )
+            if cfg.use_local and coarse[t].any():
+                if lviews is None or not mine.get(t):
+                    tgt.message = "no local view sees the target; coarse mask kept"
+                else:
+                    self._refine_target(tgt, lviews, local, mine[t])
+            targets.append(tgt)
+        common["local_answers"] = [r for a in local for r in a.results()]
+        common["local_views"] = sorted({v for t in targets for v in t.local_views})
+        return targets
+
+    def _refine_target(
+        self, tgt: SetTarget, lviews: RenderedViews, local: list[SetViewAnswer], positions: list[int]
+    ) -> None:
+        """Refine ``tgt.mask3d`` from its local views: per view, the box mask naming it, else the one
+        agreeing best with its rendered coarse region (IoU >= ``QueryConfig.min_local_iou``)."""
+        e, q, cfg, t = self.e, self.q, self.q.cfg, tgt.id
+        keep, masks = [], []
+        with q.timer.add("ours_local_filter"):
+            for i in positions:
+                region = lviews.id_maps[i] == t
+                best, best_iou = None, -1.0
+                for b in local[i].boxes:
+                    if b.mask is None:
+                        continue
+                    inter = float((b.mask & region).sum())
+                    iou = inter / (float((b.mask | region).sum()) or 1.0)
+                    if b.target_id == t:
+                        iou += 1.0  # naming the target beats any overlap
+                    if iou > best_iou:
+                        best, best_iou = b.mask, iou
+                if best is not None and best_iou >= cfg.min_local_iou:
+                    keep.append(i)
+                    masks.append(best)
+        if not keep:
+            return
+        q.stage("refinement")
+        with q.timer.add("ours_refine"):
+            tgt.mask3d = e.refine(
+                tgt.coarse_mask3d,
+                lviews.cameras[keep],
+                masks,
+                [lviews.id_maps[i] == t for i in keep],
+                timings=q.timer.seconds,
+                target_id=t,
+                cfg=cfg,
+            )
+        tgt.local_views = [lviews.cameras.names[i] for i in keep]
+
+
+# ------------------------------------------------------------------------------------------ helpers
+
+
+def _seeing(cand: RenderedViews, target: int, min_pixels: int, k: int | None) -> list[int]:
+    """Training-camera indices of the candidates showing ``target`` most (at least ``min_pixels``; the
+    best one anyway when none does), at most ``k``."""
+    seen = sorted(((int((m == target).sum()), i) for i, m in enumerate(cand.id_maps)), reverse=True)
+    src = [cand.source[i] for c, i in seen if c >= min_pixels][:k]
+    return src or ([cand.source[seen[0][1]]] if seen and k is None else [])
+
+
+def _tally(
+    answers: list[SetViewAnswer], id_maps: list[np.ndarray], min_pixels: int
+) -> tuple[Counter[int], dict[int, float], Counter[int]]:
+    """Votes (views naming each id), scores (sum of the best mask share per naming view) and shown
+    (views whose id map shows the id with >= ``min_pixels``, or that name it)."""
+    votes: Counter[int] = Counter()
+    shown: Counter[int] = Counter()
+    scores: dict[int, float] = {}
+    for a, m in zip(answers, id_maps, strict=True):
+        ids, counts = np.unique(m[m > 0], return_counts=True)
+        visible = {int(i) for i, c in zip(ids, counts, strict=True) if c >= min_pixels}
+        for i in a.ids:
+            votes[i] += 1
+            scores[i] = scores.get(i, 0.0) + max(b.score for b in a.boxes if b.target_id == i)
+        for i in visible | a.ids:
+            shown[i] += 1
+    return votes, scores, shown
+
+
+def _describe(answers: list[SetViewAnswer], t: int) -> tuple[str, str]:
+    """The label most boxes naming ``t`` carry, and the first such box's explanation."""
+    boxes = [b for a in answers for b in a.boxes if b.target_id == t]
+    labels = Counter(b.grounding.label for b in boxes if b.grounding.label)
+    label = labels.most_common(1)[0][0] if labels else ""
+    return label, next((b.grounding.explanation for b in boxes if b.grounding.explanation), "")
+
+
+def _absent_explanation(answers: list[SetViewAnswer], votes: Counter[int], shown: Counter[int]) -> str:
+    """Why a set query ends not found: the model's most frequent explanation when the views answered
+    absent, else which ids were named and how few views agreed."""
+    if not votes:
+        why = Counter(
+            a.grounding.explanation for a in answers if a.grounding.absent and a.grounding.explanation
+        )
+        if why:
+            return why.most_common(1)[0][0]
+        return "no view named any object (every answer was absent or unusable)"
+    parts = [f"id {i} in {v} of {max(shown[i], v)} views showing it" for i, v in votes.most_common(3)]
+    return "no object was named in enough of the views that show it (" + "; ".join(parts) + ")"
