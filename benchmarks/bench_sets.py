@@ -44,7 +44,7 @@ def main() -> None:
 
     from realm.agent import Agent
     from realm.bench import AccuracyConfig
-    from realm.bench._accuracy import load_dataset, prepare_scene
+    from realm.bench._accuracy import field_to_gt, load_dataset, prepare_scene
     from realm.eval._runner import evaluate_set_queries
     from realm.sim import load_ground_truth
 
@@ -53,11 +53,16 @@ def main() -> None:
     cfg = AccuracyConfig.quick()
     info = prepare_scene("standard", cfg, Path(a.out), device=a.device, backend="auto", log=print)
     ds = load_dataset(info, cfg, Path(a.out))
-    queries = load_ground_truth(info.scene_dir).set_queries
+    gt = load_ground_truth(info.scene_dir)
+    queries = gt.set_queries
+    covered = set(field_to_gt(info.field_dir, info.scene_dir).values())
+    in_field = {i.name for i in gt.instances if i.id in covered}
+    missing = sorted(i.name for i in gt.objects if i.name not in in_field)
     print(
         f"scene {info.name}: {info.num_objects} objects, {info.num_gaussians} Gaussians, "
         f"{info.num_test_views} test views; {len(queries)} set queries; SIMULATED models"
     )
+    print(f"objects without an identity-field id (no method can find them): {missing or 'none'}")
     rows = []
     for p in a.p:
         spec = f"sim:p={p},absent_answer_rate={a.absent_answer_rate},seed={a.seed}"
@@ -72,11 +77,14 @@ def main() -> None:
         t0 = time.perf_counter()
         run = evaluate_set_queries(agent, ds, queries, cfg=cfg.query)
         wall = time.perf_counter() - t0
-        for typ in ("category", "lookalike", "pair", "absent", "all present"):
+        groups = ("category", "lookalike", "pair", "absent", "all present", "present, targets in field")
+        for typ in groups:
             recs = [
                 r
                 for r in run.records
-                if (r["type"] == typ) or (typ == "all present" and r["type"] != "absent")
+                if (r["type"] == typ)
+                or (typ.startswith("all present") and r["type"] != "absent")
+                or (typ.startswith("present, ") and r["type"] != "absent" and set(r["targets"]) <= in_field)
             ]
             if not recs:
                 continue

@@ -93,3 +93,30 @@ def fake_openai():
     yield start
     for s in servers:
         s.close()
+
+
+@pytest.fixture(scope="session")
+def tiny_synth_world(tmp_path_factory):
+    """(root, scene, field): a tiny synthetic scene (small preset, seed 1, 4 objects in two look-alike
+    pairs, 32 training views) and its identity field from SIMULATED masks, built once per session for
+    the tests that run queries end to end."""
+    from realm.field import TrainConfig
+    from realm.field._build import build_field
+    from realm.sim import SynthConfig, generate_scene, write_scene
+
+    root = tmp_path_factory.mktemp("tiny_synth")
+    scene = root / "scene"
+    cfg = SynthConfig.preset("small", seed=1, num_objects=4, num_train_views=32, num_test_views=3)
+    write_scene(generate_scene(cfg), scene, device="cpu", render_backend="torch", progress=False)
+    field = root / "field"
+    build_field(
+        scene,
+        "sim:seed=0",
+        field,
+        train=TrainConfig(steps=200, max_side=160, seed=0),
+        device="cpu",
+        backend="torch",
+        progress=False,
+        log=lambda s: None,
+    )
+    return root, scene, field

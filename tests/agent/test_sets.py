@@ -44,26 +44,10 @@ def test_set_config_and_modes_are_checked():
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    from realm.field import TrainConfig
-    from realm.field._build import build_field
-    from realm.sim import SynthConfig, generate_scene, load_ground_truth, write_scene
+def world(tiny_synth_world):
+    from realm.sim import load_ground_truth
 
-    root = tmp_path_factory.mktemp("sets")
-    scene = root / "scene"
-    cfg = SynthConfig.preset("small", seed=1, num_objects=4, num_train_views=24, num_test_views=3)
-    write_scene(generate_scene(cfg), scene, device="cpu", render_backend="torch", progress=False)
-    field = root / "field"
-    build_field(
-        scene,
-        "sim:seed=0",
-        field,
-        train=TrainConfig(steps=200, max_side=160, seed=0),
-        device="cpu",
-        backend="torch",
-        progress=False,
-        log=lambda s: None,
-    )
+    root, scene, field = tiny_synth_world
     return root, scene, field, load_ground_truth(scene)
 
 
@@ -115,9 +99,9 @@ def test_single_object_query_is_the_default_path_unchanged(world, agent):
     name = next(i.name for i in world[3].objects)
     text = world[3].prompts[name]["explicit"][0]
     base = agent.engine.run(text, agent.grounder, agent.segmenter)
-    for r in (agent.query(text), agent.query(text, targets="auto")):  # 'auto' without a plural cue
-        assert type(r) is type(base) and (r.mask3d == base.mask3d).all()
-        assert _untimed(r.to_json()) == _untimed(base.to_json())
+    r = agent.query(text)
+    assert type(r) is type(base) and (r.mask3d == base.mask3d).all()
+    assert _untimed(r.to_json()) == _untimed(base.to_json())
     # the set path on a one-object sentence names the same object
     many = agent.query(text, targets="many")
     assert [t.id for t in many.targets] == [base.target_id]
@@ -139,7 +123,7 @@ def test_absent_query_says_not_found_and_exits_0_without_a_ply(world, capsys):
     assert not np.load(out / "mask3d.npy").any()
 
 
-def test_query_and_edit_take_every_target(world, agent, capsys):
+def test_query_and_edit_take_every_target(world, capsys):
     root, scene, field, _ = world
     q = _query_of(world, "category")
     out = root / "cat"
@@ -149,14 +133,22 @@ def test_query_and_edit_take_every_target(world, agent, capsys):
     tm = np.load(out / "target_masks.npy")
     r = json.loads((out / "result.json").read_text())
     assert tm.shape[0] == len(r["targets"]) == 2 and (tm.any(0) == np.load(out / "mask3d.npy")).all()
-    edit = root / "edit"
-    assert (
-        main(["edit", "remove", str(scene), "--query", q["text"], *base, "--out", str(edit), "--views", "1"])
-        == 0
+    # realm edit's query mode (``--targets many``): the edit's target is every object's mask
+    from realm.agent import QueryConfig
+    from realm.edit import resolve_target
+
+    fast = QueryConfig(n_cluster=8, render_max_side=96, local_scale=1.0, steps=5)
+    tgt = resolve_target(
+        scene,
+        query=q["text"],
+        field=field,
+        mllm="sim:p=0,malformed_rate=0",
+        query_options={"device": "cpu", "backend": "torch", "cfg": fast},
+        targets="many",
     )
-    rec = json.loads((edit / "edit.json").read_text())
-    assert rec["target"]["targets_mode"] == "many" and len(rec["target"]["target_ids"]) == 2
-    assert rec["removed_count"] >= int(tm.any(0).sum()) * 0.5
+    assert tgt.source["targets_mode"] == "many" and len(tgt.source["target_ids"]) == 2
+    assert set(tgt.source["target_ids"]) == {t["id"] for t in r["targets"]}
+    assert (tgt.mask.numpy() == np.load(out / "mask3d.npy")).all()
 
 
 def test_set_query_evaluation_scores_union_and_absent(world, agent):

@@ -15,26 +15,8 @@ from realm.cli import main
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    from realm.field import TrainConfig
-    from realm.field._build import build_field
-    from realm.sim import SynthConfig, generate_scene, write_scene
-
-    root = tmp_path_factory.mktemp("cli")
-    scene = root / "scene"
-    cfg = SynthConfig.preset("small", seed=1, num_objects=4, num_train_views=32, num_test_views=3)
-    write_scene(generate_scene(cfg), scene, device="cpu", render_backend="torch", progress=False)
-    field = root / "field"
-    build_field(
-        scene,
-        "sim:seed=0",
-        field,
-        train=TrainConfig(steps=200, max_side=160, seed=0),
-        device="cpu",
-        backend="torch",
-        progress=False,
-        log=lambda s: None,
-    )
+def world(tiny_synth_world):
+    root, scene, field = tiny_synth_world
     prompts = json.loads((scene / "prompts.json").read_text())
     return root, scene, field, prompts
 
