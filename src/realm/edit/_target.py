@@ -113,7 +113,7 @@ def resolve_target(
     if not bool(m.any()):
         why = f": {result.message}" if result.message else ""
         raise ConfigError(f"the query {query!r} selected no Gaussian (the object was not found{why})")
-    source = {"kind": "query", "query": query, "field": str(field), "mllm": _describe(mllm)}
+    source: dict[str, Any] = {"kind": "query", "query": query, "field": str(field), "mllm": _describe(mllm)}
     if targets != "one":
         source["targets_mode"] = targets
         source["target_ids"] = [t.id for t in getattr(result, "targets", [])]
