@@ -1,0 +1,117 @@
+"""Queries about zero, one or several objects: set voting over views ("all the mugs", "the bowl and the
+spoon", "the knife" when there is none).
+
+A set query (``Agent.query(sentence, targets="many")``) asks every view with the multi-target prompt
+(:meth:`realm.models.MultiGrounder.ground_multi`; a grounder without it answers through ``ground``,
+one box at most). Each box of a view's answer becomes a mask (the segmenter) and an instance id (the
+rendered id map, :func:`realm.agent._lmseg.id_under_mask`, as LMSeg does for one box), so a view's
+answer is a SET of ids (an id boxed twice counts once).
+
+**The set rule** (:func:`set_vote`). Over the global views asked (plus the fallback views, when no
+global view named any id), id ``i`` has ``votes[i]`` (views whose set holds it) and ``shown[i]``
+(views whose rendered id map shows it with at least ``QueryConfig.min_id_pixels`` pixels, or that voted
+for it). ``i`` is a target when
+
+    votes[i] >= SetConfig.min_votes   and   votes[i] / shown[i] >= SetConfig.vote_share.
+
+An id that misses the rule but has ``votes[i] / shown[i] >= SetConfig.verify_share`` (at most
+``SetConfig.verify_candidates`` of them, best share first) is verified: close-ups around it are asked
+again with the multi-target prompt; a close-up whose id map shows it adds to ``shown[i]``, one whose
+answer holds it to ``votes[i]``; the rule is then applied once more. A wrong answer (a distractor
+boxed in a target's place) or a box hallucinated for an absent object lands on different ids in
+different views, so it rarely gathers ``vote_share`` of the views that show the id it lands on; a
+target is boxed in most views that show it.
+
+**Not found is an answer.** When every view answered "absent" (or unusably), or when no id satisfies
+the rule, the result says not found (``found=False``, ``absent=True``) with the model's explanation.
+
+**Per target**: coarse mask (the identity field's label), local stage (target-seeing candidate views
+and close-ups, asked ONCE for all targets with the multi-target prompt; each view's mask for a target
+is the box mask naming it, or the one agreeing best with its coarse region) and refinement, one
+optimisation per target in a loop (:func:`realm.agent._refine.refine_mask` crops each target's own
+windows; a batched optimisation would share nothing but the launch). The result carries the targets
+(:class:`realm.agent._set_query.SetTarget`) and their union (``mask3d``).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Literal
+
+from realm.errors import ConfigError
+
+TargetMode = Literal["one", "many", "auto"]
+"""How many objects a query may name: "one" (the single-object path, exactly as before), "many" (set
+voting, zero or more targets), "auto" ("many" when the sentence asks for several, see :func:`wants_many`)."""
+
+TARGET_MODES: tuple[str, ...] = ("one", "many", "auto")
+
+_MANY_RE = re.compile(
+    r"\b(all|every|each|both|several|two|three|four|five|six|seven|eight|nine|ten|and)\b", re.IGNORECASE
+)
+
+
+def wants_many(sentence: str) -> bool:
+    """The "auto" rule: True when ``sentence`` has a word asking for several objects (all, every, each,
+    both, several, a number two..ten, or "and"). Absent-object questions about one thing ("is there a
+    knife?") stay on the single-object path; ask them with ``targets="many"`` to get "not found"."""
+    return bool(_MANY_RE.search(sentence))
+
+
+@dataclass(frozen=True)
+class SetConfig:
+    """The set rule of multi-target queries (module notes of :mod:`realm.agent._sets`)."""
+
+    vote_share: float = 0.5
+    """An id is a target when voted in at least this share of the views asked that show it."""
+    min_votes: int = 2
+    """... and in at least this many views (one stray box never makes a target)."""
+    verify_share: float = 0.2
+    """Ids below the rule with at least this share get verification close-ups (>= 1: never)."""
+    verify_candidates: int = 4
+    """At most this many ids (best share first) are verified."""
+    verify_views: int = 3
+    """Verification close-ups per verified id."""
+    max_targets: int = 8
+    """At most this many targets (most votes first) are kept."""
+
+    def __post_init__(self) -> None:
+        for name in ("vote_share", "verify_share"):
+            v = getattr(self, name)
+            if not 0.0 < v <= 1.0 and not (name == "verify_share" and v > 1.0):
+                raise ConfigError(f"SetConfig.{name}={v!r}: must be in (0, 1]")
+        for name in ("min_votes", "max_targets"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"SetConfig.{name}={getattr(self, name)!r}: must be >= 1")
+        for name in ("verify_candidates", "verify_views"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"SetConfig.{name}={getattr(self, name)!r}: must be >= 0")
+
+
+# ------------------------------------------------------------------------------------------ the rule
+
+
+@dataclass(frozen=True)
+class SetVote:
+    """The outcome of :func:`set_vote`."""
+
+    accepted: tuple[int, ...]
+    """Ids satisfying the rule, most votes first (then best share, then smaller id)."""
+    undecided: tuple[int, ...]
+    """Ids missing the rule with share >= ``verify_share``, best share first (at most
+    ``verify_candidates``)."""
+    share: dict[int, float]
+    """votes / shown of every voted id."""
+
+
+def set_vote(votes: Mapping[int, int], shown: Mapping[int, int], cfg: SetConfig) -> SetVote:
+    """Apply the set rule (module notes) to ``votes`` (id -> views naming it) and ``shown`` (id -> views
+    showing it; an id voted in more views than it is shown in counts as shown in those)."""
+    share = {i: v / max(shown.get(i, 0), v, 1) for i, v in votes.items() if v > 0}
+    rank = sorted(share, key=lambda i: (-votes[i], -share[i], i))
+    accepted = [i for i in rank if votes[i] >= cfg.min_votes and share[i] >= cfg.vote_share]
+    rest = sorted((i for i in share if i not in accepted), key=lambda i: (-share[i], -votes[i], i))
+    undecided = [i for i in rest if share[i] >= cfg.verify_share][: cfg.verify_candidates]
+    return SetVote(tuple(accepted[: cfg.max_targets]), tuple(undecided), share)
