@@ -80,6 +80,25 @@ class QueryConfig:
     min_alpha: float = 0.5
     """Rendered id maps are 0 where the opacity is below this."""
     concurrency: int = 8
-    """MLLM requests in flight at once."""
+    """MLLM requests in flight at once (match the server's batch size, e.g. vLLM's ``--max-num-seqs``)."""
+    fold_verification: bool = True
+    """When the global vote is close, ask the verification close-ups in the same round as the local views
+    of the global leader; their votes then decide as before (same views, same rule). When the leader
+    stays, the local answers are used; when verification overturns it, the local views of the new
+    leader are asked in one more round (False: verification is a round of its own before the local one)."""
+    fallback_after: float = 0.5
+    """Fallback views are issued speculatively, in the global round, once at least this share of the
+    global replies has arrived and none of them grounded the query. They only count when no global view
+    grounds it (as when asked afterwards); otherwise their answers are discarded (1.0: only once every
+    global reply is in)."""
+    drop_decided: bool = True
+    """Drop the outstanding global (or verification) replies once they cannot change the outcome: even if
+    all of them voted for the runner-up, the leader would stay ahead by at least ``verify_margin`` votes
+    (so neither the target nor whether verification runs could change); the result's votes then lack
+    the dropped views."""
+    call_timeout_s: float = 60.0
+    """An MLLM call that runs longer than this many seconds is dropped (its view counts as not grounded)."""
+    round_deadline_s: float = 180.0
+    """Seconds after a round started when every reply still outstanding is dropped."""
     seed: int = 0
     """Seed of every random choice (K-means init, random views, close-up jitter)."""

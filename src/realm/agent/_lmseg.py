@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from realm.models._accounting import record_call
 from realm.models._types import BoxSegmenter, Grounder, Grounding, ViewContext, box_iou_xyxy
 
 
@@ -159,6 +160,9 @@ def finish_lmseg(
     t0 = time.perf_counter()
     kw = {} if context is None else {"context": context}
     bm = segmenter.segment(image, grounding.box_xyxy, image_key=view, **kw)
+    if not getattr(segmenter, "records_calls", False):  # e.g. the simulated segmenter
+        wh = (int(image.shape[1]), int(image.shape[0]))
+        record_call("sam", issued=t0, image_wh=wh, orig_wh=wh)
     res.timings["sam"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     res.mask = bm.mask

@@ -13,8 +13,9 @@ import numpy as np
 import torch
 
 from realm.agent._config import QueryConfig
-from realm.agent._lmseg import LMSegResult, finish_lmseg, ground_views
+from realm.agent._lmseg import LMSegResult
 from realm.agent._oracle import GroundTruthSource
+from realm.agent._pipeline import Answers, RoundOutcome, ViewJob, run_round, vote_decided
 from realm.agent._refine import refine_mask
 from realm.agent._timing import ORACLE_KEY, StageTimer
 from realm.agent._views import (
@@ -25,6 +26,7 @@ from realm.agent._views import (
     top_by_distinct_ids,
 )
 from realm.field import IdentityField
+from realm.models._accounting import QueryAccounting
 from realm.models._types import BoxSegmenter, Grounder, ViewContext
 from realm.scene import Cameras, GaussianScene
 
@@ -46,6 +48,16 @@ class RenderedViews:
             [self.images[p] for p in pos],
             [self.id_maps[p] for p in pos],
             [self.source[p] for p in pos],
+        )
+
+    @staticmethod
+    def concat(parts: list[RenderedViews]) -> RenderedViews:
+        """The views of ``parts``, in order."""
+        return RenderedViews(
+            Cameras.concat([p.cameras for p in parts]),
+            [im for p in parts for im in p.images],
+            [m for p in parts for m in p.id_maps],
+            [s for p in parts for s in p.source],
         )
 
 
@@ -90,6 +102,9 @@ class QueryResult:
     """Why the query was not found, or a note on a fallback taken."""
     verify_answers: list[LMSegResult] = field(default_factory=list)
     """Answers of the verification close-ups (empty when the global vote was clear)."""
+    accounting: dict[str, Any] = field(default_factory=dict)
+    """What the query cost in model calls (:meth:`realm.models.QueryAccounting.summary`: MLLM calls,
+    sequential rounds and their spans, images and sizes sent, tokens, SAM calls, seconds per stage)."""
 
     def to_json(self) -> dict[str, Any]:
         """The JSON form written as ``result.json`` (masks as counts)."""
@@ -109,6 +124,7 @@ class QueryResult:
             "local_answers": [a.summary() for a in self.local_answers],
             "verify_answers": [a.summary() for a in self.verify_answers],
             "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+            "accounting": self.accounting,
             "config": self.config,
         }
 
@@ -123,6 +139,8 @@ class _Query:
     segmenter: BoxSegmenter
     stage: Callable[[str], None]
     timer: StageTimer
+    acc: QueryAccounting = field(default_factory=QueryAccounting)
+    """The query's model calls (active while it runs)."""
 
 
 def _no_stage(_: str) -> None:
@@ -254,14 +272,22 @@ class QueryEngine:
             query, cfg or self.cfg, grounder, segmenter, on_stage or _no_stage, StageTimer(self._clock)
         )
         t_all = self._clock()
-        result = self._stages(q)
+        with q.acc.activate():
+            result = self._stages(q)
         q.timer.finish(self._clock() - t_all)
+        result.accounting = q.acc.summary()
         return result
 
     def _stages(self, q: _Query) -> QueryResult:
         cfg, n = q.cfg, self.scene.num_gaussians
         cand, answers, asked, pos = self._global_stage(q)
-        if not any(a.target_id is not None for a in answers) and cfg.use_global and cfg.fallback_views > 0:
+        tried_fallback = len(asked) > len(pos)
+        if (
+            not any(a.target_id is not None for a in answers)
+            and cfg.use_global
+            and cfg.fallback_views > 0
+            and not tried_fallback
+        ):
             more, fb_cams = self._fallback_stage(q, cand, pos)
             answers = answers + more
             if fb_cams is not None:
@@ -283,9 +309,13 @@ class QueryEngine:
                 message="not found: no global view grounded the query",
             )
         verify: list[LMSegResult] = []
+        folded: tuple[int, tuple[RenderedViews, list[LMSegResult], list[int]] | None] | None = None
         if self._undecided(votes, cfg):
             q.stage("verification close-ups (MLLM)")
-            verify = self._verify_stage(q, votes, scores, cand)
+            if cfg.fold_verification and cfg.use_local:
+                verify, folded = self._verify_local_stage(q, votes, scores, cand)
+            else:
+                verify = self._verify_stage(q, votes, scores, cand)
         target = max(votes, key=lambda k: (votes[k], scores[k], -k))
         with q.timer.add("ours_coarse"):
             coarse = (self.labels == target).cpu().numpy()
@@ -299,14 +329,17 @@ class QueryEngine:
         )
         if not cfg.use_local or coarse.sum() == 0:
             return QueryResult(**common, mask3d=coarse.copy())
-        local = self._local_stage(q, cand, target, coarse)
+        if folded is not None and folded[0] == target:
+            local = folded[1]  # the leader held: its local views were asked with the close-ups
+        else:
+            local = self._local_stage(q, cand, target, coarse)
         if local is None:
             return QueryResult(
                 **common, mask3d=coarse.copy(), message="no local view sees the target; coarse mask kept"
             )
         lviews, lanswers, keep = local
         q.stage("refinement")
-        with q.timer.add("ours_refine"):
+        with q.timer.add("ours_refine"), q.acc.stage("refine"):
             refined = self._refinement_stage(q, coarse, lviews, lanswers, keep, target)
         return QueryResult(
             **common,
@@ -317,7 +350,11 @@ class QueryEngine:
 
     # ------------------------------------------------------------------ stages
     def _global_stage(self, q: _Query) -> tuple[RenderedViews, list[LMSegResult], Cameras, list[int]]:
-        """The candidate views (cached), the global views' answers, cameras and candidate positions."""
+        """The candidate views (cached), the global views' answers, cameras and candidate positions.
+
+        Fallback views may be asked in the same round (``QueryConfig.fallback_after``); they then come
+        after the global ones in the answers and cameras, and only when no global view grounded the
+        query. Outstanding replies are dropped once the vote is decided (``QueryConfig.drop_decided``)."""
         cfg = q.cfg
         q.stage("global views")
         with q.timer.add("ours_global_views", exclude=ORACLE_KEY):
@@ -332,34 +369,84 @@ class QueryEngine:
                 pos = [int(np.random.default_rng(qseed).integers(len(cand.images)))]
             asked = cand.subset(pos)
             contexts = self.view_contexts(asked, q.timer)
-        answers = self._lmseg_views(q, asked, contexts, "global", ids_key="ours_vote")
-        return cand, answers, asked.cameras, pos
+        n_glob = len(pos)
+        fb_views: list[RenderedViews] = []
+
+        def extend(ans: Answers, outstanding: set[int]) -> list[ViewJob]:
+            if not cfg.use_global or cfg.fallback_views <= 0:
+                return []
+            glob = [a for i, a in ans.items() if i < n_glob]
+            if len(glob) < cfg.fallback_after * n_glob or any(a.target_id is not None for a in glob):
+                return []
+            more = self._fallback_positions(cfg, cand, pos)
+            if not more:
+                return []
+            fb = cand.subset(more)
+            fb_views.append(fb)
+            return self._jobs(fb, self.view_contexts(fb, q.timer), "fallback")
+
+        margin = self._decide_margin(cfg)
+
+        def decide(ans: Answers, outstanding: set[int]) -> bool:
+            if not cfg.drop_decided:
+                return False
+            out_g = sum(i < n_glob for i in outstanding)
+            glob = [a for i, a in ans.items() if i < n_glob]
+            if any(a.target_id is not None for a in glob):
+                # fallback answers would be discarded now; global ones decide when the margin holds
+                return out_g == 0 or vote_decided(_vote(glob)[0], out_g, margin=margin)
+            if out_g:
+                return False
+            return vote_decided(
+                _vote([a for i, a in ans.items() if i >= n_glob])[0], len(outstanding), margin=margin
+            )
+
+        with q.acc.stage("global"):
+            rnd = self._round(
+                q, self._jobs(asked, contexts), "global", ids_key="ours_vote", decide=decide, extend=extend
+            )
+        answers = rnd.answers[:n_glob]
+        cams = asked.cameras
+        if fb_views and not any(a.target_id is not None for a in answers):
+            answers = rnd.answers
+            cams = Cameras.concat([cams, fb_views[0].cameras])
+        return cand, answers, cams, pos
+
+    def _fallback_positions(self, cfg: QueryConfig, cand: RenderedViews, asked: list[int]) -> list[int]:
+        """The next ``fallback_views`` candidates by distinct ids (or in order), skipping ``asked``."""
+        if cfg.topk_ids:
+            order = top_by_distinct_ids(cand.id_maps, len(cand.images), min_pixels=cfg.min_id_pixels)
+        else:
+            order = list(range(len(cand.images)))
+        skip = set(asked)
+        return [p for p in order if p not in skip][: cfg.fallback_views]
 
     def _fallback_stage(
         self, q: _Query, cand: RenderedViews, asked: list[int]
     ) -> tuple[list[LMSegResult], Cameras | None]:
         """Up to ``fallback_views`` further candidates, asked when no global view grounded the query."""
         cfg = q.cfg
-        if cfg.topk_ids:
-            order = top_by_distinct_ids(cand.id_maps, len(cand.images), min_pixels=cfg.min_id_pixels)
-        else:
-            order = list(range(len(cand.images)))
-        skip = set(asked)
-        more = [p for p in order if p not in skip][: cfg.fallback_views]
+        more = self._fallback_positions(cfg, cand, asked)
         if not more:
             return [], None
         with q.timer.add("ours_fallback_views", exclude=ORACLE_KEY):
             fb = cand.subset(more)
             contexts = self.view_contexts(fb, q.timer)
-        return self._lmseg_views(q, fb, contexts, "fallback", ids_key="ours_vote"), fb.cameras
+        margin = self._decide_margin(cfg)
 
-    def _verify_stage(
+        def decide(ans: Answers, outstanding: set[int]) -> bool:
+            return cfg.drop_decided and vote_decided(
+                _vote(list(ans.values()))[0], len(outstanding), margin=margin
+            )
+
+        with q.acc.stage("fallback"):
+            rnd = self._round(q, self._jobs(fb, contexts), "fallback", ids_key="ours_vote", decide=decide)
+        return rnd.answers, fb.cameras
+
+    def _verify_views(
         self, q: _Query, votes: Counter[int], scores: dict[int, float], cand: RenderedViews
-    ) -> list[LMSegResult]:
-        """Close-ups around each leading candidate id, asked again; their answers for those candidates
-        add to ``votes`` and ``scores`` in place. A close-up of a wrong candidate shows the true target
-        when it is nearby (and is answered 'not found' when it is not), one of the right candidate shows
-        it large."""
+    ) -> tuple[RenderedViews | None, list[int]]:
+        """Close-ups around each leading candidate id (rendered) and the candidates, by rank."""
         cfg = q.cfg
         ranked = sorted(votes, key=lambda k: (votes[k], scores[k], -k), reverse=True)[: cfg.verify_candidates]
         with q.timer.add("ours_verify_views", exclude=ORACLE_KEY):
@@ -374,13 +461,22 @@ class QueryEngine:
                     close.names = [f"verify_id{c}_{n}" for n in close.names]  # unique per render
                     cams.append(close)
             if not cams:
-                return []
+                return None, ranked
             vc = Cameras.concat(cams)
             if cfg.local_scale != 1.0:
                 vc = vc.scaled(cfg.local_scale)
             rv = self.render_views(vc, [-1] * len(vc), cfg=cfg)
-            contexts = self.view_contexts(rv, q.timer)
-        answers = self._lmseg_views(q, rv, contexts, "verify", ids_key="ours_verify_vote")
+        return rv, ranked
+
+    def _apply_verify(
+        self,
+        q: _Query,
+        answers: list[LMSegResult],
+        ranked: list[int],
+        votes: Counter[int],
+        scores: dict[int, float],
+    ) -> None:
+        """Add the close-ups' answers for the ranked candidates to ``votes`` and ``scores`` in place."""
         with q.timer.add("ours_verify_vote"):
             # verification decides among the candidates: an id a close-up's mask names that no global
             # view voted for is more likely the field's reading of an unfamiliar viewpoint than a new target
@@ -388,15 +484,58 @@ class QueryEngine:
                 if a.target_id in ranked:
                     votes[a.target_id] += 1
                     scores[a.target_id] = scores.get(a.target_id, 0.0) + a.score
+
+    def _verify_stage(
+        self, q: _Query, votes: Counter[int], scores: dict[int, float], cand: RenderedViews
+    ) -> list[LMSegResult]:
+        """Close-ups around each leading candidate id, asked again; their answers for those candidates
+        add to ``votes`` and ``scores`` in place. A close-up of a wrong candidate shows the true target
+        when it is nearby (and is answered 'not found' when it is not), one of the right candidate shows
+        it large."""
+        rv, ranked = self._verify_views(q, votes, scores, cand)
+        if rv is None:
+            return []
+        with q.timer.add("ours_verify_views", exclude=ORACLE_KEY):
+            contexts = self.view_contexts(rv, q.timer)
+        with q.acc.stage("verify"):
+            answers = self._round(q, self._jobs(rv, contexts), "verify", ids_key="ours_verify_vote").answers
+        self._apply_verify(q, answers, ranked, votes, scores)
         return answers
 
-    def _local_stage(
-        self, q: _Query, cand: RenderedViews, target: int, coarse: np.ndarray
-    ) -> tuple[RenderedViews, list[LMSegResult], list[int]] | None:
-        """Target-seeing candidates plus close-ups, asked again; returns the views, their answers and the
-        positions whose masks agree with the target (None when no view sees the target)."""
-        cfg = q.cfg
+    def _verify_local_stage(
+        self, q: _Query, votes: Counter[int], scores: dict[int, float], cand: RenderedViews
+    ) -> tuple[list[LMSegResult], tuple[int, tuple[RenderedViews, list[LMSegResult], list[int]] | None]]:
+        """Verification folded into the local round: the close-ups of :meth:`_verify_stage` and the local
+        views of the current leader, asked together. The close-ups' votes apply exactly as in
+        :meth:`_verify_stage`; returns their answers and (leader, its local stage result) for the caller
+        to use when the leader still wins after them."""
+        leader = max(votes, key=lambda k: (votes[k], scores[k], -k))
+        rv, ranked = self._verify_views(q, votes, scores, cand)
+        coarse = (self.labels == leader).cpu().numpy()
+        local = self._local_views(q, cand, leader, coarse) if coarse.sum() > 0 else None
+        with q.timer.add("ours_verify_views", exclude=ORACLE_KEY):
+            jobs = [] if rv is None else self._jobs(rv, self.view_contexts(rv, q.timer), "verify")
+        n_v = len(jobs)
+        if local is not None:
+            with q.timer.add("ours_local_views", exclude=ORACLE_KEY):
+                jobs += self._jobs(local, self.view_contexts(local, q.timer), "local")
+        if not jobs:
+            return [], (leader, None)
         q.stage("local views")
+        with q.acc.stage("verify+local"):
+            rnd = self._round(q, jobs, "local", ids_key="ours_local_filter")
+        verify = rnd.answers[:n_v]
+        self._apply_verify(q, verify, ranked, votes, scores)
+        if local is None:
+            return verify, (leader, None)
+        lanswers = rnd.answers[n_v:]
+        return verify, (leader, (local, lanswers, self._local_filter(q, local, lanswers, leader)))
+
+    def _local_views(
+        self, q: _Query, cand: RenderedViews, target: int, coarse: np.ndarray
+    ) -> RenderedViews | None:
+        """Target-seeing candidates plus close-ups around the target, rendered (None: no view sees it)."""
+        cfg = q.cfg
         with q.timer.add("ours_local_views", exclude=ORACLE_KEY):
             seen = [(int((m == target).sum()), i) for i, m in enumerate(cand.id_maps)]
             seen_pos = [i for c, i in sorted(seen, reverse=True) if c >= cfg.min_id_pixels][
@@ -412,9 +551,12 @@ class QueryEngine:
             lcams = Cameras.concat(lcams_list)
             if cfg.local_scale != 1.0:
                 lcams = lcams.scaled(cfg.local_scale)
-            local = self.render_views(lcams, src_idx + [-1] * (len(lcams) - len(src_idx)), cfg=cfg)
-            contexts = self.view_contexts(local, q.timer)
-        lanswers = self._lmseg_views(q, local, contexts, "local", ids_key="ours_local_filter")
+            return self.render_views(lcams, src_idx + [-1] * (len(lcams) - len(src_idx)), cfg=cfg)
+
+    def _local_filter(
+        self, q: _Query, local: RenderedViews, lanswers: list[LMSegResult], target: int
+    ) -> list[int]:
+        """Positions of the local answers whose masks agree with the target's rendered region."""
         with q.timer.add("ours_local_filter"):
             keep = []
             for i, a in enumerate(lanswers):
@@ -423,9 +565,24 @@ class QueryEngine:
                 region = local.id_maps[i] == target
                 inter = float((a.mask & region).sum())
                 union = float((a.mask | region).sum()) or 1.0
-                if a.target_id == target or inter / union >= cfg.min_local_iou:
+                if a.target_id == target or inter / union >= q.cfg.min_local_iou:
                     keep.append(i)
-        return local, lanswers, keep
+        return keep
+
+    def _local_stage(
+        self, q: _Query, cand: RenderedViews, target: int, coarse: np.ndarray
+    ) -> tuple[RenderedViews, list[LMSegResult], list[int]] | None:
+        """Target-seeing candidates plus close-ups, asked again; returns the views, their answers and the
+        positions whose masks agree with the target (None when no view sees the target)."""
+        q.stage("local views")
+        local = self._local_views(q, cand, target, coarse)
+        if local is None:
+            return None
+        with q.timer.add("ours_local_views", exclude=ORACLE_KEY):
+            contexts = self.view_contexts(local, q.timer)
+        with q.acc.stage("local"):
+            lanswers = self._lmseg_views(q, local, contexts, "local", ids_key="ours_local_filter")
+        return local, lanswers, self._local_filter(q, local, lanswers, target)
 
     def _refinement_stage(
         self,
@@ -453,30 +610,44 @@ class QueryEngine:
     def _lmseg_views(
         self, q: _Query, rv: RenderedViews, contexts: list[ViewContext | None], key: str, *, ids_key: str
     ) -> list[LMSegResult]:
-        """LMSeg on the rendered views ``rv``: grounding in parallel ('mllm_{key}'), then the segmenter
-        ('sam_{key}') and the id intersection per view (booked to ``ids_key``)."""
-        q.stage(f"{key} grounding (MLLM)")
-        groundings, wall = ground_views(
-            q.grounder, rv.images, q.text, contexts=contexts, concurrency=q.cfg.concurrency
-        )
-        q.timer.book(f"mllm_{key}", wall)
-        q.stage(f"{key} masks")
-        t1 = self._clock()
-        answers = [
-            finish_lmseg(
-                rv.cameras.names[i],
-                rv.images[i],
-                rv.id_maps[i],
-                groundings[i],
-                q.segmenter,
-                context=contexts[i],
-            )
+        """LMSeg on the rendered views ``rv`` as one round (:meth:`_round`)."""
+        return self._round(q, self._jobs(rv, contexts), key, ids_key=ids_key).answers
+
+    @staticmethod
+    def _jobs(rv: RenderedViews, contexts: list[ViewContext | None], stage: str = "") -> list[ViewJob]:
+        return [
+            ViewJob(rv.cameras.names[i], rv.images[i], rv.id_maps[i], contexts[i], stage)
             for i in range(len(rv.images))
         ]
-        sam = sum(a.timings.get("sam", 0.0) for a in answers)
-        q.timer.book(f"sam_{key}", sam)
-        q.timer.book(ids_key, self._clock() - t1 - sam)
-        return answers
+
+    def _round(self, q: _Query, jobs: list[ViewJob], key: str, *, ids_key: str, **hooks: Any) -> RoundOutcome:
+        """One MLLM round (:func:`realm.agent._pipeline.run_round`: each reply goes on to SAM and the
+        id intersection as it arrives). Booked as 'sam_{key}' (segmenter), ``ids_key`` (intersection)
+        and 'mllm_{key}' (the rest of the round's wall time: waiting for replies not hidden by SAM)."""
+        cfg = q.cfg
+        q.stage(f"{key} grounding (MLLM)")
+        oracle0 = q.timer.seconds.get(ORACLE_KEY, 0.0)  # speculative views' ground truth, inside the round
+        rnd = run_round(
+            q.grounder,
+            q.segmenter,
+            q.text,
+            jobs,
+            concurrency=cfg.concurrency,
+            call_timeout_s=cfg.call_timeout_s,
+            deadline_s=cfg.round_deadline_s,
+            **hooks,
+        )
+        inner = q.timer.seconds.get(ORACLE_KEY, 0.0) - oracle0
+        q.timer.book(f"mllm_{key}", max(0.0, rnd.wall_s - rnd.sam_s - rnd.ids_s - inner))
+        q.timer.book(f"sam_{key}", rnd.sam_s)
+        q.timer.book(ids_key, rnd.ids_s)
+        return rnd
+
+    def _decide_margin(self, cfg: QueryConfig) -> int:
+        """Votes the leader must keep ahead for outstanding replies to be dropped (``verify_margin`` when
+        verification can run, else 1)."""
+        verifies = cfg.verify_margin > 0 and cfg.use_global and cfg.verify_views > 0
+        return max(1, cfg.verify_margin) if verifies else 1
 
     def _closeups_around(
         self, mask3d: np.ndarray, source: list[int], n: int, cfg: QueryConfig | None = None

@@ -32,6 +32,12 @@ class QueryRecord:
     coarse_miou: float
     coarse_mbiou: float
     timings: dict[str, float]
+    mllm_calls: int = 0
+    """MLLM calls the query made (its result's ``accounting``)."""
+    mllm_rounds: int = 0
+    """Sequential MLLM rounds the query waited for."""
+    sam_calls: int = 0
+    """SAM calls the query made."""
 
 
 @dataclass
@@ -62,12 +68,23 @@ class EvalRun:
         lines.append(
             f"Coarse (no local refinement): mIoU {100 * self.coarse_table.miou:.2f}, mBIoU {100 * self.coarse_table.mbiou:.2f}"
         )
-        lines += ["", "| object | kind | query | found | id | IoU | BIoU |", "|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "| object | kind | query | found | id | IoU | BIoU | MLLM calls | rounds |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
         for q in self.queries:
             lines.append(
                 f"| {q.object} | {q.kind} | {q.query} | {'yes' if q.found else 'no'} | {q.target_id} | "
-                f"{100 * q.miou:.1f} | {100 * q.mbiou:.1f} |"
+                f"{100 * q.miou:.1f} | {100 * q.mbiou:.1f} | {q.mllm_calls} | {q.mllm_rounds} |"
             )
+        if self.queries:
+            lines += [
+                "",
+                f"Per query: {np.mean([q.mllm_calls for q in self.queries]):.1f} MLLM calls and "
+                f"{np.mean([q.mllm_rounds for q in self.queries]):.2f} sequential rounds on average "
+                f"(median {np.median([q.mllm_rounds for q in self.queries]):g} rounds).",
+            ]
         tm = self.timing_means()
         if tm:
             lines += ["", "Mean seconds per query:", ""]
@@ -154,6 +171,9 @@ def evaluate(
                 coarse_miou=float(np.mean([s.iou for s in mine_c])) if mine_c else float("nan"),
                 coarse_mbiou=float(np.mean([s.biou for s in mine_c])) if mine_c else float("nan"),
                 timings=dict(r.timings),
+                mllm_calls=int(r.accounting.get("mllm_calls", 0)),
+                mllm_rounds=int(r.accounting.get("mllm_rounds", 0)),
+                sam_calls=int(r.accounting.get("sam_calls", 0)),
             )
         )
     return EvalRun(aggregate(records), aggregate(coarse_records), qrecs)

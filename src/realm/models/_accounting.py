@@ -226,6 +226,12 @@ def current_stage() -> str:
     return _STAGE.get()
 
 
+def book_stage(name: str) -> None:
+    """Book the calls issued from here on in this context to stage ``name`` (for a task or thread that has
+    its own context, e.g. one view of a round asked for another stage; no stage time is recorded)."""
+    _STAGE.set(name)
+
+
 def record_call(kind: CallKind, *, issued: float, done: float | None = None, **fields: Any) -> None:
     """Record a call into the active accounting, if any (what adapters call; see :meth:`QueryAccounting.record`)."""
     acc = _ACTIVE.get()

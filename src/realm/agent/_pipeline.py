@@ -1,0 +1,246 @@
+"""One MLLM round as a pipeline: every view's reply goes on to SAM and the id-map intersection as soon as
+it arrives, the votes are checked after each answer, and the round may grow or end early.
+
+A round asks the grounder about a set of views (at most ``concurrency`` requests in flight). As each
+reply arrives, :func:`~realm.agent._lmseg.finish_lmseg` (SAM + intersection) runs for it in one worker
+thread (SAM calls stay sequential, so a GPU model is never entered twice at once) while the other
+replies are still outstanding. After each finished answer the caller's hooks see every answer so far:
+
+* ``extend(answers, outstanding)`` may return more views to ask in the same round (speculative fallback
+  views: issued while the round is in flight, they add calls but no sequential round);
+* ``decide(answers, outstanding)`` may say the outstanding replies can no longer change the outcome;
+  they are then dropped (cancelled; recorded as cancelled calls) and the round ends.
+
+Two limits bound every round: a call that runs longer than ``call_timeout_s`` is dropped (its view
+counts as not grounded), and ``deadline_s`` after the round started every outstanding call is dropped.
+A round is never waited for indefinitely.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextvars
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from realm.agent._lmseg import LMSegResult, finish_lmseg
+from realm.models._accounting import book_stage, record_call
+from realm.models._types import BoxSegmenter, Grounder, Grounding, ViewContext
+
+
+@dataclass
+class ViewJob:
+    """One view to ask: its name, render, field id map, ground truth (simulated models) and stage."""
+
+    name: str
+    image: np.ndarray
+    """(H, W, 3) uint8 render."""
+    id_map: np.ndarray
+    """(H, W) int field ids."""
+    context: ViewContext | None = None
+    """The view's ground truth, for simulated models only."""
+    stage: str = ""
+    """Accounting stage its calls are booked to ("" = the caller's)."""
+
+
+Answers = dict[int, LMSegResult]
+"""Job index -> its finished answer."""
+Hook = Callable[[Answers, set[int]], object]
+
+
+@dataclass
+class RoundOutcome:
+    """What one round produced."""
+
+    jobs: list[ViewJob]
+    """Every job asked (the given ones, then any ``extend`` added), in order."""
+    answers: list[LMSegResult]
+    """One answer per job (a dropped job: not found, ``grounding.error`` says why)."""
+    dropped: list[int]
+    """Indices of the jobs whose replies were dropped (decided, timeout or deadline)."""
+    wall_s: float
+    """Seconds from the round's start to its end (grounding, SAM and intersection overlapped)."""
+    sam_s: float
+    """Seconds spent in the segmenter (inside ``wall_s``)."""
+    ids_s: float
+    """Seconds spent in the id-map intersection (inside ``wall_s``)."""
+    first_sam_s: float | None = None
+    """Seconds from the round's start until the first SAM call began (None: no SAM call)."""
+    last_reply_s: float | None = None
+    """Seconds from the round's start until the last reply that was not dropped arrived."""
+
+
+def _dropped(job: ViewJob, why: str) -> LMSegResult:
+    return LMSegResult(view=job.name, grounding=Grounding(found=False, box_xyxy=None, error=why))
+
+
+async def _run(
+    grounder: Grounder,
+    segmenter: BoxSegmenter,
+    query: str,
+    jobs: list[ViewJob],
+    *,
+    concurrency: int,
+    call_timeout_s: float,
+    deadline_s: float,
+    decide: Hook | None,
+    extend: Hook | None,
+) -> RoundOutcome:
+    t0 = time.perf_counter()
+    sem = asyncio.Semaphore(max(1, concurrency))
+    native = getattr(grounder, "aground", None)
+    records = getattr(grounder, "records_calls", False)
+    loop = asyncio.get_running_loop()
+    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="realm-lmseg")
+    jobs = list(jobs)
+    answers: Answers = {}
+    dropped: list[int] = []
+    tasks: dict[int, asyncio.Task] = {}
+    first_sam: list[float] = []
+    last_reply: list[float] = []
+
+    async def ground(job: ViewJob) -> Grounding:
+        if job.stage:
+            book_stage(job.stage)  # this task's own context
+        kw = {} if job.context is None else {"context": job.context}
+        issued = time.perf_counter()
+        async with sem:
+            t1 = time.perf_counter()
+            if native is not None:
+                coro = native(job.image, query, **kw)
+            else:
+                coro = asyncio.to_thread(grounder.ground, job.image, query, **kw)
+            try:
+                g = await asyncio.wait_for(coro, timeout=call_timeout_s)
+            except BaseException:
+                if not records:
+                    record_call("mllm", issued=issued, ok=False, cancelled=True)
+                raise
+        if not records:
+            wh = (int(job.image.shape[1]), int(job.image.shape[0]))
+            record_call("mllm", issued=issued, image_wh=wh, orig_wh=wh, ok=g.error is None)
+        if not g.latency_s:
+            g = dataclasses.replace(g, latency_s=time.perf_counter() - t1)
+        return g
+
+    async def one(i: int) -> None:
+        job = jobs[i]
+        g = await ground(job)
+        last_reply.append(time.perf_counter() - t0)
+
+        def finish() -> LMSegResult:
+            if g.found and g.box_xyxy is not None:
+                first_sam.append(time.perf_counter() - t0)
+            return finish_lmseg(job.name, job.image, job.id_map, g, segmenter, context=job.context)
+
+        ctx = contextvars.copy_context()
+        answers[i] = await loop.run_in_executor(pool, ctx.run, finish)
+
+    def start(i: int) -> None:
+        tasks[i] = asyncio.ensure_future(one(i))
+
+    for i in range(len(jobs)):
+        start(i)
+    extended = False
+    try:
+        while True:
+            pending = {t for i, t in tasks.items() if i not in answers and i not in dropped}
+            if not pending:
+                break
+            left = deadline_s - (time.perf_counter() - t0)
+            if left <= 0:
+                for i in [i for i, t in tasks.items() if t in pending]:
+                    tasks[i].cancel()
+                    dropped.append(i)
+                    answers[i] = _dropped(jobs[i], f"dropped: round deadline {deadline_s:g} s")
+                break
+            done, _ = await asyncio.wait(pending, timeout=left, return_when=asyncio.FIRST_COMPLETED)
+            for i, t in tasks.items():
+                if t in done and i not in answers:
+                    exc = t.exception()
+                    why = "timeout" if isinstance(exc, TimeoutError) else type(exc).__name__
+                    answers[i] = _dropped(jobs[i], f"dropped: call {why} ({call_timeout_s:g} s limit)")
+                    dropped.append(i)
+            outstanding = {i for i in tasks if i not in answers}
+            if extend is not None and not extended:
+                more = extend(dict(answers), outstanding)
+                if more:
+                    extended = True
+                    for job in more:  # type: ignore[union-attr]
+                        jobs.append(job)
+                        start(len(jobs) - 1)
+                    outstanding = {i for i in tasks if i not in answers}
+            if outstanding and decide is not None and decide(dict(answers), outstanding):
+                for i in sorted(outstanding):
+                    tasks[i].cancel()
+                    dropped.append(i)
+                    answers[i] = _dropped(jobs[i], "dropped: the votes already decided")
+                break
+    finally:
+        for t in tasks.values():
+            if not t.done():
+                t.cancel()
+        await asyncio.gather(*tasks.values(), return_exceptions=True)
+        pool.shutdown(wait=True)
+    out = [answers[i] for i in range(len(jobs))]
+    sam = sum(a.timings.get("sam", 0.0) for a in out)
+    ids = sum(a.timings.get("ids", 0.0) for a in out)
+    kept = [t for t in last_reply]
+    return RoundOutcome(
+        jobs,
+        out,
+        sorted(dropped),
+        time.perf_counter() - t0,
+        sam,
+        ids,
+        first_sam_s=min(first_sam) if first_sam else None,
+        last_reply_s=max(kept) if kept else None,
+    )
+
+
+def run_round(
+    grounder: Grounder,
+    segmenter: BoxSegmenter,
+    query: str,
+    jobs: Sequence[ViewJob],
+    *,
+    concurrency: int = 8,
+    call_timeout_s: float = 60.0,
+    deadline_s: float = 180.0,
+    decide: Hook | None = None,
+    extend: Hook | None = None,
+) -> RoundOutcome:
+    """Ask ``grounder`` about every job's view and finish each answer as it arrives (see the module
+    docstring). Works from inside a running event loop too (then in a worker thread)."""
+    coro = _run(
+        grounder,
+        segmenter,
+        query,
+        list(jobs),
+        concurrency=concurrency,
+        call_timeout_s=call_timeout_s,
+        deadline_s=deadline_s,
+        decide=decide,
+        extend=extend,
+    )
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return asyncio.run(coro)
+    ctx = contextvars.copy_context()
+    with concurrent.futures.ThreadPoolExecutor(1) as ex:
+        return ex.submit(ctx.run, asyncio.run, coro).result()
+
+
+def vote_decided(votes: dict[int, int], outstanding: int, *, margin: int = 1) -> bool:
+    """True when ``outstanding`` further votes, all for the runner-up, would still leave the leader at
+    least ``margin`` votes ahead (so neither the winner nor a ``margin``-based decision can change)."""
+    if not votes:
+        return False
+    ranked = sorted(votes.values(), reverse=True) + [0]
+    return ranked[0] - ranked[1] - outstanding >= max(1, margin)
