@@ -32,6 +32,7 @@ the medians and the bound ``(rounds x latency + ours_total) x 1.1``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import subprocess
@@ -88,6 +89,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     ap.add_argument("--image-format", choices=["jpeg", "png"], default="jpeg", help="encoding of sent views")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--no-fold",
+        action="store_true",
+        help="verification as a round of its own (QueryConfig.fold_verification)",
+    )
     ap.add_argument("--quick", action="store_true", help="small scene, 24 views, 0.2 s per call, 3 queries")
     ap.add_argument("--json", type=Path, default=None, help="also write the report as JSON here")
     args = ap.parse_args(argv)
@@ -163,7 +169,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from bench_query import gt_field
     from realm.agent import GroundTruthOracle, QueryConfig, QueryEngine
     from realm.models import OpenAIGrounder
-    from realm.models._accounting import QueryAccounting
     from realm.sim import make_simulated_segmenter
     from realm.sim._latency import LatencySegmenter
     from realm.sim._server import ServedSimGrounder
@@ -172,9 +177,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     backend = render_backend(args.backend, dev)
     big = build_scene(args, dev)
     field = gt_field(big, noise=0.05, scale=10.0, seed=args.seed)
-    cfg = QueryConfig(seed=args.seed)
+    cfg = QueryConfig(seed=args.seed, fold_verification=not args.no_fold)
     if args.realm_concurrency:
-        cfg = QueryConfig(seed=args.seed, concurrency=args.realm_concurrency)
+        cfg = dataclasses.replace(cfg, concurrency=args.realm_concurrency)
     with tempfile.TemporaryDirectory() as tmp:
         gt_dir = Path(tmp)
         (gt_dir / "instances.json").write_text(json.dumps([i.to_json() for i in big.instances]))
@@ -193,14 +198,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         warm_s = time.perf_counter() - t0
         rows = []
         for text, target in _queries(big, args.queries):
-            acc = QueryAccounting()
             _sync(dev)
             t0 = time.perf_counter()
-            with acc.activate():
-                res = engine.run(text, grounder, segmenter)
+            res = engine.run(text, grounder, segmenter)
             _sync(dev)
             wall = time.perf_counter() - t0
-            s = acc.summary()
+            s = res.accounting  # the engine's QueryAccounting summary
             tm = res.timings
             rows.append(
                 {

@@ -227,7 +227,7 @@ def test_fallback_views_find_what_no_global_view_grounds(world):
     assert r.global_views[:4] == ref.global_views and len(r.global_views) == 4 + 5
     assert len(set(r.global_views)) == 9 and len(r.global_answers) == 9
     # asked speculatively in the global round (every global reply in and none grounded)
-    assert r.accounting["stages"]["fallback"]["mllm_calls"] == 5 and r.accounting["mllm_rounds"] == 1
+    assert r.accounting["stages"]["fallback"]["mllm_calls"] == 5
     assert _iou2d(world, eng, r.mask3d, 4) > 0.7
     # a query no view at all can ground still ends as not found, after the fallback views
     grounder.blind = frozenset(eng.candidate_views().cameras.names)

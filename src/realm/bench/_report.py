@@ -22,6 +22,16 @@ def _s(v: float) -> str:
     return f"{v:.2f}" if v >= 0.1 else f"{v:.3f}"
 
 
+def _calls_rounds(run) -> str:
+    """Mean MLLM calls / sequential rounds per query of a run (over its scenes' queries)."""
+    qs = [q for sc in run.scenes.values() for q in sc.queries]
+    if not qs:
+        return "n/a"
+    calls = sum(q.get("mllm_calls", 0) for q in qs) / len(qs)
+    rounds = sum(q.get("mllm_rounds", 0) for q in qs) / len(qs)
+    return f"{calls:.1f} / {rounds:.2f}"
+
+
 def main_table(result) -> list[str]:
     """Markdown rows: method, p, then mIoU / mBIoU per scene (with several scenes), then overall (mean
     over scenes)."""
@@ -48,8 +58,8 @@ def ablation_table(result) -> list[str]:
         return []
     scenes = list(result.scenes) if len(result.scenes) > 1 else []
     head = "| variant | " + "".join(f"{s} mIoU | " for s in scenes)
-    head += "**mIoU** | **mBIoU** | coarse mIoU | right object | s / query |"
-    lines = [head, "|---|" + "---:|" * len(scenes) + "---:|---:|---:|---:|---:|"]
+    head += "**mIoU** | **mBIoU** | coarse mIoU | right object | s / query | MLLM calls / rounds per query |"
+    lines = [head, "|---|" + "---:|" * len(scenes) + "---:|---:|---:|---:|---:|---:|"]
     for row in rows:
         r = result.runs[row.run]
         same = " (= full)" if row.method != "full" and row.run == rows[0].run else ""
@@ -58,7 +68,8 @@ def ablation_table(result) -> list[str]:
             f"| {row.title}{same} | "
             + "".join(c + " | " for c in cells)
             + f"**{_pct(r.miou)}** | **{_pct(r.mbiou)}** | {_pct(r.coarse_miou)} | "
-            f"{_pct(r.right_object_rate)}% | {_s(r.timing_means_s.get('total', 0.0))} |"
+            f"{_pct(r.right_object_rate)}% | {_s(r.timing_means_s.get('total', 0.0))} | "
+            f"{_calls_rounds(r)} |"
         )
     return lines
 
