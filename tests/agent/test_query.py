@@ -263,3 +263,31 @@ def test_band_around_the_masks_stops_tight_masks_eroding_the_object(world):
     print("edge Gaussians off", off, "rendered IoU", iou, "coarse", c_iou)
     assert off[0] > 2 * max(off[2], 1) and iou[0] < c_iou - 0.02, (off, iou, c_iou)
     assert iou[2] > iou[0] + 0.02 and iou[2] >= c_iou - 0.02, (iou, c_iou)
+
+
+def test_verification_folded_into_the_local_round_keeps_the_target(world):
+    """A close vote (every vote is close at verify_margin = 100): with the close-ups asked in the local
+    round the target, votes, close-up answers and 3D mask equal verification as a round of its own, in
+    fewer sequential rounds; result.json's accounting adds up (calls = sum over rounds and stages)."""
+    import json
+
+    *_, instances, prompts = world
+    grounder = make_simulated_grounder("sim:p=0.5", instances=instances, prompts=prompts)
+    seg = make_simulated_segmenter("sim")
+    out = {}
+    for fold in (False, True):
+        eng = _engine(world, verify_margin=100, fold_verification=fold)
+        out[fold] = eng.run("the red ball", grounder, seg)
+    a, b = out[False], out[True]
+    assert a.verify_answers, a.votes  # the vote was close: verification ran
+    assert b.target_id == a.target_id and b.votes == a.votes
+    assert [x.summary() for x in b.verify_answers] == [x.summary() for x in a.verify_answers]
+    if a.target_id is not None and b.local_views:
+        assert np.array_equal(a.mask3d, b.mask3d)
+        assert b.accounting["mllm_rounds"] < a.accounting["mllm_rounds"]
+    for r in (a, b):
+        acc = json.loads(json.dumps(r.to_json()))["accounting"]
+        assert acc["mllm_calls"] == sum(st["mllm_calls"] for st in acc["stages"].values())
+        assert acc["mllm_rounds"] == len(acc["mllm_round_s"]) >= 1
+        asked = len(r.global_answers) + len(r.verify_answers) + len(r.local_answers)
+        assert acc["mllm_calls"] >= asked
