@@ -281,7 +281,11 @@ def test_verification_folded_into_the_local_round_keeps_the_target(world):
     a, b = out[False], out[True]
     assert a.verify_answers, a.votes  # the vote was close: verification ran
     assert b.target_id == a.target_id and b.votes == a.votes
-    assert [x.summary() for x in b.verify_answers] == [x.summary() for x in a.verify_answers]
+
+    def answers(r):
+        return [{k: v for k, v in x.summary().items() if k != "timings_s"} for x in r.verify_answers]
+
+    assert answers(b) == answers(a)
     if a.target_id is not None and b.local_views:
         assert np.array_equal(a.mask3d, b.mask3d)
         assert b.accounting["mllm_rounds"] < a.accounting["mllm_rounds"]
