@@ -226,7 +226,8 @@ def test_fallback_views_find_what_no_global_view_grounds(world):
     assert r.found and r.target_id == ref.target_id, r.votes
     assert r.global_views[:4] == ref.global_views and len(r.global_views) == 4 + 5
     assert len(set(r.global_views)) == 9 and len(r.global_answers) == 9
-    assert r.timings["mllm_fallback"] >= 0 and "ours_fallback_views" in r.timings
+    # asked speculatively in the global round (every global reply in and none grounded)
+    assert r.accounting["stages"]["fallback"]["mllm_calls"] == 5
     assert _iou2d(world, eng, r.mask3d, 4) > 0.7
     # a query no view at all can ground still ends as not found, after the fallback views
     grounder.blind = frozenset(eng.candidate_views().cameras.names)
@@ -262,3 +263,35 @@ def test_band_around_the_masks_stops_tight_masks_eroding_the_object(world):
     print("edge Gaussians off", off, "rendered IoU", iou, "coarse", c_iou)
     assert off[0] > 2 * max(off[2], 1) and iou[0] < c_iou - 0.02, (off, iou, c_iou)
     assert iou[2] > iou[0] + 0.02 and iou[2] >= c_iou - 0.02, (iou, c_iou)
+
+
+def test_verification_folded_into_the_local_round_keeps_the_target(world):
+    """A close vote (every vote is close at verify_margin = 100): with the close-ups asked in the local
+    round the target, votes, close-up answers and 3D mask equal verification as a round of its own, in
+    fewer sequential rounds; result.json's accounting adds up (calls = sum over rounds and stages)."""
+    import json
+
+    *_, instances, prompts = world
+    grounder = make_simulated_grounder("sim:p=0.5", instances=instances, prompts=prompts)
+    seg = make_simulated_segmenter("sim")
+    out = {}
+    for fold in (False, True):
+        eng = _engine(world, verify_margin=100, fold_verification=fold)
+        out[fold] = eng.run("the red ball", grounder, seg)
+    a, b = out[False], out[True]
+    assert a.verify_answers, a.votes  # the vote was close: verification ran
+    assert b.target_id == a.target_id and b.votes == a.votes
+
+    def answers(r):
+        return [{k: v for k, v in x.summary().items() if k != "timings_s"} for x in r.verify_answers]
+
+    assert answers(b) == answers(a)
+    if a.target_id is not None and b.local_views:
+        assert np.array_equal(a.mask3d, b.mask3d)
+        assert b.accounting["mllm_rounds"] < a.accounting["mllm_rounds"]
+    for r in (a, b):
+        acc = json.loads(json.dumps(r.to_json()))["accounting"]
+        assert acc["mllm_calls"] == sum(st["mllm_calls"] for st in acc["stages"].values())
+        assert acc["mllm_rounds"] == len(acc["mllm_round_s"]) >= 1
+        asked = len(r.global_answers) + len(r.verify_answers) + len(r.local_answers)
+        assert acc["mllm_calls"] >= asked
