@@ -15,6 +15,7 @@ import torch
 from realm._util import resize_nearest
 from realm.agent._config import QueryConfig
 from realm.agent._lmseg import LMSegResult, finish_lmseg, ground_views
+from realm.agent._robust import spatial_core
 from realm.agent._views import (
     closeup_cameras,
     estimate_up,
@@ -279,7 +280,7 @@ class QueryEngine:
             verify = self._verify(query, votes, scores, cand, grounder, segmenter, t)
         target = max(votes, key=lambda k: (votes[k], scores[k], -k))
         t0 = self._clock()
-        coarse = (self.labels == target).cpu().numpy()
+        coarse = self._spatial_core((self.labels == target).cpu().numpy())
         t["ours_coarse"] = self._clock() - t0
 
         def coarse_result(message: str = "") -> QueryResult:
@@ -346,6 +347,7 @@ class QueryEngine:
                 timings=t,
                 target_id=target,
             )
+            refined = self._spatial_core(refined)
         else:
             refined = coarse.copy()
         t["ours_refine"] = self._clock() - t0
@@ -423,6 +425,12 @@ class QueryEngine:
         return closeup_cameras(
             self.cameras, source, center, max(extent, 1e-3), fill=self.cfg.closeup_fill, n=n, up=self._up
         )
+
+    def _spatial_core(self, mask3d: np.ndarray) -> np.ndarray:
+        """``mask3d`` without the Gaussians apart from its body (floaters; ``QueryConfig.spatial_core``)."""
+        if not self.cfg.spatial_core:
+            return mask3d
+        return spatial_core(self.scene.means.detach().cpu().numpy(), mask3d)
 
     def _undecided(self, votes: Counter[int]) -> bool:
         """True when the global vote is too close to trust (see ``QueryConfig.verify_margin``)."""

@@ -49,6 +49,22 @@ def read_ground_truth(root: Path):
     return gt.instances, gt.prompts, gt.gaussian_ids
 
 
+def ground_truth_oracle(root: Path, scene, gids, *, device, backend: str = "auto") -> GroundTruthOracle:
+    """The oracle of the simulated models: it renders the scene's ``gt_source/`` (the clean surfel scene
+    of a trained-like or trained scene, :func:`realm.sim.ground_truth_source`) when there is one, else
+    the scene itself with its per-Gaussian ground-truth ids."""
+    import numpy as np
+
+    from realm.scene import read_ply
+    from realm.sim import ground_truth_source
+
+    src = ground_truth_source(root)
+    if src is None:
+        return GroundTruthOracle(scene, gids, backend=backend)
+    ids = np.load(src / "gaussian_ids.npy").astype(np.int64)
+    return GroundTruthOracle(read_ply(src / "point_cloud.ply").to(device), ids, backend=backend)
+
+
 def open_session(
     path: str | Path,
     field_path: str | Path,
@@ -84,7 +100,7 @@ def open_session(
         from realm.sim import make_simulated_grounder, make_simulated_segmenter
 
         instances, prompts, gids = read_ground_truth(root)
-        oracle = GroundTruthOracle(scene, gids, backend=backend)
+        oracle = ground_truth_oracle(root, scene, gids, device=dev, backend=backend)
     if is_sim_spec(mllm):
         grounder = make_simulated_grounder(mllm, instances=instances, prompts=prompts)
     else:

@@ -32,6 +32,9 @@ class CleanupConfig:
     floater_max_scale_frac: float = 0.01
     """Without labels: a Gaussian whose largest std is below this fraction of the target's bounding-box
     diagonal counts as a floater."""
+    spatial_core: bool = True
+    """The hull is built from the target's spatial core only (``realm.agent._robust.spatial_core``):
+    floaters the target mask picked up far from the object do not stretch the hull over its neighbours."""
     unlabelled: int = -1
     """With labels: the label value meaning 'no instance' (such Gaussians are free to go)."""
 
@@ -43,7 +46,7 @@ def stray_mask(
     from scipy.spatial import ConvexHull, QhullError
 
     mask = check_mask(scene, mask)
-    pts = scene.means[mask].detach().cpu().double().numpy()  # (M, 3)
+    pts = _hull_points(scene, mask, cfg)  # (M, 3)
     out = torch.zeros(len(scene), dtype=torch.bool)
     if len(pts) < 4:
         return out.to(scene.device)
@@ -76,6 +79,18 @@ def stray_mask(
         inside = inside[(op < cfg.floater_max_opacity) | (smax < cfg.floater_max_scale_frac * diag)]
     out[torch.from_numpy(inside)] = True
     return out.to(scene.device)
+
+
+def _hull_points(scene: GaussianScene, mask: Tensor, cfg: CleanupConfig) -> np.ndarray:
+    """(M, 3) float64 centres the hull is built from: the target's, or its spatial core's."""
+    means = scene.means.detach().cpu().double().numpy()
+    m = mask.cpu().numpy()
+    if cfg.spatial_core:
+        from realm.agent._robust import spatial_core
+
+        core = spatial_core(means, m)
+        m = core if core.any() else m
+    return means[m]
 
 
 def _inside_hull(points: np.ndarray, planes: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:

@@ -86,6 +86,18 @@ def surface_samples(
     return SurfaceSample(gaussians=idx.cpu().numpy(), labels=labels.cpu().numpy().astype(np.int32))
 
 
+def typical_mass(total: torch.Tensor) -> float:
+    """The mass-weighted median of the (N,) per-Gaussian blend weights of a view (pixel units): the
+    weight of the Gaussians that carry half of the view's weight. It scales as 1 / density (Gaussians
+    ten times as many and as small carry a tenth each) and ignores the many faint contributors."""
+    t = total[total > 0]
+    if not len(t):
+        return 0.0
+    t = torch.sort(t).values
+    c = torch.cumsum(t, 0)
+    return float(t[int(torch.searchsorted(c, 0.5 * c[-1]))])
+
+
 def surface_from_weights(
     weights, mask_ids: np.ndarray, *, cfg: AssociationConfig = AssociationConfig()
 ) -> SurfaceSample:
@@ -93,7 +105,8 @@ def surface_from_weights(
 
     ``weights``: the view's :class:`realm.render._weights.BlendWeights` (same size as ``mask_ids``).
     A Gaussian gets the mask that holds at least ``weight_share`` of its weight in the view, provided
-    that is at least ``min_weight_mass`` (pixel units); other Gaussians are not on the visible surface.
+    that is at least ``min_weight_fraction`` of the view's typical Gaussian weight (:func:`typical_mass`);
+    other Gaussians are not on the visible surface.
     """
     h, w = mask_ids.shape
     assert (weights.width, weights.height) == (w, h), (weights.width, weights.height, mask_ids.shape)
@@ -107,7 +120,7 @@ def surface_from_weights(
     uk, inv = torch.unique(key, return_inverse=True)
     mass = torch.zeros(len(uk), device=lab.device).index_add_(0, inv, weights.vals[sel])
     g = uk // lmax
-    ok = (mass >= cfg.min_weight_mass) & (mass >= cfg.weight_share * total[g])
+    ok = (mass >= cfg.min_weight_fraction * typical_mass(total)) & (mass >= cfg.weight_share * total[g])
     return SurfaceSample(gaussians=g[ok].cpu().numpy(), labels=(uk[ok] % lmax).cpu().numpy().astype(np.int32))
 
 
@@ -157,7 +170,8 @@ def surface_from_render(
         better = gm > mass_best
         mass_best = torch.where(better, gm, mass_best)
         label_best = torch.where(better, chunk[gi], label_best)
-    ok = (label_best > 0) & (mass_best >= cfg.min_weight_mass) & (mass_best >= cfg.weight_share * total)
+    floor = cfg.min_weight_fraction * typical_mass(total)
+    ok = (label_best > 0) & (mass_best >= floor) & (mass_best >= cfg.weight_share * total)
     idx = torch.nonzero(ok).squeeze(1)
     return SurfaceSample(gaussians=idx.cpu().numpy(), labels=label_best[idx].cpu().numpy().astype(np.int32))
 
@@ -176,6 +190,47 @@ def view_order(cameras: Cameras) -> list[int]:
         order.append(nxt)
         left.remove(nxt)
     return order
+
+
+@dataclass(frozen=True)
+class Counts:
+    """The association's size thresholds as Gaussian counts at the scene's measured density (the
+    ``AssociationConfig`` areas, in mask pixels' worth, times :attr:`unit`)."""
+
+    unit: float
+    """Density unit: the median over views of visible (labelled) Gaussians per mask pixel."""
+    mask: int
+    """``min_mask_area`` in Gaussians."""
+    modal_min: int
+    """``modal_min_area`` in Gaussians."""
+    modal_view: int
+    """``modal_view_area`` in Gaussians."""
+    piece: int
+    """``min_piece_area`` in Gaussians."""
+    object: int
+    """``min_object_area`` in Gaussians."""
+
+    @staticmethod
+    def measure(labels: np.ndarray, masks: Sequence[np.ndarray], cfg: AssociationConfig) -> Counts:
+        """The counts for (N, V) per-view labels of Gaussians and the V masks they come from."""
+        per_view = []
+        for v, m in enumerate(masks):
+            px = int((m > 0).sum())
+            if px:
+                per_view.append(int((labels[:, v] > 0).sum()) / px)
+        unit = float(np.median(per_view)) if per_view else 0.0
+
+        def count(area: float) -> int:
+            return max(1, int(round(area * unit)))
+
+        return Counts(
+            unit,
+            count(cfg.min_mask_area),
+            count(cfg.modal_min_area),
+            count(cfg.modal_view_area),
+            count(cfg.min_piece_area),
+            count(cfg.min_object_area),
+        )
 
 
 def _roots(parent: np.ndarray) -> np.ndarray:
@@ -198,12 +253,14 @@ def _modal_masks(labels: np.ndarray, min_count: int) -> np.ndarray:
     return out
 
 
-def _linkage(labels: np.ndarray, pts: np.ndarray, cfg: AssociationConfig) -> np.ndarray:
+def _linkage(labels: np.ndarray, pts: np.ndarray, cfg: AssociationConfig, counts: Counts) -> np.ndarray:
     """Cluster Gaussians (labels (M, V), positions (M, 3)) by average linkage over a kNN graph.
 
     Edge (i, j) carries how often i and j lie in the same mask over their common views. In rounds,
     each cluster joins the neighbouring cluster whose edges to it agree most on average (at least
-    ``link_agreement``; one join per cluster per round). Two clusters of ``modal_min_gaussians`` or more
+    ``link_agreement``; one join per cluster per round). Pairs farther apart than ``link_radius`` times
+    the local spacing of the denser end are no edges (an isolated floater stays alone). Two clusters of
+    ``counts.modal_min`` or more
     join only if their majority masks also coincide in at least ``merge_agreement`` of the views seeing
     both, so that a thin band of ambiguous contact Gaussians cannot chain two objects together.
     Returns (M,) cluster labels.
@@ -214,9 +271,12 @@ def _linkage(labels: np.ndarray, pts: np.ndarray, cfg: AssociationConfig) -> np.
     if m < 2:
         return np.zeros(m, np.int64)
     k = min(cfg.graph_k, m - 1)
-    _, nb = cKDTree(pts).query(pts, k=k + 1)
+    dist, nb = cKDTree(pts).query(pts, k=k + 1)
     i = np.repeat(np.arange(m), k)
     j = nb[:, 1:].reshape(-1)
+    spacing = dist[:, k]
+    near = dist[:, 1:].reshape(-1) <= cfg.link_radius * np.minimum(spacing[i], spacing[j])
+    i, j = i[near], j[near]
     common = np.zeros(len(i), np.int32)
     agree = np.zeros(len(i), np.int32)
     chunk = 1 << 18
@@ -252,11 +312,11 @@ def _linkage(labels: np.ndarray, pts: np.ndarray, cfg: AssociationConfig) -> np.
             x, y = int(uk[e] // m), int(uk[e] % m)
             if x in used or y in used:
                 continue
-            if size[x] >= cfg.modal_min_gaussians and size[y] >= cfg.modal_min_gaussians:
+            if size[x] >= counts.modal_min and size[y] >= counts.modal_min:
                 for z in (x, y):
                     if z not in modal:
                         members = by_root[start[z] : start[z + 1]]
-                        modal[z] = _modal_masks(labels[members], cfg.modal_view_gaussians)
+                        modal[z] = _modal_masks(labels[members], counts.modal_view)
                 mx, my = modal[x], modal[y]
                 both = (mx > 0) & (my > 0)
                 if both.sum() >= cfg.merge_min_views and (mx[both] == my[both]).mean() < cfg.merge_agreement:
@@ -305,20 +365,22 @@ def _agreement(modal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return common, same / np.maximum(common, 1)
 
 
-def _merge_pieces(comp_of: np.ndarray, labels: np.ndarray, cfg: AssociationConfig) -> np.ndarray:
+def _merge_pieces(
+    comp_of: np.ndarray, labels: np.ndarray, cfg: AssociationConfig, counts: Counts
+) -> np.ndarray:
     """Merge pieces (components, or objects) that are one object: their majority masks coincide in at
     least ``merge_agreement`` of the views seeing both (at least ``merge_min_views``).
 
     Agglomerative: in rounds, each group joins its best-agreeing partner, and the majority masks are
     recomputed for the merged groups before the next round, so a piece that agrees with two different
-    objects cannot bridge them. Pieces under ``min_object_gaussians`` never take part in that; each
-    joins the final group it agrees with best. Pieces under ``min_piece_gaussians`` are dropped.
+    objects cannot bridge them. Pieces under ``counts.object`` never take part in that; each
+    joins the final group it agrees with best. Pieces under ``counts.piece`` are dropped.
     """
     valid = comp_of >= 0
     if not valid.any():
         return comp_of
     sizes = np.bincount(comp_of[valid])
-    pieces = np.nonzero(sizes >= cfg.min_piece_gaussians)[0]
+    pieces = np.nonzero(sizes >= counts.piece)[0]
     out = np.full_like(comp_of, -1)
     if len(pieces) == 0:
         return out
@@ -328,7 +390,7 @@ def _merge_pieces(comp_of: np.ndarray, labels: np.ndarray, cfg: AssociationConfi
     sel = sel[pos[comp_of[sel]] >= 0]
     pc = pos[comp_of[sel]]  # piece index per selected Gaussian
     lab = labels[sel]
-    large = sizes[pieces] >= cfg.min_object_gaussians
+    large = sizes[pieces] >= counts.object
     group = np.arange(len(pieces))  # piece -> group (a large piece's index)
     while True:
         live = np.nonzero(large & (group == np.arange(len(pieces))))[0]
@@ -338,7 +400,7 @@ def _merge_pieces(comp_of: np.ndarray, labels: np.ndarray, cfg: AssociationConfi
         gpos[live] = np.arange(len(live))
         member = gpos[group[pc]]
         inl = member >= 0
-        modal = _group_modal(member[inl], lab[inl], len(live), cfg.modal_view_gaussians)
+        modal = _group_modal(member[inl], lab[inl], len(live), counts.modal_view)
         common, rate = _agreement(modal)
         ok = (common >= cfg.merge_min_views) & (rate >= cfg.merge_agreement)
         np.fill_diagonal(ok, False)
@@ -363,7 +425,7 @@ def _merge_pieces(comp_of: np.ndarray, labels: np.ndarray, cfg: AssociationConfi
         gpos[roots] = np.arange(len(roots))
         gpos[small] = len(roots) + np.arange(len(small))
         key = np.where(large[pc], gpos[group[pc]], gpos[pc])
-        modal = _group_modal(key, lab, len(both), cfg.modal_view_gaussians)
+        modal = _group_modal(key, lab, len(both), counts.modal_view)
         common, rate = _agreement(modal)
         for si, p in enumerate(small):
             row = len(roots) + si
@@ -392,10 +454,17 @@ def _renumber(comp: np.ndarray, min_size: int) -> tuple[np.ndarray, int]:
 
 
 def _propagate(
-    labels: np.ndarray, gid: np.ndarray, g_count: int, assign: list[dict[int, int]], share: float
+    labels: np.ndarray,
+    gid: np.ndarray,
+    g_count: int,
+    assign: list[dict[int, int]],
+    cfg: AssociationConfig,
+    pts: np.ndarray,
 ) -> np.ndarray:
     """Every seen Gaussian without an id takes the id its assigned masks vote for most, provided those
-    masks hold it in at least ``share`` of the views that label it."""
+    masks hold it in at least ``propagate_share`` of the views that label it, and a Gaussian of that id
+    lies within ``link_radius`` times its own local spacing (labelled by its neighbours: a floater in
+    front of an object, which the object's masks cover in every view, stays unlabelled)."""
     votes = np.zeros((len(gid), g_count + 1), np.int32)
     for v, amap in enumerate(assign):
         col = labels[:, v]
@@ -409,13 +478,41 @@ def _propagate(
     seen = votes.sum(1)
     votes[:, 0] = 0
     best = votes.max(1)
-    out = np.where((best > 0) & (best >= share * seen), votes.argmax(1), 0)
+    out = np.where((best > 0) & (best >= cfg.propagate_share * seen), votes.argmax(1), 0)
     out[gid > 0] = gid[gid > 0]
+    # grown from the Gaussians that have an id, ring by ring (``propagate_rounds`` at most)
+    want = out.copy()
+    out = gid.copy()
+    for _ in range(cfg.propagate_rounds):
+        cand = np.nonzero((want > 0) & (out == 0))[0]
+        ok = _near_own_id(pts, out, cand, want[cand], cfg)
+        if not ok.any():
+            break
+        out[cand[ok]] = want[cand[ok]]
     return out
 
 
+def _near_own_id(
+    pts: np.ndarray, gid: np.ndarray, cand: np.ndarray, want: np.ndarray, cfg: AssociationConfig
+) -> np.ndarray:
+    """(len(cand),) bool: Gaussian ``cand[i]`` has a Gaussian of id ``want[i]`` (by ``gid``) among its
+    ``graph_k`` nearest id-holding Gaussians, within ``link_radius`` times that Gaussian's spacing."""
+    from scipy.spatial import cKDTree
+
+    anchors = np.nonzero(gid > 0)[0]
+    if not len(cand) or len(anchors) < 2:
+        return np.zeros(len(cand), bool)
+    k = min(cfg.graph_k, len(anchors) - 1)
+    tree = cKDTree(pts[anchors])
+    spacing = tree.query(pts[anchors], k=k + 1)[0][:, k]
+    d, nb = tree.query(pts[cand], k=k)
+    d, nb = d.reshape(len(cand), k), nb.reshape(len(cand), k)
+    ok = (gid[anchors[nb]] == want[:, None]) & (d <= cfg.link_radius * spacing[nb])
+    return ok.any(1)
+
+
 def _leftover_objects(
-    labels: np.ndarray, gid: np.ndarray, g_count: int, cfg: AssociationConfig
+    labels: np.ndarray, gid: np.ndarray, g_count: int, cfg: AssociationConfig, counts: Counts
 ) -> tuple[np.ndarray, int]:
     """Open objects for masks whose Gaussians (at least ``leftover_share`` of them) no object owns:
     each joins the new object holding most of its Gaussians (``match_share``), else starts one."""
@@ -427,7 +524,7 @@ def _leftover_objects(
         for lb in np.unique(col[col > 0]):
             gs = np.nonzero(col == lb)[0]
             free = gs[gid[gs] == 0]
-            if len(free) < cfg.min_mask_gaussians or len(free) < cfg.leftover_share * len(gs):
+            if len(free) < counts.mask or len(free) < cfg.leftover_share * len(gs):
                 continue
             own = owner[free]
             owned = own[own > 0]
@@ -443,14 +540,14 @@ def _leftover_objects(
     kept = 0
     for t in count:
         members = np.nonzero(owner == t)[0]
-        if len(members) >= cfg.min_object_gaussians:
+        if len(members) >= counts.object:
             kept += 1
             gid[members] = g_count + kept
     return gid, g_count + kept
 
 
 def _assign_masks(
-    labels: np.ndarray, gid: np.ndarray, g_count: int, cfg: AssociationConfig
+    labels: np.ndarray, gid: np.ndarray, g_count: int, cfg: AssociationConfig, counts: Counts
 ) -> list[dict[int, int]]:
     """Per view, per mask: the global id owning at least ``match_share`` of the mask's Gaussians that
     have an id (0 when none does, or when too few of them have one)."""
@@ -468,9 +565,7 @@ def _assign_masks(
                 owned = obj[rows] > 0
                 tot = int(cnt[rows][owned].sum())
                 assign[int(lb)] = 0
-                if tot >= max(1, cfg.min_mask_gaussians // 2) and tot >= cfg.min_owned_share * int(
-                    cnt[rows].sum()
-                ):
+                if tot >= max(1, counts.mask // 2) and tot >= cfg.min_owned_share * int(cnt[rows].sum()):
                     best = int(np.argmax(np.where(owned, cnt[rows], -1)))
                     if cnt[rows][best] >= cfg.match_share * tot:
                         assign[int(lb)] = int(obj[rows][best])
@@ -527,11 +622,13 @@ def associate(
         else:
             smp = surface_from_render(scene, cameras[v].resized_to(w, h), masks[v], cfg=cfg, backend=backend)
         labels[smp.gaussians, v] = smp.labels
+    # every count threshold in Gaussians at this scene's density
+    counts = Counts.measure(labels, masks, cfg)
     # masks with too few visible Gaussians carry no reliable evidence
     for v in range(len(masks)):
         col = labels[:, v]
         ids, cnt = np.unique(col[col > 0], return_counts=True)
-        small = ids[cnt < cfg.min_mask_gaussians]
+        small = ids[cnt < counts.mask]
         if len(small):
             col[np.isin(col, small)] = 0
 
@@ -539,12 +636,13 @@ def associate(
     n_seen = (labels > 0).sum(1)
     seen = np.nonzero(n_seen >= max(cfg.min_core_views, 1))[0]
     comp_of = np.full(n, -1, np.int64)
+    pts = scene.means.detach().cpu().numpy()
     if len(seen):
-        comp_of[seen] = _linkage(labels[seen], scene.means.detach().cpu().numpy()[seen], cfg)
-    comp_of = _merge_pieces(comp_of, labels, cfg)
+        comp_of[seen] = _linkage(labels[seen], pts[seen], cfg, counts)
+    comp_of = _merge_pieces(comp_of, labels, cfg, counts)
     # the bank: components large enough, numbered 1..G by decreasing size
     sizes = np.bincount(comp_of[comp_of >= 0]) if (comp_of >= 0).any() else np.zeros(0, np.int64)
-    order = [int(c) for c in np.argsort(-sizes, kind="stable") if sizes[c] >= cfg.min_object_gaussians]
+    order = [int(c) for c in np.argsort(-sizes, kind="stable") if sizes[c] >= counts.object]
     new_id = np.zeros(len(sizes) + 1, np.int64)  # component -> global id (0 = dropped); index -1 -> 0
     for i, c in enumerate(order):
         new_id[c] = i + 1
@@ -552,14 +650,14 @@ def associate(
     gid[comp_of < 0] = 0
 
     g_count = len(order)
-    full = _propagate(labels, gid, g_count, _assign_masks(labels, gid, g_count, cfg), cfg.propagate_share)
+    full = _propagate(labels, gid, g_count, _assign_masks(labels, gid, g_count, cfg, counts), cfg, pts)
     # objects too rarely seen to have core Gaussians: a greedy bank over masks that no object owns
-    full, g_count = _leftover_objects(labels, full, g_count, cfg)
+    full, g_count = _leftover_objects(labels, full, g_count, cfg, counts)
     # objects that turn out to be the same (their majority masks coincide in most views) are merged
-    merged = _merge_pieces(full - 1, labels, cfg)
-    full, g_count = _renumber(merged, cfg.min_object_gaussians)
-    mask_assignment = _assign_masks(labels, full, g_count, cfg)
-    full = _propagate(labels, full, g_count, mask_assignment, cfg.propagate_share)
+    merged = _merge_pieces(full - 1, labels, cfg, counts)
+    full, g_count = _renumber(merged, counts.object)
+    mask_assignment = _assign_masks(labels, full, g_count, cfg, counts)
+    full = _propagate(labels, full, g_count, mask_assignment, cfg, pts)
     gaussian_sets = {i + 1: np.nonzero(full == i + 1)[0] for i in range(g_count)}
     id_maps = []
     for v, m in enumerate(masks):

@@ -19,3 +19,7 @@ from realm.sim._scene_gen import SynthConfig as SynthConfig
 from realm.sim._scene_gen import SynthScene as SynthScene
 from realm.sim._scene_gen import generate_scene as generate_scene
 from realm.sim._scene_gen import write_scene as write_scene
+from realm.sim._trainlike import TrainLikeConfig as TrainLikeConfig
+from realm.sim._trainlike import ground_truth_source as ground_truth_source
+from realm.sim._trainlike import trainlike_scene as trainlike_scene
+from realm.sim._trainlike import write_trainlike_scene as write_trainlike_scene

@@ -1,0 +1,236 @@
+"""Density sweep of the identity field: the same scene resampled to 1x, 3x, 10x ... Gaussians.
+
+The scene is realm.sim's procedural room (``generate_scene``, ``--preset``), optionally given trained-3DGS
+statistics first (``--trainlike``: ``realm.sim.trainlike_scene``), then resampled to each multiple of
+its Gaussian count with ``benchmarks/_bigscene.resample_gaussians`` (copies that keep each surfel's
+covariance: the same surfaces, denser). Every density sees the same cameras, the same ground-truth id
+maps (rendered once from the 1x scene) and the same SIMULATED masks (``realm.sim.simulate_instance_masks``,
+an EVALUATION TOOL drawing SAM-like errors from ground truth), so only the density changes. Per density:
+association (``realm.field.associate``, default ``AssociationConfig``), training (``TrainConfig`` with
+``--steps``), held-out best-match IoU per GT instance, and the number of ids against the number of GT
+instances the training views show.
+
+Target (issue: real-scene statistics): IoU at 10x within 0.03 of 1x, ids within 10 % of the instances.
+
+CPU (small preset, 1x/3x/10x; about 10-20 minutes on 2 cores):
+    PYTHONPATH=src python benchmarks/bench_density.py --threads 2
+GPU (the default room, 1x/3x/10x = 52k/157k/525k Gaussians):
+    source .gpu/setup.sh && PYTHONPATH=src:$PYTHONPATH python benchmarks/bench_density.py --device cuda \
+        --preset default --steps 1500 --json density.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+_HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(_HERE))
+try:
+    import realm  # noqa: F401
+except ImportError:  # not installed (the GPU machine): use the checkout's src/
+    sys.path.insert(0, str(_HERE.parent / "src"))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from _bigscene import (  # noqa: E402
+    BigScene,
+    device_name,
+    print_table,
+    render_backend,
+    render_gt_maps,
+    resample_gaussians,
+    resolve,
+    write_json,
+)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="small", help="realm.sim preset (default 'small')")
+    ap.add_argument("--factors", type=float, nargs="+", default=[1, 3, 10], help="density multiples")
+    ap.add_argument("--steps", type=int, default=300, help="identity-field training steps (default 300)")
+    ap.add_argument("--views", type=int, default=0, help="training views (0: the preset's)")
+    ap.add_argument("--test-views", type=int, default=0, help="held-out views (0: the preset's)")
+    ap.add_argument("--trainlike", action="store_true", help="give the scene trained-3DGS statistics first")
+    ap.add_argument("--device", default="cpu", help="'cpu' (default), 'cuda' or 'auto'")
+    ap.add_argument("--backend", default="auto", help="render backend: auto, gsplat, torch")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--gt-batch", type=int, default=8, help="cameras per ground-truth render call")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the report as JSON here")
+    args = ap.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    return args
+
+
+def base_scene(args: argparse.Namespace, dev: torch.device) -> BigScene:
+    """The preset's room (trained-like with ``--trainlike``) on ``dev``, ground truth attached."""
+    from realm.sim import SynthConfig, TrainLikeConfig, generate_scene, trainlike_scene
+
+    t0 = time.perf_counter()
+    views = {"num_train_views": args.views, "num_test_views": args.test_views}
+    cfg = SynthConfig.preset(args.preset, seed=args.seed, **{k: v for k, v in views.items() if v > 0})
+    synth = generate_scene(cfg)
+    g = synth.gaussians
+    g = g.replace(attributes={"instance_id": g.attributes["instance_id"].to(torch.int64)})
+    source = (
+        f"realm.sim.generate_scene(preset={args.preset!r}, seed={args.seed}): {g.num_gaussians} Gaussians"
+    )
+    if args.trainlike:
+        g = trainlike_scene(g, TrainLikeConfig(seed=args.seed))
+        source += f", trained-like ({g.num_gaussians})"
+    return BigScene(
+        scene=g.to(dev),
+        train=synth.train_cameras,
+        test=synth.test_cameras,
+        instances=list(synth.instances),
+        prompts=synth.prompts,
+        source=source,
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def run_density(
+    big: BigScene,
+    factor: float,
+    gt_train: list[np.ndarray],
+    gt_test: list[np.ndarray],
+    masks: list[np.ndarray],
+    args: argparse.Namespace,
+) -> dict[str, Any]:
+    """Association + training + held-out quality of ``big`` resampled to ``factor`` x its Gaussians."""
+    from bench_field import _quality
+    from realm.field import AssociationConfig, TrainConfig, associate, train_field
+    from realm.field._train import training_cameras
+
+    n = max(1, round(big.scene.num_gaussians * factor))
+    scene = resample_gaussians(big.scene, n, seed=args.seed)
+    dense = dataclasses.replace(big, scene=scene)
+    tcfg = TrainConfig(steps=args.steps, seed=args.seed)
+    small = training_cameras(big.train, tcfg.max_side)
+    dev = scene.device
+    weights = None
+    t0 = time.perf_counter()
+    if dev.type != "cuda":
+        from realm.render._weights import blend_weights
+
+        weights = blend_weights(scene, small)
+    kw = {} if weights is None else {"weights": weights}
+    t1 = time.perf_counter()
+    assoc = associate(scene, small, masks, cfg=AssociationConfig(), backend=args.backend, **kw)
+    t2 = time.perf_counter()
+    field = train_field(
+        scene, small, assoc.id_maps, assoc.num_objects, cfg=tcfg, backend=args.backend, checkpoint=None, **kw
+    )
+    t3 = time.perf_counter()
+    q = _quality(field, dense, gt_test, batch=args.gt_batch, backend=args.backend)
+    seen = {int(i) for g in gt_train for i in np.unique(g) if i > 0}
+    return {
+        "factor": factor,
+        "gaussians": n,
+        "ids": int(assoc.num_objects),
+        "instances_in_train_views": len(seen),
+        "seconds": {"weights": t1 - t0, "association": t2 - t1, "training": t3 - t2},
+        "quality": q,
+    }
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from realm._util import resize_nearest
+    from realm.field import TrainConfig
+    from realm.field._train import training_cameras
+    from realm.sim import simulate_instance_masks
+
+    dev = resolve(args.device)
+    backend = render_backend(args.backend, dev)
+    big = base_scene(args, dev)
+    gt_train = render_gt_maps(big.scene, big.train, batch=args.gt_batch, backend=args.backend)
+    gt_test = render_gt_maps(big.scene, big.test, batch=args.gt_batch, backend=args.backend)
+    small = training_cameras(big.train, TrainConfig().max_side)
+    masks = [
+        resize_nearest(
+            simulate_instance_masks(g, seed=args.seed, view_key=big.train.names[i]),
+            int(small.width[i]),
+            int(small.height[i]),
+        )
+        for i, g in enumerate(gt_train)
+    ]
+    rows = [run_density(big, f, gt_train, gt_test, masks, args) for f in args.factors]
+    return {
+        "benchmark": "identity-field density sweep",
+        "device": device_name(dev),
+        "render_backend": backend,
+        "scene": big.source,
+        "train_views": len(big.train),
+        "test_views": len(big.test),
+        "steps": args.steps,
+        "instances": [i.name for i in big.instances],
+        "densities": rows,
+    }
+
+
+def print_report(r: dict[str, Any]) -> None:
+    print(f"\nidentity-field density sweep on {r['device']}, render backend {r['render_backend']!r}")
+    print(
+        f"scene: {r['scene']}; {r['train_views']} train + {r['test_views']} held-out views, {r['steps']} steps"
+    )
+    print("masks are SIMULATED from ground truth (realm.sim, an evaluation tool), not SAM")
+    rows = []
+    base = r["densities"][0]["quality"]["best_match_iou_mean_all"]
+    for d in r["densities"]:
+        q = d["quality"]
+        inst = d["instances_in_train_views"]
+        rows.append(
+            (
+                f"{d['factor']:g}x",
+                str(d["gaussians"]),
+                f"{q['best_match_iou_mean_all']:.4f}",
+                f"{q['best_match_iou_mean_all'] - base:+.4f}",
+                f"{q['best_match_iou_mean_objects']:.4f}",
+                f"{d['ids']} / {inst}",
+                f"{(d['ids'] - inst) / max(inst, 1):+.0%}",
+                f"{d['seconds']['association']:.1f}",
+                f"{d['seconds']['training']:.1f}",
+            )
+        )
+    header = ("density", "Gaussians", "held-out IoU", "vs 1x", "objects IoU", "ids / instances", "ids off")
+    print_table("held-out best-match IoU and ids per density", rows, header + ("assoc s", "train s"))
+    names = sorted({k for d in r["densities"] for k in d["quality"]["best_match_iou_per_instance"]})
+    per = [
+        (
+            k,
+            *(
+                f"{d['quality']['best_match_iou_per_instance'].get(k, float('nan')):.3f}"
+                for d in r["densities"]
+            ),
+        )
+        for k in names
+    ]
+    print_table(
+        "held-out best-match IoU per instance",
+        per,
+        ("instance", *(f"{d['factor']:g}x" for d in r["densities"])),
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    t0 = time.perf_counter()
+    report = run(args)
+    report["wall_s"] = time.perf_counter() - t0
+    print_report(report)
+    print(f"\nwall clock, everything: {report['wall_s']:.1f} s")
+    if args.json is not None:
+        write_json(args.json, report)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
