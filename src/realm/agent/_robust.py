@@ -24,7 +24,10 @@ class CoreConfig:
     distance to its k-th neighbour in the mask): an isolated floater links to nothing."""
     min_share: float = 0.05
     """Connected pieces with at least this share of the largest piece's Gaussians are kept (an object in
-    several pieces keeps them; lone floaters and small far clumps go)."""
+    several pieces keeps them)..."""
+    max_gap: float = 6.0
+    """...and so are smaller ones within this multiple of the mask's median spacing of a kept piece (an
+    eye on a teddy bear's head); lone floaters and small clumps farther out go."""
     min_gaussians: int = 16
     """Masks with fewer Gaussians are returned unchanged (too few to tell a body from strays)."""
 
@@ -50,6 +53,13 @@ def spatial_core(means: np.ndarray, mask: np.ndarray, cfg: CoreConfig = CoreConf
     graph = coo_matrix((np.ones(int(keep.sum()), np.int8), (i[keep], j[keep])), shape=(len(idx), len(idx)))
     _, comp = connected_components(graph, directed=False)
     sizes = np.bincount(comp)
+    big = sizes[comp] >= cfg.min_share * sizes.max()
+    small = np.flatnonzero(~big)
+    if len(small):
+        gap, _ = cKDTree(pts[big]).query(pts[small])
+        near = np.zeros(len(sizes), bool)  # a small piece is kept whole when any of it is near
+        near[comp[small[gap <= cfg.max_gap * float(np.median(spacing))]]] = True
+        big |= near[comp]
     out = np.zeros_like(mask)
-    out[idx[sizes[comp] >= cfg.min_share * sizes.max()]] = True
+    out[idx[big]] = True
     return out
