@@ -66,7 +66,13 @@ def test_same_scene_at_1x_and_3x_gives_the_same_ids(base):
 def test_floaters_never_open_an_object_nor_join_one(base):
     scene, train, masks = base
     cfg = TrainLikeConfig(
-        split=1, size_spread=0.0, semi_transparent_share=0, needle_share=0, large_share=0, floater_share=0.05
+        split=1,
+        size_spread=0.0,
+        semi_transparent_share=0,
+        needle_share=0,
+        large_share=0,
+        floater_share=0.05,
+        floater_clearance=0.3,  # free space at this world's spacing (about 3 cm between surfels)
     )
     tl = trainlike_scene(scene, cfg, cameras=train)
     gid = tl.attributes["instance_id"].numpy()
