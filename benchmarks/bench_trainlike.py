@@ -47,6 +47,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--backend", default="auto")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--rebuild", action="store_true", help="rebuild fields even when present")
+    ap.add_argument(
+        "--spatial-core",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="QueryConfig.spatial_core: keep only the 3D masks' spatial core (default on here)",
+    )
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     if args.threads is not None:
@@ -108,9 +114,12 @@ def run_track(name: str, root: Path, args: argparse.Namespace) -> dict[str, Any]
     t_field = time.perf_counter() - t0
     meta = json.loads((field_dir / "field.json").read_text())
     quality = meta.get("provenance", {}).get("quality") or {}
+    from realm.agent import QueryConfig
+
     session = open_session(
         root,
         field_dir,
+        cfg=QueryConfig(spatial_core=args.spatial_core),
         mllm=f"sim:p={args.p},seed={args.seed}",
         sam=f"sim:seed={args.seed}",
         device=args.device,

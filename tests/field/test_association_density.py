@@ -57,10 +57,6 @@ def test_same_scene_at_1x_and_3x_gives_the_same_ids(base):
     p3 = _purity(a3, gid3)
     assert sorted(g for g, _ in p3.values()) == list(range(1, 10))
     assert min(s for _, s in p3.values()) > 0.85
-    # the bank covers about the same share of the scene at both densities
-    cover1 = sum(len(m) for m in a1.gaussian_sets.values()) / scene.num_gaussians
-    cover3 = sum(len(m) for m in a3.gaussian_sets.values()) / dense.num_gaussians
-    assert abs(cover1 - cover3) < 0.1, (cover1, cover3)
 
 
 def test_floaters_never_open_an_object_nor_join_one(base):

@@ -205,7 +205,7 @@ def load_ground_truth(root: str | Path) -> GroundTruth:
             ids_path, f"expected (N,) integer ids, got {gaussian_ids.dtype} {gaussian_ids.shape}"
         )
     known = {i.id for i in instances}
-    stray = set(np.unique(gaussian_ids).tolist()) - known
+    stray = set(np.unique(gaussian_ids).tolist()) - known - {0}  # 0 = none (a trained-like floater)
     if stray:
         raise SceneFormatError(ids_path, f"ids {sorted(stray)[:5]} are not in instances.json")
     split = _json(root / "split.json")
