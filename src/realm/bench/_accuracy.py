@@ -618,7 +618,7 @@ def _run_scene(
     """Prepare scene ``name`` of ``cfg`` and run (or reuse from OUT/runs/) each of its runs in this
     process; ``progress``: the bar's (scenes, queries) tasks. Returns the scene's share of the suite
     (timings 'scenes' and 'queries')."""
-    from realm.agent import Agent, GroundTruthOracle, read_ground_truth
+    from realm.agent import Agent, ground_truth_oracle, read_ground_truth
     from realm.eval._runner import evaluate
     from realm.models import build_grounder
     from realm.scene import load_scene
@@ -669,9 +669,10 @@ def _run_scene(
             truth = read_ground_truth(Path(info.scene_dir))
             if loaded.gaussians is None:  # pragma: no cover - realm.sim scenes have their PLY
                 raise ConfigError(f"{info.scene_dir}: no 3DGS PLY")
-            oracle = GroundTruthOracle(
+            oracle = ground_truth_oracle(
+                info.scene_dir,
                 loaded.gaussians.to(resolve_device(device)),
-                torch.as_tensor(truth.gaussian_ids),
+                truth.gaussian_ids,
                 backend=backend,
             )
             agent = Agent(

@@ -33,3 +33,7 @@ from realm.sim._server import LatencyServer as LatencyServer
 from realm.sim._server import ServedSimGrounder as ServedSimGrounder
 from realm.sim._server import ServerConfig as ServerConfig
 from realm.sim._server import ground_truth_server as ground_truth_server
+from realm.sim._trainlike import TrainLikeConfig as TrainLikeConfig
+from realm.sim._trainlike import ground_truth_source as ground_truth_source
+from realm.sim._trainlike import trainlike_scene as trainlike_scene
+from realm.sim._trainlike import write_trainlike_scene as write_trainlike_scene
