@@ -57,6 +57,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--steps", type=int, default=300, help="identity-field training steps (default 300)")
     ap.add_argument("--views", type=int, default=0, help="training views (0: the preset's)")
     ap.add_argument("--test-views", type=int, default=0, help="held-out views (0: the preset's)")
+    ap.add_argument(
+        "--modes",
+        nargs="+",
+        default=["absolute", "relative"],
+        choices=["absolute", "relative"],
+        help="association thresholds: AssociationConfig(density_relative=False / True); default both",
+    )
     ap.add_argument("--trainlike", action="store_true", help="give the scene trained-3DGS statistics first")
     ap.add_argument("--device", default="cpu", help="'cpu' (default), 'cuda' or 'auto'")
     ap.add_argument("--backend", default="auto", help="render backend: auto, gsplat, torch")
@@ -104,8 +111,10 @@ def run_density(
     gt_test: list[np.ndarray],
     masks: list[np.ndarray],
     args: argparse.Namespace,
+    mode: str,
 ) -> dict[str, Any]:
-    """Association + training + held-out quality of ``big`` resampled to ``factor`` x its Gaussians."""
+    """Association (``mode``: 'absolute' or 'relative' thresholds) + training + held-out quality of
+    ``big`` resampled to ``factor`` x its Gaussians."""
     from bench_field import _quality
     from realm.field import AssociationConfig, TrainConfig, associate, train_field
     from realm.field._train import training_cameras
@@ -124,7 +133,14 @@ def run_density(
         weights = blend_weights(scene, small)
     kw = {} if weights is None else {"weights": weights}
     t1 = time.perf_counter()
-    assoc = associate(scene, small, masks, cfg=AssociationConfig(), backend=args.backend, **kw)
+    assoc = associate(
+        scene,
+        small,
+        masks,
+        cfg=AssociationConfig(density_relative=mode == "relative"),
+        backend=args.backend,
+        **kw,
+    )
     t2 = time.perf_counter()
     field = train_field(
         scene, small, assoc.id_maps, assoc.num_objects, cfg=tcfg, backend=args.backend, checkpoint=None, **kw
@@ -134,6 +150,7 @@ def run_density(
     seen = {int(i) for g in gt_train for i in np.unique(g) if i > 0}
     return {
         "factor": factor,
+        "mode": mode,
         "gaussians": n,
         "ids": int(assoc.num_objects),
         "instances_in_train_views": len(seen),
@@ -162,7 +179,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         )
         for i, g in enumerate(gt_train)
     ]
-    rows = [run_density(big, f, gt_train, gt_test, masks, args) for f in args.factors]
+    rows = [run_density(big, f, gt_train, gt_test, masks, args, m) for m in args.modes for f in args.factors]
     return {
         "benchmark": "identity-field density sweep",
         "device": device_name(dev),
@@ -183,16 +200,19 @@ def print_report(r: dict[str, Any]) -> None:
     )
     print("masks are SIMULATED from ground truth (realm.sim, an evaluation tool), not SAM")
     rows = []
-    base = r["densities"][0]["quality"]["best_match_iou_mean_all"]
+    base = {}
     for d in r["densities"]:
         q = d["quality"]
+        mode = d.get("mode", "absolute")
+        base.setdefault(mode, q["best_match_iou_mean_all"])
         inst = d["instances_in_train_views"]
         rows.append(
             (
                 f"{d['factor']:g}x",
+                mode,
                 str(d["gaussians"]),
                 f"{q['best_match_iou_mean_all']:.4f}",
-                f"{q['best_match_iou_mean_all'] - base:+.4f}",
+                f"{q['best_match_iou_mean_all'] - base[mode]:+.4f}",
                 f"{q['best_match_iou_mean_objects']:.4f}",
                 f"{d['ids']} / {inst}",
                 f"{(d['ids'] - inst) / max(inst, 1):+.0%}",
@@ -200,7 +220,16 @@ def print_report(r: dict[str, Any]) -> None:
                 f"{d['seconds']['training']:.1f}",
             )
         )
-    header = ("density", "Gaussians", "held-out IoU", "vs 1x", "objects IoU", "ids / instances", "ids off")
+    header = (
+        "density",
+        "thresholds",
+        "Gaussians",
+        "held-out IoU",
+        "vs 1x",
+        "objects IoU",
+        "ids / instances",
+        "ids off",
+    )
     print_table("held-out best-match IoU and ids per density", rows, header + ("assoc s", "train s"))
     names = sorted({k for d in r["densities"] for k in d["quality"]["best_match_iou_per_instance"]})
     per = [
@@ -216,7 +245,7 @@ def print_report(r: dict[str, Any]) -> None:
     print_table(
         "held-out best-match IoU per instance",
         per,
-        ("instance", *(f"{d['factor']:g}x" for d in r["densities"])),
+        ("instance", *(f"{d['factor']:g}x {d.get('mode', 'absolute')}" for d in r["densities"])),
     )
 
 

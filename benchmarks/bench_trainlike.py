@@ -42,6 +42,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--p", type=float, default=0.3, help="simulated-MLLM error rate")
     ap.add_argument("--queries-per-kind", type=int, default=1, help="queries per object and kind (0: all)")
     ap.add_argument("--tracks", nargs="+", default=["clean", "trainlike"], choices=["clean", "trainlike"])
+    ap.add_argument(
+        "--modes",
+        nargs="+",
+        default=["absolute", "relative"],
+        choices=["absolute", "relative"],
+        help="association thresholds: AssociationConfig(density_relative=False / True); default both",
+    )
     ap.add_argument("--far", type=float, default=0.1, help="distance (m) beyond which a mask splat is 'far'")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--backend", default="auto")
@@ -91,14 +98,15 @@ def far_splats(mask3d: np.ndarray, means: np.ndarray, gt: np.ndarray, obj_id: in
     return int((d > far).sum())
 
 
-def run_track(name: str, root: Path, args: argparse.Namespace) -> dict[str, Any]:
+def run_track(name: str, root: Path, args: argparse.Namespace, mode: str) -> dict[str, Any]:
+    """Field (``mode``: 'absolute' or 'relative' association thresholds) and queries on scene ``root``."""
     from realm.agent import Agent
     from realm.eval import read_dataset
     from realm.eval._runner import evaluate
-    from realm.field import TrainConfig
+    from realm.field import AssociationConfig, TrainConfig
     from realm.field._build import build_field
 
-    field_dir = args.out / f"field_{name}"
+    field_dir = args.out / f"field_{name}_{mode}"
     t0 = time.perf_counter()
     if args.rebuild or not (field_dir / "field.json").is_file():
         build_field(
@@ -106,6 +114,7 @@ def run_track(name: str, root: Path, args: argparse.Namespace) -> dict[str, Any]
             f"sim:seed={args.seed}",
             field_dir,
             train=TrainConfig(steps=args.steps, seed=args.seed),
+            assoc=AssociationConfig(density_relative=mode == "relative"),
             device=args.device,
             backend=args.backend,
             progress=False,
@@ -216,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     report = {
         "device": device_name(resolve(args.device)),
         "p": args.p,
-        "tracks": {t: run_track(t, dirs[t], args) for t in args.tracks},
+        "tracks": {f"{t} {m}": run_track(t, dirs[t], args, m) for t in args.tracks for m in args.modes},
     }
     report["wall_s"] = time.perf_counter() - t0
     print_report(report)

@@ -12,7 +12,7 @@ import torch
 from _scenes import orbit, spheres_scene
 
 from realm.agent import GroundTruthOracle
-from realm.field import associate
+from realm.field import AssociationConfig, associate
 from realm.render._weights import blend_weights
 from realm.sim import TrainLikeConfig, simulate_instance_masks, trainlike_scene
 
@@ -35,8 +35,11 @@ def base():
     return scene, train, masks
 
 
-def _assoc(scene, train, masks):
-    return associate(scene, train, masks, weights=blend_weights(scene, train))
+RELATIVE = AssociationConfig(density_relative=True)
+
+
+def _assoc(scene, train, masks, cfg=RELATIVE):
+    return associate(scene, train, masks, weights=blend_weights(scene, train), cfg=cfg)
 
 
 def _purity(a, gid):

@@ -98,6 +98,15 @@ def typical_mass(total: torch.Tensor) -> float:
     return float(t[int(torch.searchsorted(c, 0.5 * c[-1]))])
 
 
+def weight_floor(total: torch.Tensor, cfg: AssociationConfig) -> float:
+    """The least blend weight (pixel units) a Gaussian must carry in a mask, for a view whose (N,)
+    per-Gaussian total weights are ``total``: ``min_weight_mass``, or with ``density_relative``
+    ``min_weight_fraction`` of the view's :func:`typical_mass`."""
+    if cfg.density_relative:
+        return cfg.min_weight_fraction * typical_mass(total)
+    return cfg.min_weight_mass
+
+
 def surface_from_weights(
     weights, mask_ids: np.ndarray, *, cfg: AssociationConfig = AssociationConfig()
 ) -> SurfaceSample:
@@ -105,8 +114,7 @@ def surface_from_weights(
 
     ``weights``: the view's :class:`realm.render._weights.BlendWeights` (same size as ``mask_ids``).
     A Gaussian gets the mask that holds at least ``weight_share`` of its weight in the view, provided
-    that is at least ``min_weight_fraction`` of the view's typical Gaussian weight (:func:`typical_mass`);
-    other Gaussians are not on the visible surface.
+    that is at least :func:`weight_floor`; other Gaussians are not on the visible surface.
     """
     h, w = mask_ids.shape
     assert (weights.width, weights.height) == (w, h), (weights.width, weights.height, mask_ids.shape)
@@ -120,7 +128,7 @@ def surface_from_weights(
     uk, inv = torch.unique(key, return_inverse=True)
     mass = torch.zeros(len(uk), device=lab.device).index_add_(0, inv, weights.vals[sel])
     g = uk // lmax
-    ok = (mass >= cfg.min_weight_fraction * typical_mass(total)) & (mass >= cfg.weight_share * total[g])
+    ok = (mass >= weight_floor(total, cfg)) & (mass >= cfg.weight_share * total[g])
     return SurfaceSample(gaussians=g[ok].cpu().numpy(), labels=(uk[ok] % lmax).cpu().numpy().astype(np.int32))
 
 
@@ -170,7 +178,7 @@ def surface_from_render(
         better = gm > mass_best
         mass_best = torch.where(better, gm, mass_best)
         label_best = torch.where(better, chunk[gi], label_best)
-    floor = cfg.min_weight_fraction * typical_mass(total)
+    floor = weight_floor(total, cfg)
     ok = (label_best > 0) & (mass_best >= floor) & (mass_best >= cfg.weight_share * total)
     idx = torch.nonzero(ok).squeeze(1)
     return SurfaceSample(gaussians=idx.cpu().numpy(), labels=label_best[idx].cpu().numpy().astype(np.int32))
@@ -194,11 +202,13 @@ def view_order(cameras: Cameras) -> list[int]:
 
 @dataclass(frozen=True)
 class Counts:
-    """The association's size thresholds as Gaussian counts at the scene's measured density (the
-    ``AssociationConfig`` areas, in mask pixels' worth, times :attr:`unit`)."""
+    """The association's size thresholds as Gaussian counts: the ``AssociationConfig`` ``*_gaussians``
+    counts, or with ``density_relative`` its areas (in mask pixels' worth) times :attr:`unit`, the
+    scene's measured density."""
 
     unit: float
-    """Density unit: the median over views of visible (labelled) Gaussians per mask pixel."""
+    """Density unit: the median over views of visible (labelled) Gaussians per mask pixel (NaN when the
+    counts are absolute)."""
     mask: int
     """``min_mask_area`` in Gaussians."""
     modal_min: int
@@ -213,6 +223,15 @@ class Counts:
     @staticmethod
     def measure(labels: np.ndarray, masks: Sequence[np.ndarray], cfg: AssociationConfig) -> Counts:
         """The counts for (N, V) per-view labels of Gaussians and the V masks they come from."""
+        if not cfg.density_relative:
+            return Counts(
+                float("nan"),
+                cfg.min_mask_gaussians,
+                cfg.modal_min_gaussians,
+                cfg.modal_view_gaussians,
+                cfg.min_piece_gaussians,
+                cfg.min_object_gaussians,
+            )
         per_view = []
         for v, m in enumerate(masks):
             px = int((m > 0).sum())
@@ -258,8 +277,8 @@ def _linkage(labels: np.ndarray, pts: np.ndarray, cfg: AssociationConfig, counts
 
     Edge (i, j) carries how often i and j lie in the same mask over their common views. In rounds,
     each cluster joins the neighbouring cluster whose edges to it agree most on average (at least
-    ``link_agreement``; one join per cluster per round). Pairs farther apart than ``link_radius`` times
-    the local spacing of the denser end are no edges (an isolated floater stays alone). Two clusters of
+    ``link_agreement``; one join per cluster per round). With ``density_relative``, pairs farther apart
+    than ``link_radius`` times the local spacing of the denser end are no edges (an isolated floater stays alone). Two clusters of
     ``counts.modal_min`` or more
     join only if their majority masks also coincide in at least ``merge_agreement`` of the views seeing
     both, so that a thin band of ambiguous contact Gaussians cannot chain two objects together.
@@ -274,9 +293,10 @@ def _linkage(labels: np.ndarray, pts: np.ndarray, cfg: AssociationConfig, counts
     dist, nb = cKDTree(pts).query(pts, k=k + 1)
     i = np.repeat(np.arange(m), k)
     j = nb[:, 1:].reshape(-1)
-    spacing = dist[:, k]
-    near = dist[:, 1:].reshape(-1) <= cfg.link_radius * np.minimum(spacing[i], spacing[j])
-    i, j = i[near], j[near]
+    if cfg.density_relative:
+        spacing = dist[:, k]
+        near = dist[:, 1:].reshape(-1) <= cfg.link_radius * np.minimum(spacing[i], spacing[j])
+        i, j = i[near], j[near]
     common = np.zeros(len(i), np.int32)
     agree = np.zeros(len(i), np.int32)
     chunk = 1 << 18
@@ -462,8 +482,8 @@ def _propagate(
     pts: np.ndarray,
 ) -> np.ndarray:
     """Every seen Gaussian without an id takes the id its assigned masks vote for most, provided those
-    masks hold it in at least ``propagate_share`` of the views that label it, and a Gaussian of that id
-    lies within ``link_radius`` times its own local spacing (labelled by its neighbours: a floater in
+    masks hold it in at least ``propagate_share`` of the views that label it, and (``density_relative``)
+    a Gaussian of that id lies within ``link_radius`` times its own local spacing (labelled by its neighbours: a floater in
     front of an object, which the object's masks cover in every view, stays unlabelled)."""
     votes = np.zeros((len(gid), g_count + 1), np.int32)
     for v, amap in enumerate(assign):
@@ -480,6 +500,8 @@ def _propagate(
     best = votes.max(1)
     out = np.where((best > 0) & (best >= cfg.propagate_share * seen), votes.argmax(1), 0)
     out[gid > 0] = gid[gid > 0]
+    if not cfg.density_relative:
+        return out
     # grown from the Gaussians that have an id, ring by ring (``propagate_rounds`` at most)
     want = out.copy()
     out = gid.copy()

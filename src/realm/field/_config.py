@@ -15,8 +15,17 @@ class AssociationConfig:
     of its blend weight: from precomputed sparse weights when given, else from one backward pass of a
     render with a channel per mask, any backend), 'depth' (its projected centre lies in the mask and
     its depth agrees with the rendered depth; cheaper, less robust). 'auto' = 'weights'."""
+    density_relative: bool = False
+    """Thresholds relative to the scene's density instead of absolute: the weight floor is
+    ``min_weight_fraction`` of the view's typical Gaussian weight (not ``min_weight_mass`` pixels), every
+    Gaussian count is an ``*_area`` field in mask pixels' worth of Gaussians (not the ``*_gaussians``
+    counts), neighbour links and id propagation keep to ``link_radius`` times the local spacing, and ids
+    spread ring by ring (``propagate_rounds``). Meant for dense or trained scenes; off: the absolute rules
+    that the surfel suite's figures were measured with."""
+    min_weight_mass: float = 0.3
+    """('weights', absolute) A Gaussian must carry at least this much blend weight (pixel units) in a mask."""
     min_weight_fraction: float = 0.015
-    """('weights') A Gaussian must carry at least this share of the view's typical Gaussian weight in a
+    """('weights', ``density_relative``) A Gaussian must carry at least this share of the view's typical Gaussian weight in a
     mask (the mass-weighted median of every Gaussian's blend weight in the view, so the rule follows the
     density: a scene resampled to 10x Gaussians has 10x lighter Gaussians and a 10x lower bar)."""
     weight_share: float = 0.6
@@ -25,8 +34,10 @@ class AssociationConfig:
     """A Gaussian is on the visible surface of a view when |z - rendered depth| <= this share of depth."""
     min_alpha: float = 0.5
     """Pixels whose rendered opacity is below this do not see any surface."""
+    min_mask_gaussians: int = 8
+    """(absolute) Masks with fewer visible Gaussians than this are ignored (too small to associate)."""
     min_mask_area: float = 60.0
-    """Masks whose visible Gaussians are fewer than this many mask pixels' worth are ignored (too small to
+    """(``density_relative``) Masks whose visible Gaussians are fewer than this many mask pixels' worth are ignored (too small to
     associate). Every Gaussian count of the association is given in these units, mask pixels' worth:
     the count times the scene's density unit, the median over views of visible (labelled) Gaussians per
     mask pixel (about 0.14 for ``realm.sim``'s surfel rooms at 1x, so 60 pixels' worth is about 8
@@ -38,7 +49,7 @@ class AssociationConfig:
     """Each labelled Gaussian is compared with its k nearest labelled neighbours in 3D (a neighbourhood
     in the scene's own spacing, whatever the density)."""
     link_radius: float = 2.0
-    """A neighbour pair takes part only when its distance is at most this multiple of the local spacing
+    """(``density_relative``) A neighbour pair takes part only when its distance is at most this multiple of the local spacing
     of the denser of the two (each Gaussian's distance to its ``graph_k``-th neighbour): an isolated
     Gaussian (a floater in free space) links to no surface, and a Gaussian outside the bank takes an id
     only from a Gaussian of that id this near."""
@@ -47,12 +58,18 @@ class AssociationConfig:
     link_agreement: float = 0.85
     """Clusters are joined (average linkage over the neighbour pairs between them) while their pairs lie
     in the same mask in at least this share of their common views, on average."""
+    modal_min_gaussians: int = 30
+    """(absolute) Two clusters that both have at least this many Gaussians are joined only if their
+    majority masks also agree (``merge_agreement``); ``modal_min_area`` in relative mode."""
     modal_min_area: float = 210.0
-    """Two clusters that both have at least this many mask pixels' worth of Gaussians (``min_mask_area``) are joined only if their majority masks
-    also agree (``merge_agreement``): this stops chains of contact points (a bowl's base that the masks
+    """(``density_relative``) Two clusters that both have at least this many mask pixels' worth of
+    Gaussians (``min_mask_area``) are joined only if their majority masks also agree (``merge_agreement``): this stops chains of contact points (a bowl's base that the masks
     give to the table) from joining two objects."""
+    modal_view_gaussians: int = 5
+    """(absolute) A cluster's majority mask in a view counts only when at least this many of its
+    Gaussians are labelled there."""
     modal_view_area: float = 35.0
-    """A cluster's majority mask in a view counts only when at least this many mask pixels' worth of its
+    """(``density_relative``) A cluster's majority mask in a view counts only when at least this many mask pixels' worth of its
     Gaussians are labelled there."""
     merge_agreement: float = 0.5
     """Linked pieces are merged into one object when, over the views seeing both, their majority masks
@@ -60,8 +77,10 @@ class AssociationConfig:
     segmenter merged them)."""
     merge_min_views: int = 3
     """Pieces are compared only when at least this many views see both."""
+    min_piece_gaussians: int = 5
+    """(absolute) Pieces smaller than this take no part in merging (and are dropped unless merged)."""
     min_piece_area: float = 35.0
-    """Pieces of fewer mask pixels' worth of Gaussians take no part in merging (dropped unless merged)."""
+    """(``density_relative``) Pieces of fewer mask pixels' worth of Gaussians take no part in merging (dropped unless merged)."""
     match_share: float = 0.7
     """A mask takes the id of the object owning at least this share of its Gaussians; masks straddling
     objects (e.g. two neighbours merged by the 2D segmenter) are left out of training."""
@@ -74,10 +93,12 @@ class AssociationConfig:
     in at least this share of the views that label it (a wall Gaussian that a dilated mask of the
     object in front covers in a few views keeps no id, and may open its own object later)."""
     propagate_rounds: int = 8
-    """Ids spread from the Gaussians that have one to their neighbours (``link_radius``) in at most this
+    """(``density_relative``) Ids spread from the Gaussians that have one to their neighbours (``link_radius``) in at most this
     many rings per propagation."""
+    min_object_gaussians: int = 20
+    """(absolute) Objects left with fewer Gaussians than this after association are dropped."""
     min_object_area: float = 140.0
-    """Objects left with fewer mask pixels' worth of Gaussians after association are dropped."""
+    """(``density_relative``) Objects left with fewer mask pixels' worth of Gaussians after association are dropped."""
 
 
 @dataclass(frozen=True)
