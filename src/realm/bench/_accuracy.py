@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from realm._util import file_sha256, resolve_device, write_json_atomic
-from realm.bench._config import SCENES, AccuracyConfig, Plan, RunSpec, plan
+from realm.bench._config import SCENES, AccuracyConfig, Plan, RunSpec, plan, split_track
 from realm.errors import ConfigError, RealmError
 from realm.exec._executor import Executor, InProcessExecutor, Task
 
@@ -205,10 +205,10 @@ def environment_info(device: torch.device, backend: str) -> dict[str, Any]:
 
 # ----------------------------------------------------------------------------------------- scenes
 def synth_config(name: str, cfg: AccuracyConfig):
-    """The SynthConfig of benchmark scene ``name``."""
+    """The SynthConfig of benchmark scene ``name`` (of either track: ``SCENE@trained`` is SCENE's)."""
     from realm.sim import SynthConfig
 
-    spec = SCENES[name]
+    spec = SCENES[split_track(name)[0]]
     views = {"num_train_views": cfg.train_views, "num_test_views": cfg.test_views}
     return SynthConfig.preset(
         cfg.preset,
@@ -216,6 +216,33 @@ def synth_config(name: str, cfg: AccuracyConfig):
         **spec.overrides(),
         **{k: v for k, v in views.items() if v > 0},
     )
+
+
+def _trained_scene(
+    surfel_dir: Path, scene_dir: Path, cfg: AccuracyConfig, reuse: bool, *, device: str, log
+) -> bool:
+    """Write (or reuse, when the surfel scene was reused and the training config is the same) the
+    trained-track scene ``scene_dir`` of ``surfel_dir``; True when reused."""
+    from realm.sim import trained_track_config, write_trained_track
+
+    tcfg = trained_track_config(
+        cfg.trained_steps, data_factor=cfg.trained_data_factor, seed=cfg.seed, cap_max=cfg.trained_cap
+    )
+    want = _jsonable(tcfg.to_json())
+    try:
+        have = json.loads((scene_dir / "cfg.json").read_text()).get("config")
+    except (OSError, json.JSONDecodeError):
+        have = None
+    if reuse and have == want and (scene_dir / "gt_source" / "point_cloud.ply").is_file():
+        log(f"scene {scene_dir.name}: reusing {scene_dir} (same surfel scene and 3DGS training config)")
+        return True
+    t0 = time.perf_counter()
+    rep = write_trained_track(surfel_dir, scene_dir, tcfg, device=device, overwrite=True)
+    log(
+        f"scene {scene_dir.name}: 3DGS trained ({cfg.trained_steps} steps, {rep['num_gaussians']} Gaussians, "
+        f"held-out PSNR {rep['psnr']:.2f} dB) in {time.perf_counter() - t0:.0f} s"
+    )
+    return False
 
 
 def _jsonable(obj: Any) -> Any:
@@ -234,12 +261,22 @@ def _scene_matches(scene_dir: Path, synth_cfg) -> bool:
     return have == _jsonable(asdict(synth_cfg)) and (scene_dir / "test_mask").is_dir()
 
 
+def _scene_ply(scene_dir: Path) -> Path:
+    """The Gaussians' PLY of a benchmark scene: ``point_cloud.ply`` (surfel track) or the last
+    ``point_cloud/iteration_<N>/point_cloud.ply`` (trained track, realm train's layout)."""
+    iters = sorted(
+        (scene_dir / "point_cloud").glob("iteration_*/point_cloud.ply"),
+        key=lambda p: int(p.parent.name.split("_")[-1]),
+    )
+    return iters[-1] if iters else scene_dir / "point_cloud.ply"
+
+
 def _field_record(scene_dir: Path, cfg: AccuracyConfig) -> dict[str, Any]:
     from realm.field import AssociationConfig
 
     return _jsonable(
         {
-            "scene_sha256": file_sha256(scene_dir / "point_cloud.ply"),
+            "scene_sha256": file_sha256(_scene_ply(scene_dir)),
             "masks": _mask_spec(cfg),
             "association": asdict(AssociationConfig()),
             "train": asdict(_train_config(cfg)),
@@ -287,22 +324,26 @@ def prepare_scene(
     from realm.sim import generate_scene, write_scene
 
     scfg = synth_config(name, cfg)
-    scene_dir, field_dir = out / "scenes" / name, out / "fields" / name
+    base, track = split_track(name)
+    surfel_dir, field_dir = out / "scenes" / base, out / "fields" / name
+    scene_dir = out / "scenes" / name
     on_step(f"scene {name}: generating + rendering")
     t0 = time.perf_counter()
-    reused_scene = _scene_matches(scene_dir, scfg)
+    reused_scene = _scene_matches(surfel_dir, scfg)
     if reused_scene:
-        log(f"scene {name}: reusing {scene_dir} (same synth.json config)")
+        log(f"scene {base}: reusing {surfel_dir} (same synth.json config)")
     else:
         write_scene(
             generate_scene(scfg),
-            scene_dir,
+            surfel_dir,
             device=device,
             render_backend=backend,
             overwrite=True,
             progress=False,
         )
-        log(f"scene {name}: written to {scene_dir} in {time.perf_counter() - t0:.0f} s")
+        log(f"scene {base}: written to {surfel_dir} in {time.perf_counter() - t0:.0f} s")
+    if track == "trained":
+        reused_scene = _trained_scene(surfel_dir, scene_dir, cfg, reused_scene, device=device, log=log)
     synth_s = 0.0 if reused_scene else time.perf_counter() - t0
 
     on_step(f"field {name}: SIMULATED masks + {cfg.train_steps} training steps")
@@ -333,7 +374,8 @@ def prepare_scene(
     instances = json.loads((scene_dir / "instances.json").read_text())
     return SceneInfo(
         name=name,
-        description=SCENES[name].description,
+        description=SCENES[split_track(name)[0]].description
+        + (f" (3DGS trained, {cfg.trained_steps} steps)" if split_track(name)[1] == "trained" else ""),
         synth_config=_jsonable(asdict(scfg)),
         scene_dir=str(scene_dir),
         field_dir=str(field_dir),
@@ -740,7 +782,7 @@ def _run_scenes(
     configured order ('scenes' and 'queries' times summed over the tasks; with an executor other than
     in-process, 'workers' is the wall time of the tasks). A failed scene does not stop the others; it
     raises (after them) a RealmError naming it, and a rerun resumes from the runs saved in OUT/runs/."""
-    progress = (bar.add("scenes", 2 * len(cfg.scenes)), bar.add("queries", 0))
+    progress = (bar.add("scenes", 2 * len(cfg.suite_scenes())), bar.add("queries", 0))
     here = isinstance(executor, InProcessExecutor)
     tasks = [
         Task(
@@ -751,7 +793,7 @@ def _run_scenes(
         )
         if here
         else Task(name, scene_task, (cfg, name, str(out), env), kwargs={"backend": backend}, device=device)
-        for name in cfg.scenes
+        for name in cfg.suite_scenes()
     ]
     if not here:
         bar.log(f"running {len(tasks)} scenes as tasks of {executor.name}")
@@ -775,7 +817,7 @@ def _run_scenes(
             f"{out / RUNS_DIR}, a rerun resumes"
         )
     tally = _Tally({}, {r.key: {} for r in the_plan.runs})
-    for name in cfg.scenes:  # in the configured order, whatever order the tasks finished in
+    for name in cfg.suite_scenes():  # in the configured order, whatever order the tasks finished in
         share = shares[name]
         tally.scenes[name] = share.scenes[name]
         for key, runs in share.per_run.items():

@@ -49,6 +49,15 @@ SCENES: dict[str, SceneSpec] = {
     "small-objects": SceneSpec("both small categories (die, battery) among look-alikes", 10, 0.6, 2, 1, 4),
 }
 """Named benchmark scenes (``AccuracyConfig.scenes`` picks among them)."""
+TRACK_SEP = "@"
+"""A scene task of the trained track is named ``SCENE@trained``."""
+
+
+def split_track(name: str) -> tuple[str, str]:
+    """('easy', 'trained') for the scene task 'easy@trained', ('easy', 'surfel') for 'easy'."""
+    base, _, track = name.partition(TRACK_SEP)
+    return base, track or "surfel"
+
 
 ABLATIONS: dict[str, dict[str, Any]] = {
     "no-global": {"use_global": False},
@@ -143,6 +152,22 @@ class AccuracyConfig:
     """Ground-truth id maps kept per scene for the simulated models (each view's rendered once; 0: none)."""
     query: QueryConfig = QueryConfig()
     """The full method's configuration; baseline and ablations override single fields of it."""
+    track: Literal["surfel", "trained", "both"] = "surfel"
+    """Which scenes the suite runs: 'surfel' (the generated surfel scenes), 'trained' (a 3DGS trained by
+    ``realm train`` on each scene's rendered train images and cameras, ground truth the surfel scene's:
+    ``realm.sim.write_trained_track``), 'both' (side by side; scene tasks named ``SCENE@trained``)."""
+    trained_steps: int = 500
+    """3DGS training steps of the trained track (``realm.sim.trained_track_config``)."""
+    trained_data_factor: int = 1
+    """The trained track's 3DGS trains on the train images downscaled by this factor."""
+    trained_cap: int = 8_000
+    """Most Gaussians the trained track's 3DGS grows to (``TrainConfig.cap_max``)."""
+
+    def suite_scenes(self) -> tuple[str, ...]:
+        """The scene tasks of the suite: ``scenes`` (surfel track) and/or ``SCENE@trained`` (trained)."""
+        surfel = self.scenes if self.track in ("surfel", "both") else ()
+        trained = tuple(f"{s}{TRACK_SEP}trained" for s in self.scenes) if self.track != "surfel" else ()
+        return (*surfel, *trained)
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.scenes if s not in SCENES]

@@ -6,7 +6,7 @@ import math
 from pathlib import Path
 
 from realm._util import write_bytes_atomic, write_json_atomic
-from realm.bench._config import TableRow
+from realm.bench._config import TableRow, split_track
 
 ACCURACY_PLOT = "accuracy_vs_error.png"
 """File name of the mIoU-vs-error-rate plot."""
@@ -20,6 +20,51 @@ def _pct(v: float) -> str:
 
 def _s(v: float) -> str:
     return f"{v:.2f}" if v >= 0.1 else f"{v:.3f}"
+
+
+def _tracks(result) -> dict[str, list[str]]:
+    """The suite's scene tasks per track ('surfel', 'trained'), in order."""
+    out: dict[str, list[str]] = {}
+    for s in result.scenes:
+        out.setdefault(split_track(s)[1], []).append(s)
+    return out
+
+
+def _mean(vals) -> float:
+    vals = [v for v in vals if v is not None and not math.isnan(v)]
+    return sum(vals) / len(vals) if vals else float("nan")
+
+
+def track_table(result) -> list[str]:
+    """With both tracks: method, p, track, mIoU / mBIoU per scene, then the track's overall (mean over its
+    scenes), coarse mIoU and right-object rate: the two tracks side by side, row under row."""
+    tracks = _tracks(result)
+    if len(tracks) < 2:
+        return []
+    bases = list(dict.fromkeys(split_track(s)[0] for s in result.scenes))
+    head = "| method | p | track | " + "".join(f"{b} mIoU / mBIoU | " for b in bases)
+    head += "**overall mIoU** | **overall mBIoU** | coarse mIoU | right object |"
+    lines = [head, "|---|---:|---|" + "---:|" * len(bases) + "---:|---:|---:|---:|"]
+    rows = [*result.plan.main, *result.plan.ablations]
+    seen = set()
+    for row in rows:
+        if row.run in seen:
+            continue
+        seen.add(row.run)
+        r = result.runs[row.run]
+        for track, names in tracks.items():
+            by_base = {split_track(s)[0]: r.scenes[s] for s in names}
+            cells = [
+                f"{_pct(by_base[b].miou)} / {_pct(by_base[b].mbiou)}" if b in by_base else "-" for b in bases
+            ]
+            sr = list(by_base.values())
+            lines.append(
+                f"| {row.title} | {row.p:g} | {track} | "
+                + "".join(c + " | " for c in cells)
+                + f"**{_pct(_mean(x.miou for x in sr))}** | **{_pct(_mean(x.mbiou for x in sr))}** | "
+                f"{_pct(_mean(x.coarse_miou for x in sr))} | {_pct(_mean(x.right_object_rate for x in sr))}% |"
+            )
+    return lines
 
 
 def main_table(result) -> list[str]:
@@ -136,6 +181,15 @@ def render_markdown(result, plots: dict[str, str]) -> str:
         *main_table(result),
         "",
     ]
+    tt = track_table(result)
+    if tt:
+        lines += [
+            "## Surfel and trained tracks side by side (mIoU / mBIoU in %; overall = mean over the "
+            "track's scenes)",
+            "",
+            *tt,
+            "",
+        ]
     if "accuracy" in plots:
         lines += [f"![mIoU vs error rate]({plots['accuracy']})", ""]
     ab = ablation_table(result)

@@ -10,7 +10,6 @@ tools that read ground truth and err at rate p), 4. edit the scene with the resu
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from pathlib import Path
 from typing import Literal
@@ -51,8 +50,7 @@ def demo(
     from realm.edit import recolour, remove, write_edit
     from realm.field import TrainConfig
     from realm.field._build import build_field
-    from realm.sim import SynthConfig, generate_scene, write_scene
-    from realm.train import train_scene
+    from realm.sim import SynthConfig, generate_scene, trained_track_config, write_scene, write_trained_track
 
     con = Console()
     out = Path(out)
@@ -74,18 +72,15 @@ def demo(
     if done.is_file() and json.loads(done.read_text()).get("steps") == train_steps:
         con.print(f"      3DGS: reusing {scene_dir}")
     else:
-        tcfg = _demo_train_config(train_steps, train_data_factor, seed)
-        if scene_dir.exists() and not (scene_dir / "cfg.json").is_file():
-            shutil.rmtree(scene_dir)  # an earlier demo's layout
+        tcfg = trained_track_config(train_steps, data_factor=train_data_factor, seed=seed)
         con.print(f"      3DGS trained from the capture's images: {train_steps} steps (realm train)")
-        report = train_scene(
-            capture_dir, scene_dir, config=tcfg, device=device, overwrite=True, log=lambda s: None
+        report = write_trained_track(
+            capture_dir, scene_dir, tcfg, device=device, overwrite=True, progress=True
         )
         con.print(
             f"      {report['num_gaussians']} Gaussians, held-out PSNR {report['psnr']:.2f} dB, "
             f"SSIM {report['ssim']:.3f}"
         )
-        transfer_ground_truth(capture_dir, scene_dir)
     timings["train"] = time.perf_counter() - t0
 
     con.print("[2/4] identity field from SIMULATED masks (evaluation tool, see docs/SIMULATED_MODELS.md)")
@@ -200,53 +195,3 @@ def demo(
         f"--out {out / 'view'}"
     )
     return 0
-
-
-def _demo_train_config(steps: int, data_factor: int, seed: int):
-    """A short CPU schedule: the simple_trainer schedule compressed to ``steps`` (SH degree 1)."""
-    from realm.train import TrainConfig
-
-    return TrainConfig(
-        steps=steps,
-        eval_steps=(),
-        checkpoint_every=0,
-        seed=seed,
-        data_factor=data_factor,
-        sh_degree=1,
-        sh_degree_interval=max(1, steps // 3),
-        refine_start=max(1, steps // 10),
-        refine_every=max(1, steps // 10),
-        refine_stop=max(2, (steps * 3) // 4),
-        reset_every=10 * steps,
-        cap_max=8_000,
-        log_every=max(1, steps // 50),
-    )
-
-
-GROUND_TRUTH_FILES = ("instances.json", "prompts.json", "split.json", "synth.json")
-"""Files of the synthetic capture's ground truth copied beside the trained scene."""
-GROUND_TRUTH_DIRS = ("gt_ids", "test_mask")
-"""Folders of per-view ground truth (same cameras, so valid for the trained scene) copied too."""
-
-
-def transfer_ground_truth(capture: Path, trained: Path) -> None:
-    """Give the trained scene the synthetic ground truth the SIMULATED evaluation tools read: the per-view
-    files are copied, and each trained Gaussian gets the instance id of the nearest synthetic Gaussian."""
-    import numpy as np
-    from scipy.spatial import cKDTree
-
-    from realm._util import save_npy_atomic
-    from realm.scene import load_scene, read_ply
-
-    for name in GROUND_TRUTH_FILES:
-        shutil.copyfile(capture / name, trained / name)
-    for name in GROUND_TRUTH_DIRS:
-        if (capture / name).is_dir():
-            shutil.copytree(capture / name, trained / name, dirs_exist_ok=True)
-    source = read_ply(capture / "point_cloud.ply").means.numpy()
-    ids = np.load(capture / "gaussian_ids.npy")
-    gaussians = load_scene(trained).gaussians
-    assert gaussians is not None, trained  # written by realm train just before
-    means = gaussians.means.numpy()
-    _, nearest = cKDTree(source).query(means, k=1)
-    save_npy_atomic(trained / "gaussian_ids.npy", ids[nearest].astype(np.int32))

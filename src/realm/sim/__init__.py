@@ -33,6 +33,9 @@ from realm.sim._server import LatencyServer as LatencyServer
 from realm.sim._server import ServedSimGrounder as ServedSimGrounder
 from realm.sim._server import ServerConfig as ServerConfig
 from realm.sim._server import ground_truth_server as ground_truth_server
+from realm.sim._trained import trained_track_config as trained_track_config
+from realm.sim._trained import transfer_ground_truth as transfer_ground_truth
+from realm.sim._trained import write_trained_track as write_trained_track
 from realm.sim._trainlike import TrainLikeConfig as TrainLikeConfig
 from realm.sim._trainlike import ground_truth_source as ground_truth_source
 from realm.sim._trainlike import trainlike_scene as trainlike_scene
