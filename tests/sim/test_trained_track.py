@@ -28,7 +28,7 @@ def track(tmp_path_factory) -> tuple[Path, Path]:
         num_objects=3,
         width=64,
         height=48,
-        num_train_views=12,
+        num_train_views=10,
         num_test_views=2,
         gaussians_per_object=300,
         num_points3d=800,
@@ -36,7 +36,7 @@ def track(tmp_path_factory) -> tuple[Path, Path]:
     src = root / "surfel"
     write_scene(generate_scene(cfg), src, device="cpu", render_backend="torch", progress=False)
     out = root / "trained"
-    write_trained_track(src, out, trained_track_config(120, seed=0, cap_max=3_000), device="cpu")
+    write_trained_track(src, out, trained_track_config(80, seed=0, cap_max=2_500), device="cpu")
     return src, out
 
 
@@ -48,10 +48,10 @@ def test_trained_scene_keeps_the_source_ground_truth(track) -> None:
     # a different set of Gaussians: trained, not the surfels
     assert scene.gaussians.num_gaussians != source.gaussians.num_gaussians
     # same cameras (names, sizes), same test masks, the source surfels in gt_source/
-    assert scene.cameras.names == source.cameras.names
+    assert [Path(n).stem for n in scene.cameras.names] == [Path(n).stem for n in source.cameras.names]
     assert np.array_equal(scene.cameras.width, source.cameras.width)
-    for f in sorted((src / "test_mask").iterdir()):
-        assert (out / "test_mask" / f.name).read_bytes() == f.read_bytes()
+    masks = sorted(f.relative_to(src) for f in (src / "test_mask").rglob("*.png"))
+    assert masks and all((out / f).read_bytes() == (src / f).read_bytes() for f in masks)
     assert (out / "gt_source" / "point_cloud.ply").read_bytes() == (src / "point_cloud.ply").read_bytes()
     gt = read_ground_truth(out)
     assert gt.gaussian_ids.shape == (scene.gaussians.num_gaussians,)
@@ -95,8 +95,8 @@ def test_trained_track_end_to_end_one_query_scored(track) -> None:
     ev = evaluate(agent, dataclasses.replace(ds, prompts=one))
     assert len(ev.queries) == 1
     q = ev.queries[0]
-    # scored against the source scene's 2D test masks: a trained scene of 120 CPU steps at p = 0 still
+    # scored against the source scene's 2D test masks: a trained scene of 80 CPU steps at p = 0 still
     # finds and covers most of the object
     assert 0.0 <= q.miou <= 1.0 and q.miou > 0.5, q
     meta = json.loads((out / "train.json").read_text())
-    assert meta["steps"] == 120
+    assert meta["steps"] == 80

@@ -6,7 +6,7 @@ with the synthetic scene's exact ground truth beside it.
     OUT/
       cameras.json, cfg_args, cfg.json, train.json, point_cloud/iteration_<N>/   # realm train's output
       instances.json, prompts.json, split.json, synth.json, queries.json  # the source scene's ground truth
-      gt_ids/, test_mask/                 # per-view ground truth of the same cameras (the 2D test masks)
+      images/, gt_ids/, test_mask/        # the photos, per-view ground truth of the same cameras (2D test masks)
       gaussian_ids.npy                    # (N,) per trained Gaussian: the id of the nearest source Gaussian
       gt_source/point_cloud.ply, gt_source/gaussian_ids.npy   # the source surfel scene and its ids
 
@@ -38,8 +38,9 @@ GROUND_TRUTH_FILES = ("instances.json", "prompts.json", "split.json", "synth.jso
 """Files of the synthetic scene's ground truth copied beside the trained scene."""
 OPTIONAL_FILES = ("queries.json",)
 """Copied when the source scene has them."""
-GROUND_TRUTH_DIRS = ("gt_ids", "test_mask")
-"""Folders of per-view ground truth (same cameras, so valid for the trained scene), copied."""
+GROUND_TRUTH_DIRS = ("images", "gt_ids", "test_mask")
+"""Folders of per-view data (same cameras, so valid for the trained scene), copied: the photos the 3DGS
+was trained on and scored against (an evaluation dataset's ``images/``), the per-view ground truth."""
 
 
 def trained_track_config(
