@@ -6,6 +6,7 @@ The 2D models are SIMULATED (realm.sim, docs/SIMULATED_MODELS.md): evaluation to
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -88,11 +89,9 @@ def test_trained_track_end_to_end_one_query_scored(track) -> None:
     _, out = track
     agent = Agent(out, _field(out), grounder="sim:p=0,seed=0", device="cpu", backend="torch")
     ds = read_dataset(out)
-    obj = sorted(ds.prompts)[0]
+    obj = sorted(ds.objects)[0]  # an object the test views show
     one = {obj: [q for q in ds.prompts[obj] if q.kind == "explicit"][:1]}
-    import dataclasses
-
-    ev = evaluate(agent, dataclasses.replace(ds, prompts=one))
+    ev = evaluate(agent, dataclasses.replace(ds, objects=[obj], prompts=one))
     assert len(ev.queries) == 1
     q = ev.queries[0]
     # scored against the source scene's 2D test masks: a trained scene of 80 CPU steps at p = 0 still
