@@ -3,7 +3,7 @@
 from realm.agent._agent import Agent, read_ground_truth
 from realm.agent._config import QueryConfig
 from realm.agent._lmseg import LMSegResult, ground_views, id_under_mask, lmseg
-from realm.agent._oracle import GroundTruthOracle, GroundTruthSource
+from realm.agent._oracle import GroundTruthOracle, GroundTruthSource, ground_truth_oracle
 from realm.agent._query import QueryEngine, QueryResult
 from realm.agent._session import Session, open_session, run_query
 from realm.agent._set_query import SetQueryResult, SetTarget
@@ -17,6 +17,7 @@ __all__ = [
     "QueryConfig",
     "QueryEngine",
     "QueryResult",
+    "ground_truth_oracle",
     "ground_views",
     "id_under_mask",
     "lmseg",

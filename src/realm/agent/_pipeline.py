@@ -171,7 +171,7 @@ async def _run(
                 more = extend(dict(answers), outstanding)
                 if more:
                     extended = True
-                    for job in more:  # type: ignore[union-attr]
+                    for job in more:  # type: ignore[attr-defined]
                         jobs.append(job)
                         start(len(jobs) - 1)
                     outstanding = {i for i in tasks if i not in answers}

@@ -17,6 +17,7 @@ from realm.agent._lmseg import LMSegResult
 from realm.agent._oracle import GroundTruthSource
 from realm.agent._pipeline import Answers, RoundOutcome, ViewJob, run_round, vote_decided
 from realm.agent._refine import refine_mask
+from realm.agent._robust import spatial_core
 from realm.agent._timing import ORACLE_KEY, StageTimer
 from realm.agent._views import (
     closeup_cameras,
@@ -318,7 +319,7 @@ class QueryEngine:
                 verify = self._verify_stage(q, votes, scores, cand)
         target = max(votes, key=lambda k: (votes[k], scores[k], -k))
         with q.timer.add("ours_coarse"):
-            coarse = (self.labels == target).cpu().numpy()
+            coarse = self._spatial_core((self.labels == target).cpu().numpy(), q.cfg)
         common.update(
             found=True,
             target_id=target,
@@ -597,7 +598,7 @@ class QueryEngine:
         if not keep:
             return coarse.copy()
         masks = [answers[i].mask for i in keep]
-        return self.refine(
+        refined = self.refine(
             coarse,
             local.cameras[keep],
             [m for m in masks if m is not None],
@@ -606,6 +607,7 @@ class QueryEngine:
             target_id=target,
             cfg=q.cfg,
         )
+        return self._spatial_core(refined, q.cfg)
 
     def _lmseg_views(
         self, q: _Query, rv: RenderedViews, contexts: list[ViewContext | None], key: str, *, ids_key: str
@@ -663,6 +665,12 @@ class QueryEngine:
         return closeup_cameras(
             self.cameras, source, center, max(extent, 1e-3), fill=cfg.closeup_fill, n=n, up=self._up
         )
+
+    def _spatial_core(self, mask3d: np.ndarray, cfg: QueryConfig) -> np.ndarray:
+        """``mask3d`` without the Gaussians apart from its body (floaters; ``QueryConfig.spatial_core``)."""
+        if not cfg.spatial_core:
+            return mask3d
+        return spatial_core(self.scene.means.detach().cpu().numpy(), mask3d)
 
     def _undecided(self, votes: Counter[int], cfg: QueryConfig | None = None) -> bool:
         """True when the global vote is too close to trust (see ``QueryConfig.verify_margin``)."""
