@@ -162,14 +162,14 @@ def synth(tmp_path_factory):
 def test_query_rerun_and_interrupt_leave_whole_sets(synth, monkeypatch):
     import dataclasses
 
+    from realm.agent import Agent
     from realm.agent._output import write_query_outputs
-    from realm.agent._session import open_session
 
     root, sentence = synth
     out = root / "q"
     # a found result (its mask: the first ids' Gaussians) written by the real engine, as `realm query` does
-    s = open_session(root / "scene", root / "field", mllm="sim:p=0", device="cpu", backend="torch")
-    r = s.engine.run(sentence, s.grounder, s.segmenter)
+    s = Agent(root / "scene", root / "field", grounder="sim:p=0", device="cpu", backend="torch")
+    r = s.query(sentence)
     mask = np.zeros(s.engine.scene.num_gaussians, bool)
     mask[: len(mask) // 3] = True
     write_query_outputs(s.engine, dataclasses.replace(r, found=True, target_id=1, mask3d=mask), out)

@@ -5,7 +5,6 @@ from realm.agent._config import QueryConfig
 from realm.agent._lmseg import LMSegResult, ground_views, id_under_mask, lmseg
 from realm.agent._oracle import GroundTruthOracle, GroundTruthSource
 from realm.agent._query import QueryEngine, QueryResult
-from realm.agent._session import Session, open_session, run_query
 
 __all__ = [
     "Agent",
@@ -18,8 +17,5 @@ __all__ = [
     "ground_views",
     "id_under_mask",
     "lmseg",
-    "open_session",
     "read_ground_truth",
-    "run_query",
-    "Session",
 ]

@@ -213,7 +213,7 @@ def eval_task(
 ) -> dict:
     """One scene of ``realm eval DATASET`` on one worker: build its identity field when ``field_dir`` is
     None, then run and score every query; return the evaluation (and any new field's files) as data."""
-    from realm.agent._session import open_session
+    from realm.agent import Agent
     from realm.eval._datasets import read_dataset
     from realm.eval._runner import evaluate
 
@@ -223,12 +223,12 @@ def eval_task(
         if field_dir is None:
             built = _build_into(scene_dir, field_spec, Path(tmp) / "field", device=device, backend=backend)
             field_dir = str(Path(tmp) / "field")
-        s = open_session(
+        s = Agent(
             scene_dir,
             field_dir,
-            mllm=spec.mllm,
+            grounder=spec.mllm,
+            segmenter=spec.sam,
             model=spec.model,
-            sam=spec.sam,
             api_key_env=spec.api_key_env,
             cfg=spec.query_config(),
             device=device,

@@ -6,9 +6,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from realm.agent import Agent
 
 
 @dataclass(frozen=True)
@@ -33,18 +36,21 @@ class Answer:
     """True when the 2D models are simulated evaluation tools."""
 
 
-def open_agent(path: str | Path, field: str | Path, **specs: Any):
-    """Open the scene, the identity field and the 2D models named by ``specs`` (mllm, model, sam,
-    api_key_env, device, backend) for queries."""
-    from realm.agent._session import open_session
+def open_agent(
+    path: str | Path, field: str | Path, *, mllm: str = "sim", sam: str | None = None, **options: Any
+) -> Agent:
+    """Open the scene, the identity field and the 2D models for queries: ``mllm`` and ``sam`` are the
+    grounder and segmenter specs; ``options`` (model, api_key_env, cfg, device, backend) go to
+    :class:`realm.Agent`."""
+    from realm.agent import Agent
 
-    return open_session(path, field, **specs)
+    return Agent(path, field, grounder=mllm, segmenter=sam, **options)
 
 
-def ask(agent, query: str, on_stage: Callable[[str], None] | None = None) -> Answer:
+def ask(agent: Agent, query: str, on_stage: Callable[[str], None] | None = None) -> Answer:
     """Run ``query`` through the global-to-local agent opened by :func:`open_agent`."""
     t0 = time.perf_counter()
-    r = agent.engine.run(query, agent.grounder, agent.segmenter, on_stage=on_stage)
+    r = agent.query(query, on_stage=on_stage)
     label = explanation = ""
     agreeing = [a for a in r.global_answers + r.local_answers if r.found and a.target_id == r.target_id]
     for a in agreeing or r.global_answers:
