@@ -65,7 +65,14 @@ def test_readme_python_example_runs_as_written(readme_run):
 
 def _grounding_reply(body: dict) -> str:
     """A fake MLLM: the box of the centre of the sent image (pixel frame), or 'not found' for text."""
-    from conftest import sent_image_size
+    import importlib.util
+
+    # the suite's root conftest by path: a bare `import conftest` may find another folder's conftest
+    spec = importlib.util.spec_from_file_location("_root_conftest", Path(__file__).parents[1] / "conftest.py")
+    assert spec is not None and spec.loader is not None
+    root_conftest = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(root_conftest)
+    sent_image_size = root_conftest.sent_image_size
 
     size = sent_image_size(body)
     if size is None:
