@@ -126,7 +126,7 @@ def _shot(page, path: Path) -> np.ndarray:
 
 def _gt_map(v, scene_dir: Path, frame, size: tuple[int, int]) -> np.ndarray:
     """Ground-truth instance id per screenshot pixel, for the camera the frame was drawn from."""
-    from realm._util import resize_nearest
+    from realm._io import resize_nearest
     from realm.render import render_id_map
 
     gt = torch.from_numpy(np.load(scene_dir / "gaussian_ids.npy").astype(np.int64))
