@@ -92,7 +92,7 @@ def test_bad_scene_fails_with_its_line_the_others_are_kept(serial_run, tiny_data
     assert by["scene_a"].status == "reused" and by["scene_a"].summary == run.scenes[0].summary
     assert by["broken"].status == "failed" and "\n" not in by["broken"].error
     assert "broken" in by["broken"].error and "layout" in by["broken"].error
-    assert by["no_ply"].status == "failed" and "no 3DGS PLY" in by["no_ply"].error
+    assert by["no_ply"].status == "failed" and "point_cloud.ply: not a PLY file" in by["no_ply"].error
     assert again.overall["miou"] == run.scenes[0].summary["miou"]
     table = (work / "dataset.md").read_text()
     assert "1 of 3 scenes" in table and f"| broken | failed: {by['broken'].error} |" in table
