@@ -29,18 +29,15 @@ def write_png(path: str | Path, image: np.ndarray, *, optimize: bool = False) ->
 
 
 def read_png(path: str | Path) -> np.ndarray:
-    """The pixels of the PNG (or other PIL-readable image) at ``path``, as stored;
-    :class:`SceneFormatError` when it is missing or unreadable."""
-    from PIL import Image
+    """The pixels of the PNG (or other PIL-readable image) at ``path``, as stored; size-checked
+    before decoding (``realm._limits``); :class:`SceneFormatError` when it is missing, too large or
+    unreadable."""
+    from realm._limits import read_image
 
     path = Path(path)
     if not path.is_file():
         raise SceneFormatError(path, "no such image")
-    try:
-        with Image.open(path) as im:
-            return np.asarray(im)
-    except (OSError, ValueError, SyntaxError) as e:
-        raise SceneFormatError(path, f"unreadable image ({type(e).__name__}: {e})") from None
+    return read_image(path)
 
 
 def read_id_map(path: str | Path) -> np.ndarray:
