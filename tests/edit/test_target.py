@@ -83,7 +83,7 @@ def test_resolve_target_query_mode_calls_the_agent(scene, monkeypatch):
         def __init__(self, scene_path, field, **kw):
             calls.update(scene_path=scene_path, field=field, **kw)
 
-        def query(self, sentence):
+        def query(self, sentence, **kw):
             calls["query"] = sentence
             return QueryResult(
                 query=sentence, found=True, target_id=1, mask3d=picked["mask"], coarse_mask3d=picked["mask"]

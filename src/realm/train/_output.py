@@ -16,6 +16,7 @@ into it, so an interrupted run leaves no half-written PLY.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import tempfile
@@ -25,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from realm._util import atomic_path, write_json_atomic
-from realm.scene import GaussianScene, write_inria_cameras, write_ply
+from realm.scene import Cameras, GaussianScene, write_inria_cameras, write_ply
 from realm.train._config import TrainConfig
 from realm.train._data import Capture
 
@@ -48,7 +49,9 @@ def write_static(out: Path, capture: Capture, cfg: TrainConfig) -> None:
     else:
         folder = capture.images_dir or capture.root / IMAGES
         source, images = str(folder.resolve().parent), folder.name
-    write_inria_cameras(out / "cameras.json", capture.cameras)
+    write_inria_cameras(
+        out / "cameras.json", capture.cameras if capture.resampled else _at_image_size(capture.cameras)
+    )
     args = f"Namespace(images={images!r}, model_path='.', resolution={cfg.data_factor}, "
     args += f"sh_degree={cfg.sh_degree}, source_path={source!r}, white_background=False)"
     with atomic_path(out / "cfg_args") as tmp:
@@ -64,6 +67,22 @@ def write_static(out: Path, capture: Capture, cfg: TrainConfig) -> None:
             "test_views": [capture.cameras.names[i] for i in capture.test],
             "notes": list(capture.notes),
         },
+    )
+
+
+def _at_image_size(cams: Cameras) -> Cameras:
+    """The cameras rescaled to the size of the (referenced, original) image files they name: a capture
+    trained at a ``data_factor`` keeps its photos, so its cameras.json must describe them at full size."""
+    from realm._limits import image_size
+
+    sizes = [image_size(p) if p is not None and Path(p).is_file() else None for p in cams.image_paths]
+    if not cams.image_paths or any(s is None for s in sizes):
+        return cams
+    w = np.array([s[0] for s in sizes], dtype=cams.width.dtype)  # type: ignore[index]
+    h = np.array([s[1] for s in sizes], dtype=cams.height.dtype)  # type: ignore[index]
+    sx, sy = w / cams.width, h / cams.height
+    return dataclasses.replace(
+        cams, fx=cams.fx * sx, fy=cams.fy * sy, cx=cams.cx * sx, cy=cams.cy * sy, width=w, height=h
     )
 
 
