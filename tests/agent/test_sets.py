@@ -69,9 +69,9 @@ def _truth_of(world, agent, ids: list[int]) -> set[str]:
 
 
 def _untimed(doc):
-    """A result.json document without its (wall-clock) timings."""
+    """A result.json document without its wall-clock figures (timings, the accounting's seconds)."""
     if isinstance(doc, dict):
-        return {k: _untimed(v) for k, v in doc.items() if k != "timings_s"}
+        return {k: _untimed(v) for k, v in doc.items() if k != "timings_s" and not k.endswith("_s")}
     return [_untimed(v) for v in doc] if isinstance(doc, list) else doc
 
 
