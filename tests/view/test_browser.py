@@ -131,7 +131,7 @@ def _gt_map(v, scene_dir: Path, frame, size: tuple[int, int]) -> np.ndarray:
 
     gt = torch.from_numpy(np.load(scene_dir / "gaussian_ids.npy").astype(np.int64))
     ids = render_id_map(v.scene, frame.camera, gt, background=0, backend="torch")[0].numpy()
-    return resize_nearest(ids, size[0], size[1])
+    return resize_nearest(ids, width=size[0], height=size[1])
 
 
 def _panel_left(page) -> int:
