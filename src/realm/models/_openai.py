@@ -339,6 +339,26 @@ class OpenAIGrounder:
         self, image: np.ndarray, query: str, *, context: ViewContext | None = None
     ) -> Grounding:
         """Async :meth:`ground` (at most ``concurrency`` in flight per event loop)."""
+        return await self._aground_limited(image, query, multi=False)
+
+    def ground_multi(
+        self, image: np.ndarray, query: str, *, context: ViewContext | None = None
+    ) -> MultiGrounding:
+        """Box EVERY object ``query`` means (zero, one or several) with the multi-target prompt
+        (:func:`~realm.models._prompt.multi_grounding_system_prompt`); failures as for :meth:`ground`."""
+        issued = time.perf_counter()
+        with self._thread_sem:
+            return _run_coroutine(self._aground_unlimited(image, query, multi=True, issued=issued))
+
+    async def aground_multi(
+        self, image: np.ndarray, query: str, *, context: ViewContext | None = None
+    ) -> MultiGrounding:
+        """Async :meth:`ground_multi` (shares the ``concurrency`` limit with :meth:`aground`)."""
+        return await self._aground_limited(image, query, multi=True)
+
+    async def _aground_limited(self, image: np.ndarray, query: str, *, multi: bool) -> Any:
+        """One view under this event loop's ``concurrency`` semaphore; a call the caller cancels (a
+        round deadline) is still recorded as a call made."""
         issued = time.perf_counter()
         loop = asyncio.get_running_loop()
         with self._lock:
@@ -347,28 +367,10 @@ class OpenAIGrounder:
                 sem = self._loop_sems[loop] = asyncio.Semaphore(self.config.concurrency)
         try:
             async with sem:
-                return await self._aground_unlimited(image, query, issued=issued)
-        except asyncio.CancelledError:  # dropped by the caller (a round deadline): still a call made
+                return await self._aground_unlimited(image, query, multi=multi, issued=issued)
+        except asyncio.CancelledError:
             record_call("mllm", issued=issued, ok=False, cancelled=True)
             raise
-
-    def ground_multi(
-        self, image: np.ndarray, query: str, *, context: ViewContext | None = None
-    ) -> MultiGrounding:
-        """Box EVERY object ``query`` means (zero, one or several) with the multi-target prompt
-        (:func:`~realm.models._prompt.multi_grounding_system_prompt`); failures as for :meth:`ground`."""
-        with self._thread_sem:
-            return _run_coroutine(self._aground_unlimited(image, query, multi=True))
-
-    async def aground_multi(
-        self, image: np.ndarray, query: str, *, context: ViewContext | None = None
-    ) -> MultiGrounding:
-        """Async :meth:`ground_multi` (shares the ``concurrency`` limit with :meth:`aground`)."""
-        loop = asyncio.get_running_loop()
-        with self._lock:
-            sem = self._loop_sems.setdefault(loop, asyncio.Semaphore(self.config.concurrency))
-        async with sem:
-            return await self._aground_unlimited(image, query, multi=True)
 
     def backoff_delay(self, retry_index: int, retry_after: float | None = None) -> float:
         """Seconds to wait before retry ``retry_index`` (0-based): capped exponential times seeded jitter,
