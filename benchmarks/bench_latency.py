@@ -177,7 +177,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     backend = render_backend(args.backend, dev)
     big = build_scene(args, dev)
     field = gt_field(big, noise=0.05, scale=10.0, seed=args.seed)
-    cfg = QueryConfig(seed=args.seed, fold_verification=not args.no_fold)
+    cfg = QueryConfig(seed=args.seed, fold_verification=not args.no_fold, drop_decided=True)
     if args.realm_concurrency:
         cfg = dataclasses.replace(cfg, concurrency=args.realm_concurrency)
     with tempfile.TemporaryDirectory() as tmp:

@@ -96,11 +96,13 @@ class QueryConfig:
     global replies has arrived and none of them grounded the query. They only count when no global view
     grounds it (as when asked afterwards); otherwise their answers are discarded (1.0: only once every
     global reply is in)."""
-    drop_decided: bool = True
+    drop_decided: bool = False
     """Drop the outstanding global (or verification) replies once they cannot change the outcome: even if
     all of them voted for the runner-up, the leader would stay ahead by at least ``verify_margin`` votes
     (so neither the target nor whether verification runs could change); the result's votes then lack
-    the dropped views."""
+    the dropped views. Off by default: which replies are dropped depends on their arrival order, so the
+    votes and answers of a result would vary run to run (the target does not); the latency benchmark
+    turns it on."""
     call_timeout_s: float = 60.0
     """An MLLM call that runs longer than this many seconds is dropped (its view counts as not grounded)."""
     round_deadline_s: float = 180.0
