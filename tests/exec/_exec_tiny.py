@@ -22,11 +22,12 @@ def tiny_specs():
     return field, EvalSpec(mllm="sim:p=0.3", kinds=("explicit",), query=query)
 
 
-def write_tiny_dataset(root: Path) -> Path:
-    """``root`` with three scene folders (realm.sim's small preset, shrunk to 2 objects and 8 + 1 views)."""
+def write_tiny_dataset(root: Path, count: int = len(SCENE_NAMES)) -> Path:
+    """``root`` with three scene folders (realm.sim's small preset, shrunk to 2 objects and 8 + 1 views;
+    ``count``: the first that many only)."""
     from realm.sim import SynthConfig, generate_scene, write_scene
 
-    for k, name in enumerate(SCENE_NAMES):
+    for k, name in enumerate(SCENE_NAMES[:count]):
         cfg = SynthConfig.preset(
             "small",
             seed=k,

@@ -42,6 +42,12 @@ def eval_dataset(root: Path, *, out: Path, ex: ExecConfig, **kw) -> int:
         f"mIoU {100 * o['miou']:.2f}  mBIoU {100 * o['mbiou']:.2f}  (mean over "
         f"{len(run.scenes) - len(run.failed)} of {len(run.scenes)} scenes)"
     )
+    if "set_miou" in o:
+        print(
+            f"set queries: mIoU (union) {100 * o['set_miou']:.2f}  precision {100 * o['set_precision']:.1f}  "
+            f"recall {100 * o['set_recall']:.1f}; absent said not found {100 * o['set_absent_accuracy']:.1f}% "
+            "(means over the scenes)"
+        )
     print(f"wrote {out}/dataset.md and dataset.json")
     return _failed("eval", run)
 

@@ -58,7 +58,8 @@ def eval_cmd(
         train: a dataset root: training of the fields it builds.
         set_queries: also run the scene's set queries (queries.json of a realm synthetic scene: several
             objects, look-alike pairs, absent objects) with --targets many, and score them (union-mask
-            mIoU, per-target IoU, target-set precision / recall, absent queries said "not found").
+            mIoU, per-target IoU, target-set precision / recall, absent queries said "not found"); for a
+            dataset root, every scene's, with their means in the dataset table.
         sets: the set rule of the set queries.
     """
     from rich.console import Console
@@ -70,22 +71,27 @@ def eval_cmd(
     from realm.exec import EvalSpec, FieldSpec, is_dataset_root
 
     kinds = ("explicit", "implicit") if kind == "all" else (kind,)
-    if set_queries and is_dataset_root(path):
-        raise ConfigError(f"{path}: --set-queries scores one synthetic scene; this is a dataset root")
     if is_dataset_root(path):
         from realm.cli._dataset import eval_dataset
 
         if prompts is not None:
             raise ConfigError("--prompts names one scene's prompts; a dataset's scenes use their own")
-        spec = EvalSpec(mllm=mllm, model=model, sam=sam, api_key_env=api_key_env, kinds=kinds, query=cfg)
+        spec = EvalSpec(
+            mllm=mllm,
+            model=model,
+            sam=sam,
+            api_key_env=api_key_env,
+            kinds=kinds,
+            query=cfg,
+            set_queries=set_queries,
+            sets=sets,
+        )
         fspec = FieldSpec(masks=masks, assoc=assoc, train=train)
         return eval_dataset(
             path, out=out, ex=ex, fields=field, spec=spec, field_spec=fspec, device=device, backend=backend
         )
     if field is None:
         raise ConfigError("--field FOLDER is needed (the scene's identity field)")
-    if set_queries and is_dataset_root(path):
-        raise ConfigError(f"{path}: --set-queries scores one synthetic scene; this is a dataset root")
     if ex.ray is not None:
         raise ConfigError(f"{path}: --ray runs the scenes of a dataset root; this is one scene")
     con = Console(stderr=True)

@@ -195,11 +195,20 @@ class EvalSpec:
     kinds: tuple[str, ...] = ("explicit", "implicit")
     query: Any = None
     """QueryConfig (None: its defaults)."""
+    set_queries: bool = False
+    """Also run and score each scene's set queries (``queries.json`` of a realm synthetic scene)."""
+    sets: Any = None
+    """SetConfig of the set queries (None: its defaults)."""
 
     def query_config(self):
         from realm.agent._config import QueryConfig
 
         return self.query or QueryConfig()
+
+    def set_config(self):
+        from realm.agent._sets import SetConfig
+
+        return self.sets or SetConfig()
 
 
 def eval_task(
@@ -235,13 +244,26 @@ def eval_task(
             backend=backend,
         )
         run = evaluate(s, ds, kinds=spec.kinds)
+        set_run = _set_queries(s, ds, scene_dir, spec) if spec.set_queries else None
     models = {"grounder": s.grounder.name, "segmenter": s.segmenter.name, "simulated": s.simulated}
-    return {
-        "eval": {**run.to_dict(), "models": models},
-        "markdown": run.to_markdown(f"realm eval: {Path(scene_dir).name}"),
-        "n_objects": len(ds.objects),
-        "field": built,
-    }
+    d = {**run.to_dict(), "models": models}
+    md = run.to_markdown(f"realm eval: {Path(scene_dir).name}")
+    if set_run is not None:
+        d["set_queries"] = set_run.to_dict()
+        md += "\n" + set_run.to_markdown()
+    return {"eval": d, "markdown": md, "n_objects": len(ds.objects), "field": built}
+
+
+def _set_queries(agent, ds, scene_dir: str, spec: EvalSpec):
+    """The scene's set queries (``queries.json``) run and scored (:func:`realm.eval.evaluate_set_queries`)."""
+    from realm.agent import read_ground_truth
+    from realm.errors import ConfigError
+    from realm.eval._runner import evaluate_set_queries
+
+    queries = read_ground_truth(scene_dir).set_queries
+    if not queries:
+        raise ConfigError(f"{scene_dir}: no set queries (queries.json); write the scene with `realm synth`")
+    return evaluate_set_queries(agent, ds, queries, cfg=spec.query_config(), sets=spec.set_config())
 
 
 # ----------------------------------------------------------------------------------------- driver
@@ -405,11 +427,30 @@ def _eval_fingerprint(scene: DatasetScene, field_fp: dict[str, Any], spec: EvalS
         "query": asdict(spec.query_config()),
         "prompts_sha256": file_sha256(prompts[0]) if prompts else None,
     }
+    if spec.set_queries:  # absent otherwise, so that fingerprints of plain runs stay as they were
+        sq = scene.path / "queries.json"
+        d["set_queries"] = {
+            "sets": asdict(spec.set_config()),
+            "queries_sha256": file_sha256(sq) if sq.is_file() else None,
+        }
     return json.loads(json.dumps(d))
 
 
+SET_KEYS = {
+    "set_miou": "miou",
+    "set_mbiou": "mbiou",
+    "set_target_miou": "target_miou",
+    "set_precision": "precision",
+    "set_recall": "recall",
+    "set_false_absent_rate": "false_absent_rate",
+    "set_absent_accuracy": "absent_accuracy",
+}
+"""Summary key of a scene's set-query figure -> its key in ``eval.json``'s ``set_queries``
+(:class:`realm.eval.SetQueryTable`); the dataset means average them over the scenes that have them."""
+
+
 def _eval_summary(d: dict[str, Any]) -> dict[str, Any]:
-    return {
+    out = {
         "miou": d["miou"],
         "mbiou": d["mbiou"],
         "coarse_miou": d["coarse_miou"],
@@ -417,6 +458,11 @@ def _eval_summary(d: dict[str, Any]) -> dict[str, Any]:
         "n_queries": len(d["queries"]),
         "n_objects": len(d["objects"]),
     }
+    sq = d.get("set_queries")
+    if sq is not None:
+        out.update({k: sq[v] for k, v in SET_KEYS.items()})
+        out["n_set_present"], out["n_set_absent"] = sq["n_present"], sq["n_absent"]
+    return out
 
 
 def _saved_eval(path: Path, fingerprint: dict[str, Any]) -> dict[str, Any] | None:
@@ -480,7 +526,9 @@ def run_eval_dataset(
 
     statuses = _drive(scenes, tasks, executor, finish, reused, failed, log, progress)
     have = [s.summary for s in statuses if s.status != "failed"]
-    overall = {k: _mean([h[k] for h in have]) for k in ("miou", "mbiou", "coarse_miou", "coarse_mbiou")}
+    keys = ["miou", "mbiou", "coarse_miou", "coarse_mbiou"]
+    keys += [k for k in SET_KEYS if any(k in h for h in have)]
+    overall = {k: _mean([h.get(k) for h in have]) for k in keys}
     run = DatasetRun(statuses, executor.name, overall)
     write_json_atomic(out / "dataset.json", _finite(run.to_dict()))
     write_bytes_atomic(
@@ -529,4 +577,31 @@ def dataset_markdown(run: DatasetRun, *, title: str = "realm eval") -> str:
         f"| **mean** | | | **{_pct(o.get('miou'))}** | **{_pct(o.get('mbiou'))}** | "
         f"{_pct(o.get('coarse_miou'))} | {_pct(o.get('coarse_mbiou'))} |"
     )
+    if any("set_miou" in s.summary for s in ok):
+        lines += ["", *_set_table(run)]
     return "\n".join(lines) + "\n"
+
+
+def _set_table(run: DatasetRun) -> list[str]:
+    """The set queries' rows of the dataset table (scenes run with ``EvalSpec.set_queries``)."""
+    cols = ("set_miou", "set_target_miou", "set_precision", "set_recall", "set_false_absent_rate")
+    lines = [
+        "Set queries (several objects; absent objects):",
+        "",
+        "| scene | queries | mIoU (union) | per-target mIoU | precision | recall | said not found | "
+        "absent queries | absent said not found |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for s in run.scenes:
+        m = s.summary
+        if s.status == "failed" or "set_miou" not in m:
+            continue
+        cells = " | ".join(_pct(m[k]) for k in cols)
+        lines.append(
+            f"| {s.name} | {m['n_set_present']} | {cells} | {m['n_set_absent']} | "
+            f"{_pct(m['set_absent_accuracy'])} |"
+        )
+    o = run.overall
+    cells = " | ".join(f"**{_pct(o.get(k))}**" if k == "set_miou" else _pct(o.get(k)) for k in cols)
+    lines.append(f"| **mean** | | {cells} | | {_pct(o.get('set_absent_accuracy'))} |")
+    return lines
