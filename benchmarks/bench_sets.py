@@ -43,7 +43,9 @@ GROUPS = ("category", "lookalike", "pair", "absent", "all present", "present, ta
 targets all have an identity-field id (the rest no method can answer in full on that field)."""
 
 
-def suite_config(suite: str, *, scenes: list[str] | None, train_steps: int, test_views: int, steps: int):
+def suite_config(
+    suite: str, *, scenes: list[str] | None, train_steps: int, train_views: int, test_views: int, steps: int
+):
     """The accuracy suite's configuration (``AccuracyConfig.quick()`` or the full ``AccuracyConfig()``),
     with the given overrides (0 / None: the suite's own)."""
     from realm.bench import AccuracyConfig
@@ -54,6 +56,8 @@ def suite_config(suite: str, *, scenes: list[str] | None, train_steps: int, test
         changes["scenes"] = tuple(scenes)
     if train_steps > 0:
         changes["train_steps"] = train_steps
+    if train_views > 0:
+        changes["train_views"] = train_views
     if test_views > 0:
         changes["test_views"] = test_views
     if steps > 0:
@@ -195,6 +199,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: torch's default)")
     ap.add_argument("--max-queries", type=int, default=0, help="at most this many queries per scene (0: all)")
     ap.add_argument("--train-steps", type=int, default=0, help="field training steps (0: the suite's)")
+    ap.add_argument("--train-views", type=int, default=0, help="training views per scene (0: the suite's)")
     ap.add_argument("--test-views", type=int, default=0, help="held-out views per scene (0: the suite's)")
     ap.add_argument("--steps", type=int, default=0, help="refinement steps per target (0: the suite's)")
     a = ap.parse_args()
@@ -204,7 +209,12 @@ def main() -> None:
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     cfg = suite_config(
-        a.suite, scenes=a.scenes, train_steps=a.train_steps, test_views=a.test_views, steps=a.steps
+        a.suite,
+        scenes=a.scenes,
+        train_steps=a.train_steps,
+        train_views=a.train_views,
+        test_views=a.test_views,
+        steps=a.steps,
     )
     t0 = time.perf_counter()
     scenes = [run_scene(name, cfg, Path(a.out), a) for name in cfg.scenes]
