@@ -199,3 +199,29 @@ def test_bad_config_raises(kw):
 def test_bad_gt_raises():
     with pytest.raises(ConfigError):
         simulate_instance_masks(np.zeros((4, 4, 3), np.int32), seed=0, view_key="x")
+
+
+def test_mask_source_spec_sets_error_model_fields(tmp_path):
+    """``--masks sim:seed=S,KEY=VALUE``: any SimMaskConfig field, recorded in the source's name."""
+    from types import SimpleNamespace
+
+    from realm._io import write_png
+    from realm.field._sources import load_masks
+
+    gt = np.zeros((H, W), np.uint16)
+    gt[10:15, 10:15] = 1  # 25 px: under the default min_region_px (30)
+    gt[40:80, 40:90] = 2
+    (tmp_path / "gt_ids").mkdir()
+    write_png(tmp_path / "gt_ids" / "v0.png", gt)
+    cams = SimpleNamespace(names=["v0.png"])
+    exact = "sim:seed=3,merge_rate=0,split_rate=0,boundary_px_min=0,boundary_px_max=0"
+    plain = load_masks(exact, tmp_path, cams, progress=False)
+    small = load_masks(exact + ",min_region_px=8", tmp_path, cams, progress=False)
+    assert not plain.masks[0].ids[gt == 1].any() and (plain.masks[0].ids[gt == 2] > 0).all()
+    assert (small.masks[0].ids[gt == 1] > 0).all()
+    assert small.description == (
+        "simulated-masks(seed=3,merge_rate=0.0,split_rate=0.0,boundary_px_min=0,boundary_px_max=0,min_region_px=8)"
+    )
+    assert load_masks("sim:seed=3", tmp_path, cams, progress=False).description == "simulated-masks(seed=3)"
+    with pytest.raises(ConfigError, match="unknown key 'min_area'.*min_region_px"):
+        load_masks("sim:min_area=8", tmp_path, cams, progress=False)

@@ -285,7 +285,7 @@ def _field_record(scene_dir: Path, cfg: AccuracyConfig) -> dict[str, Any]:
 
 
 def _mask_spec(cfg: AccuracyConfig) -> str:
-    return f"sim:seed={cfg.seed}"
+    return f"sim:seed={cfg.seed}" + (f",{cfg.mask_options}" if cfg.mask_options else "")
 
 
 def _train_config(cfg: AccuracyConfig):

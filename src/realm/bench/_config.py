@@ -110,6 +110,11 @@ class AccuracyConfig:
     """Held-out (scored) cameras per scene (0: the preset's, 6 for 'small', 12 for 'default')."""
     seed: int = 0
     """Seed of the scenes (plus each scene's offset), the simulated masks, grounder and segmenter."""
+    mask_options: str = ""
+    """Further options of the simulated masks the identity fields are built from (``SimMaskConfig``
+    fields, 'key=value,...', e.g. 'min_region_px=8,boundary_px_max=1,split_min_area_px=100': its
+    pixel sizes scaled from the default preset's 320x240 to the small preset's 160x120; empty: its
+    defaults)."""
     error_rates: tuple[float, ...] = (0.0, 0.1, 0.3, 0.5)
     """Simulated-MLLM error rates p (share of answers naming a wrong visible object) of the main table."""
     baseline: bool = True

@@ -4,6 +4,7 @@ Specs (``realm field build --masks``):
 
 * ``sim`` or ``sim:seed=S``: simulated SAM-like masks from a synthetic scene's ground truth
   (``gt_ids/<view>.png``) under the documented error model of :mod:`realm.sim` (an evaluation tool);
+  any ``SimMaskConfig`` field may be set too (``sim:seed=0,min_region_px=8,boundary_px_max=1``);
 * ``sam:MODEL_DIR``: SAM automatic mask generation (transformers) on the training images;
 * ``DIR``: masks on disk, matched to views by file stem:
   ``DIR/<stem>.png`` grey-level id maps (Gaussian Grouping's ``object_mask/``, already associated
@@ -45,9 +46,13 @@ def load_masks(
     names = list(cameras.names)
     ms = parse_spec(spec)
     if ms.kind == "sim":
-        from realm.sim import SimulatedMaskSource
+        import dataclasses
 
-        seed = int(sim_options(ms, {"seed": int}, "mask source").get("seed", 0))
+        from realm.sim import SimMaskConfig, SimulatedMaskSource
+
+        known = {f.name: type(f.default) for f in dataclasses.fields(SimMaskConfig)}
+        opts = sim_options(ms, {"seed": int, **known}, "mask source")
+        seed = int(opts.pop("seed", 0))
         gt_dir = root / "gt_ids"
         if not gt_dir.is_dir():
             raise ConfigError(
@@ -59,7 +64,7 @@ def load_masks(
             if not p.is_file():
                 raise SceneFormatError(p, "ground-truth id map missing for this training view")
             maps[n] = lambda p=p: read_id_map(p)
-        src = SimulatedMaskSource(maps, seed=seed)
+        src = SimulatedMaskSource(maps, seed=seed, cfg=SimMaskConfig(**opts))
         return MaskSet(list(src), False, src.name)
     if ms.kind == "sam":
         from realm.models import SamAutomaticMaskGenerator, SamBoxSegmenter

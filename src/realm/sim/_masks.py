@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from scipy import ndimage
@@ -301,7 +301,12 @@ class SimulatedMaskSource:
         self._maps = dict(gt_id_maps)
         self.seed = int(seed)
         self.cfg = cfg
-        self.name = f"simulated-masks(seed={self.seed})"
+        changed = [
+            f"{f.name}={getattr(cfg, f.name)}"
+            for f in fields(SimMaskConfig)
+            if getattr(cfg, f.name) != getattr(SimMaskConfig(), f.name)
+        ]
+        self.name = f"simulated-masks({','.join([f'seed={self.seed}', *changed])})"
 
     @property
     def views(self) -> list[str]:
