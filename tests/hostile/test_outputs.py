@@ -248,7 +248,8 @@ def test_sigint_to_a_field_build_leaves_nothing(synth):
                 break
         time.sleep(1.0)
         p.send_signal(signal.SIGINT)
-        _, err = p.communicate(timeout=30)
+        # generous: on a loaded 2-core machine the interrupted step and the clean-up took over 30 s
+        _, err = p.communicate(timeout=120)
     finally:
         if p.poll() is None:
             p.kill()
