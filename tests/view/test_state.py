@@ -161,7 +161,9 @@ def test_cli_refuses_to_write_into_the_scene_folder(tmp_path, capsys):
     assert not (tmp_path / "scene" / "o").exists()
 
 
-def test_viewer_without_field_cameras_or_mllm_reports_errors_in_the_panel(tmp_path):
+@pytest.fixture
+def viewer(tmp_path):
+    """A served viewer of the three-blob scene (no field, cameras or MLLM), writing to tmp/out."""
     pytest.importorskip("viser")
     from realm.scene import write_ply
     from realm.view import Viewer, ViewerConfig
@@ -170,30 +172,33 @@ def test_viewer_without_field_cameras_or_mllm_reports_errors_in_the_panel(tmp_pa
     v = Viewer(
         tmp_path / "scene" / "point_cloud.ply", cfg=ViewerConfig(port=0, out=tmp_path / "out"), device="cpu"
     )
-    try:
-        assert v.url.startswith("http://127.0.0.1:") and len(v.cameras) == 0
-        v.gui.safe(lambda _ev: v.gui._state_call(v.state.preview_remove))(None)  # nothing selected
-        assert "error:" in v.gui.status_md.content and "nothing is selected" in v.gui.status_md.content
-        v.gui.start_query("the red blob")  # no --field/--mllm: said in the panel, the server lives on
-        t0 = time.monotonic()
-        while v.gui.query_busy.is_set() and time.monotonic() - t0 < 10:
-            time.sleep(0.02)
-        assert "query failed" in v.gui.answer_md.content and "--field" in v.gui.answer_md.content
-        assert v.pick(_camera(), (0.5, 0.5)) == 2  # the scene's instance ids: the middle blob
-        box = v.box_mask(_camera(), (0.45, 0.0), (0.55, 1.0))  # a box around the middle blob's centre
-        seg = v.state.segments
-        assert int(box.sum()) > 20 and bool((seg[box] == 2).all())
-        v.state.click(2)
-        v.gui._on_export(None)
-        assert read_ply(next((tmp_path / "out").glob("selection_*.ply"))).num_gaussians == 60
-        v.state.preview_remove()
-        v.gui._on_save(None)
-        rec = json.loads((tmp_path / "out" / "edit_001" / "edit.json").read_text())
-        assert rec["removed_count"] == 60 and rec["target"] == {"kind": "viewer selection"}
-        assert read_ply(tmp_path / "out" / "edit_001" / "edited.ply").num_gaussians == 120
-        assert "saved" in v.gui.status_md.content
-    finally:
-        v.close()
+    yield v
+    v.close()
+
+
+def test_viewer_without_field_cameras_or_mllm_reports_errors_in_the_panel(viewer, tmp_path):
+    v = viewer
+    assert v.url.startswith("http://127.0.0.1:") and len(v.cameras) == 0
+    v.gui.safe(lambda _ev: v.gui._state_call(v.state.preview_remove))(None)  # nothing selected
+    assert "error:" in v.gui.status_md.content and "nothing is selected" in v.gui.status_md.content
+    v.gui.start_query("the red blob")  # no --field/--mllm: said in the panel, the server lives on
+    t0 = time.monotonic()
+    while v.gui.query_busy.is_set() and time.monotonic() - t0 < 10:
+        time.sleep(0.02)
+    assert "query failed" in v.gui.answer_md.content and "--field" in v.gui.answer_md.content
+    assert v.pick(_camera(), (0.5, 0.5)) == 2  # the scene's instance ids: the middle blob
+    box = v.box_mask(_camera(), (0.45, 0.0), (0.55, 1.0))  # a box around the middle blob's centre
+    seg = v.state.segments
+    assert int(box.sum()) > 20 and bool((seg[box] == 2).all())
+    v.state.click(2)
+    v.gui._on_export(None)
+    assert read_ply(next((tmp_path / "out").glob("selection_*.ply"))).num_gaussians == 60
+    v.state.preview_remove()
+    v.gui._on_save(None)
+    rec = json.loads((tmp_path / "out" / "edit_001" / "edit.json").read_text())
+    assert rec["removed_count"] == 60 and rec["target"] == {"kind": "viewer selection"}
+    assert read_ply(tmp_path / "out" / "edit_001" / "edited.ply").num_gaussians == 120
+    assert "saved" in v.gui.status_md.content
     assert not list((tmp_path / "scene").glob("edit*"))
 
 
@@ -215,3 +220,82 @@ def test_identity_mode_from_a_field_and_the_answer_panel_text():
     text = _answer_md(yes, 1.2)
     assert "**mug\\_1**: id 7, 3 Gaussians" in text and "holds coffee" in text and "id 7: 3, id 2: 1" in text
     assert "Simulated" in text
+
+
+class _SetAgent:
+    """Stands in for realm.Agent: answers every query with a fixed multi-target result (segments 1
+    and 3 of the three-blob scene), or "not found" for a sentence naming a whale."""
+
+    simulated = True
+
+    def __init__(self, segments: torch.Tensor):
+        self.segments = segments.numpy()
+        self.calls: list[tuple[str, str]] = []
+
+    def query(self, sentence, *, on_stage=None, targets="one"):
+        from realm.agent._set_query import SetQueryResult, SetTarget
+
+        self.calls.append((sentence, targets))
+        n = len(self.segments)
+        if "whale" in sentence:
+            empty = np.zeros(n, bool)
+            why = "no view shows a whale"
+            return SetQueryResult(
+                query=sentence, found=False, target_id=None, mask3d=empty, coarse_mask3d=empty,
+                absent=True, explanation=why, message=f"not found: {why}",
+            )  # fmt: skip
+        tg = [
+            SetTarget(id=i, mask3d=self.segments == i, coarse_mask3d=self.segments == i, votes=v, shown=4,
+                      label=f"blob_{i}", explanation=f"blob {i} is round")
+            for i, v in ((1, 4), (3, 3))
+        ]  # fmt: skip
+        union = tg[0].mask3d | tg[1].mask3d
+        return SetQueryResult(
+            query=sentence, found=True, target_id=1, mask3d=union, coarse_mask3d=union, targets=tg,
+            votes={1: 4, 3: 3, 2: 1}, explanation=tg[0].explanation,
+        )  # fmt: skip
+
+
+def _wait_query(gui) -> None:
+    t0 = time.monotonic()
+    while gui.query_busy.is_set() and time.monotonic() - t0 < 10:
+        time.sleep(0.02)
+    assert not gui.query_busy.is_set()
+
+
+def test_multi_target_answer_selects_every_target_and_edits_apply_to_all(viewer, tmp_path):
+    v = viewer
+    seg = v.state.segments
+    agent = _SetAgent(seg)
+    v.agent_specs, v._agent = {}, agent  # the query path with a stand-in agent
+    with pytest.raises(ValueError, match="targets 'some'"):
+        v.gui.start_query("the round blobs", targets="some")
+    v.gui.start_query("the round blobs", targets="many")
+    _wait_query(v.gui)
+    assert agent.calls == [("the round blobs", "many")]
+    ans = v.gui.answer
+    assert ans.mode == "many" and [t.id for t in ans.targets] == [1, 3]
+    assert [(t.votes, t.shown, t.gaussians) for t in ans.targets] == [(4, 4, 60), (3, 4, 60)]
+    assert torch.equal(v.state.selection, (seg == 1) | (seg == 3))  # the union of the targets
+    assert v.state.selected_segments() == [1, 3]
+    text = v.gui.answer_md.content
+    assert text.startswith("**2 targets**, 120 Gaussians in all")
+    assert "1. **blob\\_1**: id 1, 60 Gaussians, votes 4 of 4 views showing it. blob 1 is round" in text
+    assert "2. **blob\\_3**: id 3, 60 Gaussians, votes 3 of 4 views showing it. blob 3 is round" in text
+    assert "Votes per view: id 1: 4, id 3: 3, id 2: 1" in text and "Simulated" in text
+    v.gui._state_call(lambda: v.state.preview_recolour((0.0, 1.0, 0.0)))  # both targets recoloured
+    assert "1. recolour to #00ff00 (120 Gaussians)" in v.gui.edits_md.content
+    v.gui._state_call(v.state.preview_remove)  # ... and both removed
+    scene, _sel, segs = v.state.display()
+    assert len(scene) == 60 and bool((segs == 2).all())
+    assert [int(e.mask.sum()) for e in v.state.edits] == [120, 120]
+    v.gui._on_save(None)
+    rec = json.loads((tmp_path / "out" / "edit_001" / "edit.json").read_text())
+    assert rec["removed_count"] == 120 and rec["operation"] == "style+remove"
+    # not found is said plainly, with the model's explanation, and the selection stays
+    before = v.state.selection.clone()
+    v.gui.start_query("the blue whale", targets="many")
+    _wait_query(v.gui)
+    assert v.gui.answer_md.content.startswith("**Not found.** no view shows a whale")
+    assert not v.gui.answer.found and v.gui.answer.targets == ()
+    assert torch.equal(v.state.selection, before)

@@ -27,6 +27,10 @@ QUERY_STAGES = (
 )
 """The agent's stages in order, for the progress bar."""
 
+TARGET_CHOICES = ("one", "many", "auto")
+"""The "targets" control: one object, every object the sentence names (or not found), or 'many' when
+the sentence asks for several (``realm.Agent.query``'s ``targets``)."""
+
 
 class Gui:
     """The panels of one :class:`realm.view._server.Viewer` (shared by every tab)."""
@@ -48,6 +52,9 @@ class Gui:
             self.show_cams = gui.add_checkbox("show cameras", True)
         with gui.add_folder("Query"):
             self.query = gui.add_text("query", "", disabled=viewer.agent_specs is None)
+            self.targets = gui.add_dropdown(
+                "targets", list(TARGET_CHOICES), initial_value="one", disabled=viewer.agent_specs is None
+            )
             self.ground = gui.add_button("ground", disabled=viewer.agent_specs is None)
             self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
             self.answer_md = gui.add_markdown(
@@ -76,7 +83,9 @@ class Gui:
         self.goto.on_click(
             self.safe(lambda ev: self.go_to_view(ev.client, names.index(self.view_pick.value)))
         )
-        self.ground.on_click(self.safe(lambda ev: self.start_query(self.query.value)))
+        self.ground.on_click(
+            self.safe(lambda ev: self.start_query(self.query.value, targets=self.targets.value))
+        )
         self.clear.on_click(self.safe(lambda ev: self._state_call(self.viewer.state.clear)))
         self.export.on_click(self.safe(self._on_export))
         self.remove.on_click(self.safe(lambda ev: self._state_call(self.viewer.state.preview_remove)))
@@ -218,18 +227,23 @@ class Gui:
         self.refresh()
 
     # ------------------------------------------------------------------ query
-    def start_query(self, text: str) -> None:
-        """Run ``text`` in a worker thread; the panel shows its stages, then the answer."""
+    def start_query(self, text: str, *, targets: str = "one") -> None:
+        """Run ``text`` in a worker thread; the panel shows its stages, then the answer. ``targets``:
+        'one' object, 'many' (every object the sentence names, or not found) or 'auto'."""
         text = text.strip()
         if not text:
             raise ValueError("the query is empty")
+        if targets not in TARGET_CHOICES:
+            raise ValueError(f"targets {targets!r} is not one of {', '.join(TARGET_CHOICES)}")
         if self.query_busy.is_set():
             raise RuntimeError("a query is already running")
         self.query_busy.set()
         self.ground.disabled = True
         self.progress.visible, self.progress.value = True, 0.0
         self.answer_md.content = f"Grounding *{_md(text)}* ..."
-        threading.Thread(target=self._run_query, args=(text,), daemon=True, name="realm-view-query").start()
+        threading.Thread(
+            target=self._run_query, args=(text, targets), daemon=True, name="realm-view-query"
+        ).start()
 
     def _on_stage(self, stage: str) -> None:
         base = stage.split(" (")[0]
@@ -238,14 +252,14 @@ class Gui:
             self.progress.value = 100.0 * (done[0] + 0.5) / len(QUERY_STAGES)
         self.answer_md.content = f"Grounding ... *{_md(stage)}*"
 
-    def _run_query(self, text: str) -> None:
+    def _run_query(self, text: str, targets: str = "one") -> None:
         from realm.view._query import ask
 
         t0 = time.perf_counter()
         try:
-            ans = ask(self.viewer.agent(), text, on_stage=self._on_stage)
+            ans = ask(self.viewer.agent(), text, on_stage=self._on_stage, targets=targets)
             self.answer = ans
-            if ans.found:
+            if ans.found:  # a multi-target answer selects the union of its targets
                 self.viewer.state.select(ans.mask3d)
             self.answer_md.content = _answer_md(ans, time.perf_counter() - t0)
             self.refresh()
@@ -294,13 +308,22 @@ def _answer_md(ans: Any, seconds: float) -> str:
     if not ans.found:
         return f"**Not found.** {_md(ans.message or 'no view showed the object')} ({seconds:.1f} s)"
     votes = ", ".join(f"id {k}: {v}" for k, v in sorted(ans.votes.items(), key=lambda kv: -kv[1]))
-    lines = [
-        f"**{_md(ans.label or 'object')}**: id {ans.target_id}, {int(ans.mask3d.sum())} Gaussians ({seconds:.1f} s)",
-        "",
-        _md(ans.explanation) if ans.explanation else "",
-        "",
-        f"Votes per view: {votes}",
-    ]
+    total = int(ans.mask3d.sum())
+    if ans.mode == "many":  # every target: label, votes of the views showing it, explanation
+        n = len(ans.targets)
+        lines = [f"**{n} target{'s' if n != 1 else ''}**, {total} Gaussians in all ({seconds:.1f} s)", ""]
+        lines += [
+            f"{i + 1}. **{_md(t.label or 'object')}**: id {t.id}, {t.gaussians} Gaussians, votes {t.votes} "
+            f"of {t.shown} views showing it." + (f" {_md(t.explanation)}" if t.explanation else "")
+            for i, t in enumerate(ans.targets)
+        ]
+    else:
+        lines = [
+            f"**{_md(ans.label or 'object')}**: id {ans.target_id}, {total} Gaussians ({seconds:.1f} s)",
+            "",
+            _md(ans.explanation) if ans.explanation else "",
+        ]
+    lines += ["", f"Votes per view: {votes}"]
     if ans.simulated:
         lines += ["", "*Simulated 2D models (evaluation tools reading ground truth).*"]
     return "\n".join(lines)

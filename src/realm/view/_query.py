@@ -15,6 +15,24 @@ if TYPE_CHECKING:
 
 
 @dataclass(frozen=True)
+class TargetAnswer:
+    """One object of a multi-target answer, as the panel lists it."""
+
+    id: int
+    """The identity field's id."""
+    label: str
+    """The label the grounder gave it most often."""
+    explanation: str
+    """The grounder's rationale of its first box naming it."""
+    votes: int
+    """Views whose answer named it."""
+    shown: int
+    """Views asked that show it."""
+    gaussians: int
+    """Gaussians in its refined 3D mask."""
+
+
+@dataclass(frozen=True)
 class Answer:
     """A query's answer as the panel shows it."""
 
@@ -34,6 +52,11 @@ class Answer:
     seconds: float
     simulated: bool
     """True when the 2D models are simulated evaluation tools."""
+    targets: tuple[TargetAnswer, ...] = ()
+    """A multi-target query's objects, most votes first (empty for a single-object query or when
+    nothing was found); ``mask3d`` is then their union."""
+    mode: str = "one"
+    """'one' (the single-object path) or 'many' (set voting): which path answered."""
 
 
 def open_agent(
@@ -47,10 +70,18 @@ def open_agent(
     return Agent(path, field, grounder=mllm, segmenter=sam, **options)
 
 
-def ask(agent: Agent, query: str, on_stage: Callable[[str], None] | None = None) -> Answer:
-    """Run ``query`` through the global-to-local agent opened by :func:`open_agent`."""
+def ask(
+    agent: Agent, query: str, on_stage: Callable[[str], None] | None = None, *, targets: str = "one"
+) -> Answer:
+    """Run ``query`` through the global-to-local agent opened by :func:`open_agent`; ``targets`` is
+    :meth:`realm.Agent.query`'s: 'one', 'many' (every object the sentence names, or not found) or
+    'auto'."""
+    from realm.agent._set_query import SetQueryResult
+
     t0 = time.perf_counter()
-    r = agent.query(query, on_stage=on_stage)
+    r = agent.query(query, on_stage=on_stage, targets=targets)
+    if isinstance(r, SetQueryResult):
+        return _set_answer(agent, query, r, time.perf_counter() - t0)
     label = explanation = ""
     agreeing = [a for a in r.global_answers + r.local_answers if r.found and a.target_id == r.target_id]
     for a in agreeing or r.global_answers:
@@ -68,4 +99,35 @@ def ask(agent: Agent, query: str, on_stage: Callable[[str], None] | None = None)
         message=r.message,
         seconds=time.perf_counter() - t0,
         simulated=bool(agent.simulated),
+    )
+
+
+def _set_answer(agent: Agent, query: str, r: Any, seconds: float) -> Answer:
+    """The panel's form of a :class:`realm.agent._set_query.SetQueryResult`."""
+    targets = tuple(
+        TargetAnswer(
+            id=int(t.id),
+            label=t.label,
+            explanation=t.explanation,
+            votes=int(t.votes),
+            shown=int(t.shown),
+            gaussians=int(np.asarray(t.mask3d).sum()),
+        )
+        for t in r.targets
+    )
+    first = targets[0] if targets else None
+    message = "" if r.found else (r.explanation or r.message.removeprefix("not found: "))
+    return Answer(
+        query=query,
+        found=bool(r.found),
+        mask3d=np.asarray(r.mask3d, bool),
+        target_id=r.target_id,
+        label=first.label if first else "",
+        explanation=r.explanation,
+        votes={int(k): int(v) for k, v in r.votes.items()},
+        message=message,
+        seconds=seconds,
+        simulated=bool(agent.simulated),
+        targets=targets,
+        mode="many",
     )
