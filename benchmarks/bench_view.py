@@ -6,18 +6,35 @@ cameras around the synthetic room resampled to ``--gaussians`` Gaussians (benchm
 It also prints the still-frame latency the loop gives after a camera stop (the stop detection delay
 plus one full-size frame) and the moving-frame size the adaptive resolution settles at.
 
+``--latency`` (with ``--scene DIR``) runs the viewer's real render loop (:class:`ClientRenderer` on a
+served :class:`Viewer`) for a stand-in browser tab that drags the camera along an orbit, sending a camera
+message every 20 ms (viser's client throttle), and measures, per drag, the time from the last camera
+message to the full-size frame handed to viser (stop detection + render + JPEG encoding), with the
+process CPU time spent in it and the load average. ``--query`` (with ``--scene DIR``) times a query
+with the SIMULATED models (evaluation tools reading ground truth) both ways: ``realm query`` as a
+command (a fresh process, end to end) and the viewer's round trip (the worker-thread agent, from
+the "ground" click to the answer in the panel and the full-size frame showing the selection), on a
+ground-truth identity field unless ``--field`` is given.
+
     python benchmarks/bench_view.py [--gaussians 1000000] [--width 1920] [--height 1080] [--frames 30]
         [--device auto] [--modes selection rgb depth] [--quick] [--json OUT.json]
+    python benchmarks/bench_view.py --scene DIR --width 320 --height 240 --device cpu --backend torch \
+        --latency [--drags 10] --query ["the sentence"] [--field DIR]
 """
 
 from __future__ import annotations
 
 import argparse
 import io
+import json
+import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -65,6 +82,184 @@ def _load_scene(path: Path, frames: int, dev: torch.device):
     return scene, cams, f"{path.name} ({len(scene):,} Gaussians, its own cameras)", selection
 
 
+class _Camera:
+    """Stands in for a viser client's camera: the view the browser reports, and its update callbacks."""
+
+    def __init__(self, width: int, height: int):
+        self.image_width, self.image_height = width, height
+        self.wxyz, self.position, self.fov = np.array([1.0, 0, 0, 0]), np.zeros(3), 1.0
+        self._callbacks: list = []
+
+    def on_update(self, fn) -> None:
+        self._callbacks.append(fn)
+
+    def send(self, wxyz: np.ndarray, position: np.ndarray, fov: float) -> None:
+        """One camera message from the browser."""
+        self.wxyz, self.position, self.fov = wxyz, position, fov
+        for fn in self._callbacks:
+            fn(self)
+
+
+class _Tab:
+    """Stands in for one browser tab (a viser ClientHandle): its camera, and a scene whose
+    ``set_background_image`` encodes the frame as viser does (the encoding is part of the server's work)."""
+
+    def __init__(self, width: int, height: int):
+        from viser._scene_api import _encode_image_binary
+
+        self.client_id = 1
+        self.camera = _Camera(width, height)
+        self.sent: list[tuple[float, int]] = []
+
+        def set_background_image(image, format="jpeg", jpeg_quality=None):
+            _encode_image_binary(image, format, jpeg_quality=jpeg_quality)
+            self.sent.append((time.monotonic(), int(max(image.shape[:2]))))
+
+        self.scene = SimpleNamespace(set_background_image=set_background_image)
+
+
+def _open_viewer(scene_dir: Path, out: Path, cfg, *, field: Path | None = None, device: str, backend: str):
+    from realm.view import Viewer, ViewerConfig
+
+    return Viewer(
+        scene_dir,
+        field=field,
+        mllm="sim" if field is not None else None,
+        cfg=ViewerConfig(port=0, out=out, render=cfg),
+        device=device,
+        backend=backend,
+    )
+
+
+def _wait_for(pred, timeout: float = 120.0, poll: float = 0.002) -> bool:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if pred():
+            return True
+        time.sleep(poll)
+    return False
+
+
+def measure_still_latency(a, cfg) -> dict:
+    """Drags on the viewer's real render loop: last camera message -> full-size frame sent."""
+    from realm.scene import load_scene
+    from realm.view._server import ClientRenderer
+
+    cams = load_scene(a.scene).cameras
+    with tempfile.TemporaryDirectory() as tmp:
+        v = _open_viewer(a.scene, Path(tmp) / "out", cfg, device=a.device, backend=a.backend)
+        tab = _Tab(a.width, a.height)
+        r = ClientRenderer(v, tab)
+        r.start()
+        full = max(a.width, a.height)
+        start = view_of_camera(cams, 0)
+        tab.camera.send(*start[:3])
+        _wait_for(lambda: any(s == full for _t, s in tab.sent))
+        rows = []
+        for d in range(a.drags + 1):  # the first drag warms up
+            i0 = (7 * d) % len(cams)
+            poses = [view_of_camera(cams, (i0 + k) % len(cams)) for k in range(2)]
+            n_msg = max(2, round(a.drag_s / 0.02))
+            for k in range(n_msg):  # slerp-free orbit: step between two training views
+                f = k / (n_msg - 1)
+                q = (1 - f) * poses[0][0] + f * poses[1][0]
+                tab.camera.send(q / np.linalg.norm(q), (1 - f) * poses[0][1] + f * poses[1][1], poses[0][2])
+                time.sleep(0.02)
+            last = r.last_camera_update
+            c0 = time.process_time()
+            ok = _wait_for(lambda last=last: any(t > last and s == full for t, s in tab.sent))
+            c1 = time.process_time()
+            if not ok:
+                raise RuntimeError("no full-size frame after a drag")
+            t_still = min(t for t, s in tab.sent if t > last and s == full)
+            moving = [s for t, s in tab.sent if s != full]
+            if d > 0:
+                rows.append(
+                    {
+                        "latency_s": t_still - last,
+                        "cpu_s": c1 - c0,
+                        "stop_delay_s": r.stop.delay,
+                        "moving_side": moving[-1] if moving else full,
+                        "load1": os.getloadavg()[0],
+                    }
+                )
+            time.sleep(0.3)
+        r.stopped.set()
+        r.wake.set()
+        v.close()
+    return {
+        "drags": len(rows),
+        "latency_s": [x["latency_s"] for x in rows],
+        "cpu_s": [x["cpu_s"] for x in rows],
+        "stop_delay_s": statistics.median(x["stop_delay_s"] for x in rows),
+        "moving_side": statistics.median(x["moving_side"] for x in rows),
+        "load1": [x["load1"] for x in rows],
+    }
+
+
+def measure_query(a, cfg) -> dict:
+    """``realm query`` (a fresh process) vs the viewer's query round trip, same scene, field, query."""
+    from realm.view._query import ground_truth_field
+    from realm.view._server import ClientRenderer
+
+    prompts = json.loads((a.scene / "prompts.json").read_text())
+    sentence = a.query if isinstance(a.query, str) else next(iter(prompts.values()))["explicit"][0]
+    with tempfile.TemporaryDirectory() as tmp:
+        field = a.field or ground_truth_field(a.scene, Path(tmp) / "field")
+        cmd = [sys.executable, "-m", "realm.cli", "query", str(a.scene), sentence, "--field", str(field)]
+        cmd += ["--mllm", "sim", "--out", str(Path(tmp) / "q"), "--device", a.device, "--backend", a.backend]
+        cli = []
+        for _ in range(a.query_repeats):
+            t0 = time.perf_counter()
+            done = subprocess.run(cmd, capture_output=True, text=True)
+            cli.append(time.perf_counter() - t0)
+            if done.returncode != 0:
+                raise RuntimeError(f"realm query failed: {done.stderr.strip().splitlines()[-1:]}")
+        agent_cli = json.loads((Path(tmp) / "q" / "result.json").read_text())["timings_s"]["total"]
+        v = _open_viewer(
+            a.scene, Path(tmp) / "out", cfg, field=Path(field), device=a.device, backend=a.backend
+        )
+        v.agent()  # opened at start-up by the viewer (warm_up), before anyone can type
+        tab = _Tab(a.width, a.height)
+        r = ClientRenderer(v, tab)
+        v.renderers[tab.client_id] = r
+        r.start()
+        cams = v.cameras
+        tab.camera.send(*view_of_camera(cams, 0)[:3])
+        full = max(a.width, a.height)
+        _wait_for(lambda: any(s == full for _t, s in tab.sent))
+        trips, agent_s = [], []
+        for _ in range(a.query_repeats):
+            v.state.clear()
+            v.redraw()
+            _wait_for(lambda: r._drawn is not None and r._drawn[2] == v.state.version)
+            t0 = time.monotonic()
+            v.gui.start_query(sentence)
+            _wait_for(lambda: not v.gui.query_busy.is_set(), timeout=600)
+            ver = v.state.version
+            _wait_for(
+                lambda ver=ver: (
+                    r._drawn is not None and r._drawn[2] >= ver and r._drawn[4] == full and not r._drawn[5]
+                )
+            )
+            t_shown = max(t for t, s in tab.sent if s == full)
+            trips.append(t_shown - t0)
+            agent_s.append(v.gui.answer.seconds)
+            if not v.gui.answer.found:
+                raise RuntimeError(f"the viewer's query found nothing: {v.gui.answer.message}")
+        r.stopped.set()
+        r.wake.set()
+        v.close()
+    return {
+        "query": sentence,
+        "cli_s": cli,
+        "cli_agent_s": agent_cli,
+        "viewer_round_trip_s": trips,
+        "viewer_agent_s": agent_s,
+        "load1": os.getloadavg()[0],
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--gaussians", type=int, default=1_000_000)
@@ -80,7 +275,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--quick", action="store_true", help="tiny CPU smoke run (20k Gaussians, 160x120)")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--latency", action="store_true", help="still-frame latency of the real render loop")
+    ap.add_argument("--drags", type=int, default=10, help="timed drags of --latency (after one warm-up)")
+    ap.add_argument("--drag-s", type=float, default=0.6, help="length of each drag (s)")
+    ap.add_argument(
+        "--query", nargs="?", const=True, default=None, help="time a query: realm query vs the viewer"
+    )
+    ap.add_argument(
+        "--field", type=Path, default=None, help="identity field of --query (default: ground truth)"
+    )
+    ap.add_argument("--query-repeats", type=int, default=2)
     a = ap.parse_args(argv)
+    if (a.latency or a.query) and a.scene is None:
+        ap.error("--latency and --query need --scene DIR")
     if a.quick:
         a.gaussians, a.width, a.height, a.frames, a.warmup = 20_000, 160, 120, 3, 1
     dev = resolve(a.device)
@@ -144,6 +351,26 @@ def main(argv: list[str] | None = None) -> int:
             f"| {r['mode']} | {r['render_ms']:.1f} | {r['loop_ms']:.1f} | {r['cpu_ms']:.1f} | {r['fps_render']:.1f} | "
             f"{r['fps_loop']:.1f} | {r['still_latency_s']:.3f} | {r['moving_side']} |"
         )
+    extra = {}
+    if a.latency:
+        lat = extra["still"] = measure_still_latency(a, cfg)
+        print(
+            f"\nstill frame after a camera stop, viewer render loop ({lat['drags']} drags, a camera message "
+            f"every 20 ms; stop delay {1e3 * lat['stop_delay_s']:.0f} ms; moving frames {lat['moving_side']} px)\n"
+        )
+        print("| | median | min | max |\n|---|---|---|---|")
+        for key, name in (("latency_s", "last camera message -> full frame sent (s)"), ("cpu_s", "process CPU (s)"), ("load1", "load average (1 min)")):  # fmt: skip
+            xs = lat[key]
+            print(f"| {name} | {statistics.median(xs):.3f} | {min(xs):.3f} | {max(xs):.3f} |")
+    if a.query:
+        q = extra["query"] = measure_query(a, cfg)
+        print(f"\nquery {q['query']!r} with the SIMULATED models (load average {q['load1']:.1f})\n")
+        print("| | run 1 | later runs (median) |\n|---|---|---|")
+        for key, name in (("cli_s", "`realm query` (fresh process, end to end) (s)"), ("viewer_round_trip_s", "viewer: click -> answer and frame shown (s)"), ("viewer_agent_s", "viewer: the agent's query (s)")):  # fmt: skip
+            xs = q[key]
+            later = f"{statistics.median(xs[1:]):.2f}" if len(xs) > 1 else "-"
+            print(f"| {name} | {xs[0]:.2f} | {later} |")
+        print(f"\n`realm query`'s own query time (result.json timings total): {q['cli_agent_s']:.2f} s")
     if a.json is not None:
         write_json(
             a.json,
@@ -153,6 +380,7 @@ def main(argv: list[str] | None = None) -> int:
                 "width": a.width,
                 "height": a.height,
                 "rows": rows,
+                **extra,
             },
         )
     return 0

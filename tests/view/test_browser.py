@@ -37,16 +37,6 @@ if shutil.which(CHROMIUM) is None and not Path(CHROMIUM).is_file():
     pytest.skip(f"no Chromium at {CHROMIUM} (apt-get install chromium)", allow_module_level=True)
 
 
-def _ground_truth_field(scene_dir: Path, out: Path) -> Path:
-    from realm.field import IdentityField
-
-    gt = torch.from_numpy(np.load(scene_dir / "gaussian_ids.npy").astype(np.int64))
-    k = int(gt.max())
-    feats = torch.nn.functional.one_hot(gt - 1, k).float()
-    IdentityField(feats, 8.0 * torch.eye(k), torch.zeros(k), provenance={"source": "ground truth"}).save(out)
-    return out
-
-
 @pytest.fixture(scope="module")
 def artifacts(tmp_path_factory) -> Path:
     root = os.environ.get("REALM_TEST_ARTIFACTS")
@@ -58,12 +48,13 @@ def artifacts(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     from realm.sim import SynthConfig, generate_scene, write_scene
+    from realm.view._query import ground_truth_field
 
     root = tmp_path_factory.mktemp("view")
     scene = root / "scene"
     cfg = SynthConfig.preset("small", seed=1, num_objects=4, num_train_views=8, num_test_views=1)
     write_scene(generate_scene(cfg), scene, device="cpu", render_backend="torch", progress=False)
-    field = _ground_truth_field(scene, root / "field")
+    field = ground_truth_field(scene, root / "field")
     return root, scene, field
 
 

@@ -14,7 +14,14 @@ from realm.errors import ConfigError
 from realm.scene import Cameras, GaussianScene, read_ply
 from realm.scene._cameras import look_at
 from realm.view import ViewerState, camera_from_view, render_frame
-from realm.view._render import AdaptiveResolution, RenderConfig, frame_size, view_of_camera
+from realm.view._render import (
+    AdaptiveResolution,
+    RenderConfig,
+    StopDetector,
+    frame_size,
+    preview_index,
+    view_of_camera,
+)
 
 
 def _scene(n_per: int = 60, seed: int = 0) -> GaussianScene:
@@ -144,6 +151,39 @@ def test_adaptive_resolution_meets_the_budget():
     w, h = frame_size(4 / 3, a.moving_side(640))
     assert 0.08 < w * h * 1e-6 < 0.12
     assert frame_size(0.5, 100) == (50, 100)
+
+
+def test_stop_delay_follows_the_camera_message_rate():
+    cfg = RenderConfig(still_after_s=0.03, stop_gap_factor=2.0, stop_max_s=0.2)
+    d = StopDetector(cfg)
+    assert d.delay == 0.03  # no motion seen yet: the shortest delay
+    for k in range(40):  # a drag: one message every 20 ms
+        d.update(1.0 + 0.02 * k)
+    assert d.delay == pytest.approx(0.04)
+    d.update(5.0)  # a pause is not an interval between messages of one motion
+    assert d.delay == pytest.approx(0.04)
+    for k in range(40):  # a slow browser: one message every 60 ms
+        d.update(6.0 + 0.06 * k)
+    assert d.delay == pytest.approx(0.12)
+    for k in range(40):  # intervals longer than stop_max_s are pauses: the delay stays capped
+        d.update(10.0 + 0.15 * k)
+    assert d.delay == pytest.approx(0.2)
+
+
+def test_moving_frames_draw_the_gaussians_that_cover_the_most_screen():
+    s = _scene()
+    s.log_scales[:10] = float(np.log(0.5))  # ten big Gaussians
+    s.opacity_logits[10:20] = -6.0  # ten nearly transparent ones
+    idx = preview_index(s, 100)
+    assert idx.shape == (100,) and bool((idx[1:] > idx[:-1]).all())  # scene order
+    assert set(range(10)) <= set(idx.tolist()) and not set(range(10, 20)) & set(idx.tolist())
+    assert preview_index(s, 0) is None and preview_index(s, len(s)) is None
+    cam = _camera()
+    cfg = RenderConfig(moving_gaussians=100)
+    sub = s.subset(idx)
+    full = render_frame(s, cam, mode="rgb", cfg=cfg).image
+    thin = render_frame(sub, cam, mode="rgb", cfg=cfg).image
+    assert np.abs(full.astype(int) - thin.astype(int)).mean() < 40  # a rough likeness, not the frame
 
 
 def test_cli_refuses_to_write_into_the_scene_folder(tmp_path, capsys):
@@ -299,3 +339,54 @@ def test_multi_target_answer_selects_every_target_and_edits_apply_to_all(viewer,
     assert v.gui.answer_md.content.startswith("**Not found.** no view shows a whale")
     assert not v.gui.answer.found and v.gui.answer.targets == ()
     assert torch.equal(v.state.selection, before)
+
+
+class _Tab:
+    """Stands in for a browser tab: a camera whose messages the test sends, and the frames sent."""
+
+    def __init__(self, w: int, h: int):
+        self.client_id, self.sent = 7, []
+        self.callbacks = []
+        self.camera = type("Cam", (), {})()
+        self.camera.image_width, self.camera.image_height = w, h
+        self.camera.on_update = self.callbacks.append
+        self.scene = type("Scene", (), {})()
+        self.scene.set_background_image = lambda image, **kw: self.sent.append(image.shape)
+
+    def move(self, wxyz, position, fov) -> None:
+        self.camera.wxyz, self.camera.position, self.camera.fov = wxyz, position, fov
+        for fn in self.callbacks:
+            fn(self.camera)
+
+
+def test_render_loop_draws_thin_moving_frames_and_the_full_frame_right_after_a_stop(viewer):
+    from realm.view._server import ClientRenderer
+
+    cfg = RenderConfig(max_side=64, min_side=16, moving_gaussians=90)
+    viewer.cfg = type(viewer.cfg)(**{**viewer.cfg.__dict__, "render": cfg})
+    drawn = []
+    draw = viewer.draw
+    viewer.draw = lambda cam, mode, moving=False: drawn.append(moving) or draw(cam, mode, moving=moving)
+    tab = _Tab(64, 48)
+    r = ClientRenderer(viewer, tab)
+    r.start()
+    try:
+        wxyz, pos, fov, _ = view_of_camera(_camera(), 0)
+        for k in range(15):  # a drag: a camera message every 20 ms
+            tab.move(wxyz, pos + np.array([0.01 * k, 0.0, 0.0]), fov)
+            time.sleep(0.02)
+        last = r.last_camera_update
+        t0 = time.monotonic()
+        while not any(t > last and not m for t, _s, m, _v in r.log) and time.monotonic() - t0 < 10:
+            time.sleep(0.005)
+        after = [(t, m) for t, _s, m, _v in r.log if t > last]
+        assert after and not after[-1][1], r.log[-5:]  # the full-size frame came
+        assert sum(m for _t, m in after) <= 1  # at most the moving frame in flight at the last message
+        assert any(drawn[:-1]) and not drawn[-1]  # moving frames during the drag, then the full one
+        assert r.stop.delay == pytest.approx(0.04, abs=0.02)  # follows the 20 ms messages
+        assert tab.sent[-1][:2] == (48, 64)
+        assert viewer._moving_cache[2].num_gaussians == 90  # moving frames drew the thinned scene
+    finally:
+        r.stopped.set()
+        r.wake.set()
+        r.join(5)

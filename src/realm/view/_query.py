@@ -131,3 +131,20 @@ def _set_answer(agent: Agent, query: str, r: Any, seconds: float) -> Answer:
         targets=targets,
         mode="many",
     )
+
+
+def ground_truth_field(scene_dir: str | Path, out: str | Path) -> Path:
+    """Write to ``out`` the identity field a synthetic scene's ground truth gives (one-hot features of
+    ``gaussian_ids.npy``), so the viewer can be tried and timed with the SIMULATED models (evaluation
+    tools) without training a field; returns ``out``."""
+    import torch
+
+    from realm.field import IdentityField
+    from realm.sim._gt import one_hot
+
+    gt = torch.from_numpy(np.load(Path(scene_dir) / "gaussian_ids.npy").astype(np.int64))
+    k = int(gt.max())
+    IdentityField(
+        one_hot(gt, k), 8.0 * torch.eye(k), torch.zeros(k), provenance={"source": "ground truth"}
+    ).save(out)
+    return Path(out)

@@ -5,7 +5,8 @@ convention (+z forward, +y down, +x right, the same as :class:`realm.Cameras`), 
 view and the canvas aspect. :func:`camera_from_view` turns that into one pinhole camera of a chosen
 size; :func:`render_frame` draws it with :func:`realm.render.render` in one of the render modes;
 :class:`AdaptiveResolution` picks the size of the frames drawn while the camera moves so that each
-takes about a frame budget (full size once the camera stops).
+takes about a frame budget (full size once the camera stops); :class:`StopDetector` says when it has
+stopped.
 """
 
 from __future__ import annotations
@@ -39,10 +40,22 @@ class RenderConfig:
     """Longest side (pixels) of a still frame; the browser canvas's own size when that is smaller."""
     min_side: int = 64
     """Smallest longest side of a frame drawn while the camera moves."""
+    moving_gaussians: int = 16384
+    """Frames drawn while the camera moves show at most this many Gaussians, the most opaque and
+    largest (0: all). With the PyTorch backend a frame's cost hardly falls with its size, because every
+    Gaussian still fills a whole tile (a 64x48 frame of 52k Gaussians costs as much as a 320x240 one),
+    so moving frames thin the scene instead; the full-size frame after a stop shows every Gaussian."""
     frame_budget_s: float = 0.1
     """Target time for one frame while the camera moves; the moving resolution adapts to meet it."""
     still_after_s: float = 0.03
-    """A camera with no update for this long counts as stopped and gets a full-size frame."""
+    """Shortest stop delay: a camera with no update for this long (or for ``stop_gap_factor`` times
+    the browser's recent interval between camera messages, if longer) counts as stopped and gets a
+    full-size frame."""
+    stop_gap_factor: float = 2.0
+    """The stop delay in units of the recent interval between camera messages (viser's client sends
+    at most one every 20 ms while the camera moves)."""
+    stop_max_s: float = 0.2
+    """Longest stop delay; gaps between camera messages longer than this are pauses, not motion."""
     jpeg_quality: int = 90
     """JPEG quality of the frames sent to the browser."""
     selection_rgb: tuple[float, float, float] = (1.0, 0.15, 0.55)
@@ -59,10 +72,19 @@ class RenderConfig:
     """Tile side of the PyTorch rasteriser (results do not depend on it); 8 draws viewer-sized frames
     about 1.5x faster on a CPU than its default of 16. Ignored by gsplat."""
 
+    cpu_segment: int = 16
+    """Gaussians per tile in one vectorised step of the PyTorch rasteriser (speed only)."""
+    cpu_threads: int | None = 1
+    """torch intra-op threads while the server draws a frame on the CPU (None: leave torch's setting).
+    One: on a 2-core machine shared with other work, two threads made the projection 5-60x slower
+    (every operation waits for a descheduled thread), and the query worker needs a core too."""
+
     def raster(self):
         from realm.render import RasterConfig
 
-        return RasterConfig(tile_size=self.cpu_tile_size)
+        return RasterConfig(
+            tile_size=self.cpu_tile_size, segment=self.cpu_segment, cpu_threads=self.cpu_threads
+        )
 
 
 # ---------------------------------------------------------------------------------------------- cameras
@@ -142,6 +164,13 @@ def segment_map(
     """(H, W) int64 segment id under each pixel (0 = none): the identity field's classified rendered
     features when a field is given, else the winning id of per-Gaussian ``segments``; None without
     either."""
+    from realm.render._rasterize import cpu_threads
+
+    with cpu_threads(cfg.raster(), scene.device):
+        return _segment_map(scene, camera, segments, field_features, field, cfg)
+
+
+def _segment_map(scene, camera, segments, field_features, field, cfg) -> np.ndarray | None:
     from realm.render import render, render_id_map
 
     if field is not None and field_features is not None:
@@ -190,9 +219,18 @@ def render_frame(
     """
     import time
 
-    from realm.render import colorize_depth, colorize_ids, render
+    from realm.render._rasterize import cpu_threads
 
     t0 = time.perf_counter()
+    with cpu_threads(cfg.raster(), scene.device):
+        return _render_frame(scene, camera, mode, selection, segments, field_features, field, cfg, t0)
+
+
+def _render_frame(scene, camera, mode, selection, segments, field_features, field, cfg, t0) -> Frame:
+    import time
+
+    from realm.render import colorize_depth, colorize_ids, render
+
     dev = scene.device
     if len(scene) == 0:
         w, h = int(camera.width[0]), int(camera.height[0])
@@ -232,6 +270,44 @@ def render_frame(
         rgb = rgb * (1 - on) + col * on
     img = (rgb * 255 + 0.5).to(torch.uint8).cpu().numpy()  # quantised on the device: 1/4 of the copy
     return Frame(img, None, camera, time.perf_counter() - t0)
+
+
+def preview_index(scene: GaussianScene, k: int) -> Tensor | None:
+    """(k,) int64 indices, in scene order, of the ``k`` Gaussians that cover the most screen (opacity
+    times squared geometric-mean scale), for frames drawn while the camera moves; None when the scene
+    has at most ``k`` Gaussians or ``k <= 0`` (draw them all)."""
+    n = len(scene)
+    if k <= 0 or n <= k:
+        return None
+    with torch.no_grad():
+        cover = scene.opacities * torch.exp(scene.log_scales.mean(-1) * 2.0)
+        return torch.sort(torch.topk(cover, k).indices).values
+
+
+class StopDetector:
+    """When a camera counts as stopped: no update for :attr:`delay` seconds, which follows the
+    browser's message rate (``cfg.stop_gap_factor`` times a running mean of the recent intervals
+    between camera messages, within [``cfg.still_after_s``, ``cfg.stop_max_s``])."""
+
+    def __init__(self, cfg: RenderConfig = RenderConfig()):
+        self.cfg = cfg
+        self.gap: float | None = None
+        """Running mean of the intervals between camera messages during motion (None: none yet)."""
+        self.last: float | None = None
+
+    def update(self, t: float) -> None:
+        """Record a camera message at time ``t`` (seconds, monotonic)."""
+        if self.last is not None and 0.0 <= t - self.last < self.cfg.stop_max_s:
+            gap = t - self.last
+            self.gap = gap if self.gap is None else 0.7 * self.gap + 0.3 * gap
+        self.last = t
+
+    @property
+    def delay(self) -> float:
+        lo = self.cfg.still_after_s
+        if self.gap is None:
+            return lo
+        return min(max(lo, self.cfg.stop_gap_factor * self.gap), max(lo, self.cfg.stop_max_s))
 
 
 class AdaptiveResolution:

@@ -19,8 +19,10 @@ from realm.view._render import (
     Frame,
     RenderConfig,
     RenderMode,
+    StopDetector,
     camera_from_view,
     frame_size,
+    preview_index,
     render_frame,
     segment_map,
 )
@@ -53,13 +55,19 @@ class ViewerConfig:
 
 class ClientRenderer(threading.Thread):
     """Render loop of one browser tab: redraws when its camera or the viewer's state changes, at an
-    adaptive resolution while the camera moves and at full size once it has stopped."""
+    adaptive resolution while the camera moves and at full size once it has stopped.
+
+    After a camera message the loop waits for the stop delay (:class:`StopDetector`): another message
+    within it means the camera moves (a moving frame of the newest view at once), none means it has
+    stopped (the full-size frame). So the last message of a drag is followed by the full-size frame
+    alone, not by a moving frame first."""
 
     def __init__(self, viewer: Viewer, client: Any):
         super().__init__(daemon=True, name=f"realm-view-render-{client.client_id}")
         self.viewer, self.client = viewer, client
         self.cfg = viewer.cfg.render
         self.adaptive = AdaptiveResolution(self.cfg)
+        self.stop = StopDetector(self.cfg)
         self.mode: RenderMode = "selection"
         self.wake = threading.Event()
         self.stopped = threading.Event()
@@ -72,7 +80,9 @@ class ClientRenderer(threading.Thread):
 
     def poke(self, *, camera: bool = False) -> None:
         if camera:
-            self.last_camera_update = time.monotonic()
+            t = time.monotonic()
+            self.stop.update(t)
+            self.last_camera_update = t
         self.wake.set()
 
     def _view(self) -> tuple | None:
@@ -83,22 +93,38 @@ class ClientRenderer(threading.Thread):
         except AssertionError:  # no camera message from the browser yet
             return None
 
+    def _camera_stopped(self) -> bool:
+        """Wait until the camera has had no message for the stop delay: True, or False as soon as
+        another message comes (the camera is moving)."""
+        u = self.last_camera_update
+        while not self.stopped.is_set():
+            left = u + self.stop.delay - time.monotonic()
+            if left <= 0:
+                return True
+            self.wake.wait(left)
+            self.wake.clear()
+            if self.last_camera_update != u:
+                return False
+        return True
+
     def run(self) -> None:
         while not self.stopped.is_set():
-            self.wake.wait(timeout=self.cfg.still_after_s)
+            self.wake.wait(timeout=self.cfg.stop_max_s)
             self.wake.clear()
+            moving = False
+            if time.monotonic() - self.last_camera_update < self.stop.delay:
+                moving = not self._camera_stopped()
             view = self._view()
             if view is None or view[3] <= 0 or view[4] <= 0:
                 continue
-            moving = time.monotonic() - self.last_camera_update < self.cfg.still_after_s
             full = min(self.cfg.max_side, max(view[3], view[4]))
             side = self.adaptive.moving_side(full) if moving else full
-            key = (view[:3], view[3] / view[4], self.viewer.state.version, self.mode, side)
+            key = (view[:3], view[3] / view[4], self.viewer.state.version, self.mode, side, moving)
             if key == self._drawn:
                 continue
             try:
                 w, h = frame_size(view[3] / view[4], side)
-                frame = self.viewer.draw(camera_from_view(*view[:3], w, h), self.mode)
+                frame = self.viewer.draw(camera_from_view(*view[:3], w, h), self.mode, moving=moving)
                 self.client.scene.set_background_image(
                     frame.image, format="jpeg", jpeg_quality=self.cfg.jpeg_quality
                 )
@@ -187,6 +213,7 @@ class Viewer:
                 self.agent_specs["cfg"] = query_cfg
         self._agent: Any = None
         self._agent_lock = threading.Lock()
+        self._moving_cache: tuple | None = None
         self.renderers: dict[int, ClientRenderer] = {}
         self.server = viser.ViserServer(host=cfg.host, port=cfg.port, label="realm view", verbose=False)
         from realm.view._gui import build_gui
@@ -239,8 +266,29 @@ class Viewer:
             )
         return scene, sel, segs, feats
 
-    def draw(self, camera, mode: RenderMode) -> Frame:
+    def _moving(self, scene, sel, segs, feats):
+        """The display thinned to the ``render.moving_gaussians`` that cover the most screen (cached
+        per displayed scene: the original or the edit preview), for frames drawn while the camera moves."""
+        cached = self._moving_cache
+        if cached is None or cached[0] is not scene:
+            idx = preview_index(scene, self.cfg.render.moving_gaussians)
+            sub = scene if idx is None else scene.subset(idx.to(scene.device))
+            cached = self._moving_cache = (scene, idx, sub)
+        _, idx, sub = cached
+        if idx is None:
+            return scene, sel, segs, feats
+
+        def pick(t):
+            return None if t is None else t[idx.to(t.device)]
+
+        return sub, pick(sel), pick(segs), pick(feats)
+
+    def draw(self, camera, mode: RenderMode, *, moving: bool = False) -> Frame:
+        """One frame of the current display from ``camera``; ``moving``: a frame drawn while the camera
+        moves (at most ``render.moving_gaussians`` Gaussians)."""
         scene, sel, segs, feats = self._display()
+        if moving:
+            scene, sel, segs, feats = self._moving(scene, sel, segs, feats)
         return render_frame(
             scene, camera, mode=mode, selection=sel, segments=segs, field_features=feats, field=self.field,
             cfg=self.cfg.render,
