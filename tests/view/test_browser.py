@@ -108,6 +108,13 @@ def _wait_still(r, *, after: float, version: int | None = None, timeout: float =
     raise AssertionError(f"no still frame within {timeout} s (log {r.log[-3:]})")
 
 
+def _wait_for(pred, timeout: float = 30.0) -> bool:
+    t0 = time.monotonic()
+    while not pred() and time.monotonic() - t0 < timeout:
+        time.sleep(0.05)
+    return bool(pred())
+
+
 def _shot(page, path: Path) -> np.ndarray:
     from PIL import Image
 
@@ -152,9 +159,12 @@ def test_query_click_and_remove_preview_in_the_browser(session, artifacts):
     # still-frame latency after a camera stop (orbit drag with the mouse)
     page.mouse.move(200, 300)
     page.mouse.down()
-    for k in range(6):
-        page.mouse.move(200 + 6 * k, 300)
-        time.sleep(0.05)
+    n_log = len(r.log)
+    for k in range(80):  # a mouse at ~60 Hz, until the loop has drawn moving frames (a slow machine)
+        page.mouse.move(200 + 2 * k, 300)
+        time.sleep(0.016)
+        if k >= 10 and any(m for _t, _s, m, _v in r.log[n_log:]):
+            break
     page.mouse.up()
     time.sleep(2.0)  # then: the first full-size frame after the last camera update
     u = r.last_camera_update
@@ -191,6 +201,33 @@ def test_query_click_and_remove_preview_in_the_browser(session, artifacts):
     core = binary_erosion(obj, iterations=3)
     assert changed[core].mean() > 0.6, "the answer's object is not overlaid"
 
+    # "targets: many": a query naming two objects selects both and the panel lists each one
+    sets = json.loads((scene_dir / "queries.json").read_text())["queries"]
+    sets = [q for q in sets if len(q["targets"]) == 2 and all(visible.get(n, 0) > 150 for n in q["targets"])]
+    assert sets, "the scene has no two-object query"
+    multi = max(sets, key=lambda q: min(visible[n] for n in q["targets"]))
+    page.locator("xpath=//*[text()='targets']/following::input[1]").click()
+    page.get_by_role("option", name="many").click()
+    page.locator("xpath=//*[text()='query']/following::input[1]").fill(multi["text"])
+    page.get_by_role("button", name="ground").click()
+    page.get_by_text("Gaussians in all").wait_for(timeout=120_000)
+    many_ans = v.gui.answer
+    assert many_ans.mode == "many"
+    assert {t.id for t in many_ans.targets} == {inst[n] for n in multi["targets"]}
+    gtg = torch.from_numpy(np.load(scene_dir / "gaussian_ids.npy").astype(np.int64))
+    union = torch.zeros_like(gtg, dtype=torch.bool)
+    for n in multi["targets"]:
+        union |= gtg == inst[n]
+    assert (v.state.selection & union).sum() > 0.9 * union.sum() and not (v.state.selection & ~union).any()
+    t = _wait_still(r, after=t, version=v.state.version)
+    many = _shot(page, artifacts / "02b_answered_many.png")
+    for n in multi["targets"]:  # both objects overlaid
+        core = binary_erosion(gt == inst[n], iterations=3)
+        core[:, left:] = False
+        assert (np.abs(many - before).sum(-1) > 60)[core].mean() > 0.6, f"{n} is not overlaid"
+    page.get_by_role("button", name="clear selection").click()
+    assert _wait_for(lambda: not v.state.selection.any()), "clear selection did not clear it"
+
     # click another object: it alone is selected
     others = [n for n in prompts if n != target and visible[n] > 150]
     assert others, visible
@@ -204,7 +241,6 @@ def test_query_click_and_remove_preview_in_the_browser(session, artifacts):
     while v.state.selected_segments() != [inst[other]] and time.monotonic() - t0 < 30:
         time.sleep(0.05)
     assert v.state.selected_segments() == [inst[other]]
-    gtg = torch.from_numpy(np.load(scene_dir / "gaussian_ids.npy").astype(np.int64))
     assert torch.equal(v.state.selection, gtg == inst[other])
     t = _wait_still(r, after=t, version=v.state.version)
     selected = _shot(page, artifacts / "03_selected.png")
