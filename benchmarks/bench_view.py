@@ -109,11 +109,9 @@ class _Tab:
 
         self.client_id = 1
         self.camera = _Camera(width, height)
-        self.sent: list[tuple[float, int]] = []
 
         def set_background_image(image, format="jpeg", jpeg_quality=None):
             _encode_image_binary(image, format, jpeg_quality=jpeg_quality)
-            self.sent.append((time.monotonic(), int(max(image.shape[:2]))))
 
         self.scene = SimpleNamespace(set_background_image=set_background_image)
 
@@ -154,7 +152,7 @@ def measure_still_latency(a, cfg) -> dict:
         full = max(a.width, a.height)
         start = view_of_camera(cams, 0)
         tab.camera.send(*start[:3])
-        _wait_for(lambda: any(s == full for _t, s in tab.sent))
+        _wait_for(lambda: any(not m for _t, _s, m, _v in r.log))
         rows = []
         for d in range(a.drags + 1):  # the first drag warms up
             i0 = (7 * d) % len(cams)
@@ -167,12 +165,12 @@ def measure_still_latency(a, cfg) -> dict:
                 time.sleep(0.02)
             last = r.last_camera_update
             c0 = time.process_time()
-            ok = _wait_for(lambda last=last: any(t > last and s == full for t, s in tab.sent))
+            ok = _wait_for(lambda last=last: any(t > last and not m for t, _s, m, _v in r.log))
             c1 = time.process_time()
             if not ok:
                 raise RuntimeError("no full-size frame after a drag")
-            t_still = min(t for t, s in tab.sent if t > last and s == full)
-            moving = [s for t, s in tab.sent if s != full]
+            t_still = min(t for t, _s, m, _v in r.log if t > last and not m)
+            moving = [s for _t, s, m, _v in r.log if m]
             if d > 0:
                 rows.append(
                     {
@@ -227,7 +225,7 @@ def measure_query(a, cfg) -> dict:
         cams = v.cameras
         tab.camera.send(*view_of_camera(cams, 0)[:3])
         full = max(a.width, a.height)
-        _wait_for(lambda: any(s == full for _t, s in tab.sent))
+        _wait_for(lambda: any(not m for _t, _s, m, _v in r.log))
         trips, agent_s = [], []
         for _ in range(a.query_repeats):
             v.state.clear()
@@ -242,7 +240,7 @@ def measure_query(a, cfg) -> dict:
                     r._drawn is not None and r._drawn[2] >= ver and r._drawn[4] == full and not r._drawn[5]
                 )
             )
-            t_shown = max(t for t, s in tab.sent if s == full)
+            t_shown = max(t for t, _s, m, _v in r.log if not m)
             trips.append(t_shown - t0)
             agent_s.append(v.gui.answer.seconds)
             if not v.gui.answer.found:
