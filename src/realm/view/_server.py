@@ -214,6 +214,10 @@ class Viewer:
         self._agent: Any = None
         self._agent_lock = threading.Lock()
         self._moving_cache: tuple | None = None
+        from realm.render._api import resolve_backend
+
+        self._thin_moving = resolve_backend(cfg.render.backend, self.device) == "torch"
+        """Moving frames draw fewer Gaussians with the PyTorch backend only (gsplat draws them all fast)."""
         self.renderers: dict[int, ClientRenderer] = {}
         self.server = viser.ViserServer(host=cfg.host, port=cfg.port, label="realm view", verbose=False)
         from realm.view._gui import build_gui
@@ -285,9 +289,9 @@ class Viewer:
 
     def draw(self, camera, mode: RenderMode, *, moving: bool = False) -> Frame:
         """One frame of the current display from ``camera``; ``moving``: a frame drawn while the camera
-        moves (at most ``render.moving_gaussians`` Gaussians)."""
+        moves (at most ``render.moving_gaussians`` Gaussians with the PyTorch backend)."""
         scene, sel, segs, feats = self._display()
-        if moving:
+        if moving and self._thin_moving:
             scene, sel, segs, feats = self._moving(scene, sel, segs, feats)
         return render_frame(
             scene, camera, mode=mode, selection=sel, segments=segs, field_features=feats, field=self.field,
