@@ -7,6 +7,36 @@ import torch
 # which makes many medium-sized CPU ops 5-100x slower on a busy machine.
 torch.set_num_threads(1)
 
+SLOWEST_FILES = (
+    "tests/agent/test_query.py",
+    "tests/bench/test_accuracy_quick.py",
+    "tests/field/test_synth_quality.py",
+    "tests/cli/test_readme_python.py",
+    "tests/exec/test_dataset.py",
+    "tests/field/test_identity_field.py",
+    "tests/field/test_association_density.py",
+    "tests/agent/test_sets.py",
+)
+"""The suite's slowest files, slowest first (each tens of seconds to minutes on 2 idle cores). Under
+``-n 2 --dist loadfile`` they are handed out first: xdist's own order (most tests first) left them, with
+few tests each, to the end, where one worker ran them while the other sat idle."""
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    """Hand out the files in collection order (see :func:`pytest_collection_modifyitems`); xdist's
+    default scheduler is kept (None)."""
+    config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """In an xdist worker, collect :data:`SLOWEST_FILES` first (in that order), the rest as usual; the
+    order within a file is unchanged. Every worker sorts the same way, so their collections agree."""
+    if not hasattr(config, "workerinput"):
+        return
+    rank = {f: i for i, f in enumerate(SLOWEST_FILES)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))
+
 
 class FakeOpenAIServer:
     """A local OpenAI-compatible server on 127.0.0.1 (free port): GET .../models lists ``model``; POST
