@@ -13,6 +13,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "field"))
 from _scenes import COLORS, orbit, spheres_scene  # noqa: E402
 
 from realm.agent import GroundTruthOracle, QueryConfig, QueryEngine, lmseg  # noqa: E402
+from realm.bench._accuracy import CachedOracle  # noqa: E402
 from realm.field import TrainConfig, associate, train_field  # noqa: E402
 from realm.render._weights import blend_weights  # noqa: E402
 from realm.sim import make_simulated_grounder, make_simulated_segmenter, simulate_instance_masks  # noqa: E402
@@ -24,7 +25,8 @@ NAMES = ["red", "green", "blue", "yellow", "magenta", "cyan", "orange", "violet"
 def world():
     scene, gid = spheres_scene()
     train, test = orbit(32, 4.0, 0.0), orbit(5, 3.5, 0.3, prefix="t")
-    oracle = GroundTruthOracle(scene, torch.as_tensor(gid), backend="torch")
+    # the simulated models' ground truth of a view is rendered once for every engine and query here
+    oracle = CachedOracle(GroundTruthOracle(scene, torch.as_tensor(gid), backend="torch"))
     gt_train = oracle.id_maps(train)
     masks = [
         simulate_instance_masks(g, seed=0, view_key=n) for g, n in zip(gt_train, train.names, strict=True)
@@ -81,11 +83,11 @@ def test_lmseg_at_p0_names_the_right_instance_in_every_view_that_sees_it(world):
     grounder = make_simulated_grounder("sim:p=0,malformed_rate=0", instances=instances, prompts=prompts)
     seg = make_simulated_segmenter("sim:leak_rate=0")
     labels = field.gaussian_labels().numpy()
+    rv = eng.render_views(train[list(range(0, 32, 4))], list(range(0, 32, 4)))
+    sims = eng.view_contexts(rv)
     for target in (3, 8):  # green ball, and one of the two touching balls
         want = np.bincount(labels[gid == target]).argmax()  # the field's id of that ball
         query = prompts[instances[target - 1]["name"]]["explicit"][0]
-        rv = eng.render_views(train[list(range(0, 32, 4))], list(range(0, 32, 4)))
-        sims = eng.view_contexts(rv)
         checked, agree, exact = 0, 0, 0
         for i in range(len(rv.images)):
             if (sims[i].gt_ids == target).sum() < 60:
