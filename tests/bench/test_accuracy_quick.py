@@ -1,4 +1,4 @@
-"""The accuracy benchmark end to end: the quick suite with half its field training, through the Python API.
+"""The accuracy benchmark end to end: the quick suite, halved in size, through the Python API.
 
 Every 2D model here is SIMULATED (realm.sim, docs/SIMULATED_MODELS.md): evaluation tools reading ground
 truth. At p = 0 the simulated grounder always names the queried object when it is visible, so the full
@@ -26,8 +26,9 @@ from realm.bench._accuracy import (
 )
 from realm.sim._scene_gen import SMALL_CATEGORIES
 
-TINY = dataclasses.replace(AccuracyConfig.quick(), train_steps=150)
-"""The quick suite (one 8-object scene, p in {0, 0.3}, three ablations) with half its field training."""
+TINY = dataclasses.replace(AccuracyConfig.quick(), train_steps=150, train_views=24, test_views=3)
+"""The quick suite (one 8-object scene, p in {0, 0.3}, three ablations) with half its field training and
+half its training and test views (the small preset's 48 and 6)."""
 
 
 @pytest.fixture(scope="module")
