@@ -10,12 +10,14 @@ torch.set_num_threads(1)
 SLOWEST_FILES = (
     "tests/agent/test_query.py",
     "tests/bench/test_accuracy_quick.py",
-    "tests/field/test_synth_quality.py",
+    "tests/field/test_identity_field.py",
     "tests/cli/test_readme_python.py",
     "tests/exec/test_dataset.py",
-    "tests/field/test_identity_field.py",
-    "tests/field/test_association_density.py",
     "tests/agent/test_sets.py",
+    "tests/field/test_synth_quality.py",
+    "tests/field/test_association_density.py",
+    "tests/hostile/test_outputs.py",
+    "tests/sim/test_trained_track.py",
 )
 """The suite's slowest files, slowest first (each tens of seconds to minutes on 2 idle cores). Under
 ``-n 2 --dist loadfile`` they are handed out first: xdist's own order (most tests first) left them, with
