@@ -94,6 +94,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         action="store_true",
         help="verification as a round of its own (QueryConfig.fold_verification)",
     )
+    ap.add_argument(
+        "--prepare",
+        choices=["on", "off", "both"],
+        default="on",
+        help="render the next stage's views while a round is in flight (QueryConfig.prepare_next); "
+        "'both': each query without, then with it (a paired comparison under the same load)",
+    )
     ap.add_argument("--quick", action="store_true", help="small scene, 24 views, 0.2 s per call, 3 queries")
     ap.add_argument("--json", type=Path, default=None, help="also write the report as JSON here")
     args = ap.parse_args(argv)
@@ -197,10 +204,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         _ = engine.labels
         warm_s = time.perf_counter() - t0
         rows = []
-        for text, target in _queries(big, args.queries):
+        modes = {"on": [True], "off": [False], "both": [False, True]}[args.prepare]
+        runs = [(t, m) for i, t in enumerate(_queries(big, args.queries)) for m in modes[:: 1 - 2 * (i % 2)]]
+        for (text, target), prepare in runs:  # 'both': off first, then on first, alternately
             _sync(dev)
             t0 = time.perf_counter()
-            res = engine.run(text, grounder, segmenter)
+            res = engine.run(text, grounder, segmenter, cfg=dataclasses.replace(cfg, prepare_next=prepare))
             _sync(dev)
             wall = time.perf_counter() - t0
             s = res.accounting  # the engine's QueryAccounting summary
@@ -208,6 +217,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             rows.append(
                 {
                     "query": text,
+                    "prepare": prepare,
+                    "local_views_s": tm.get("ours_local_views", 0.0),
+                    "verify_views_s": tm.get("ours_verify_views", 0.0),
+                    "refine_s": tm.get("ours_refine", 0.0),
+                    "prep_used_s": tm.get("prep_used", 0.0),
+                    "prep_discarded_s": tm.get("prep_discarded", 0.0),
                     "correct": res.target_id == target,
                     "wall_s": wall,
                     "oracle_s": tm.get("oracle_gt", 0.0),
@@ -264,10 +279,13 @@ def print_report(r: dict[str, Any]) -> None:
         rows.append(
             (
                 q["query"],
+                "on" if q["prepare"] else "off",
                 "yes" if q["correct"] else "no",
                 f"{q['wall_s']:.2f}",
                 f"{q['wall_s'] - q['oracle_s']:.2f}",
                 f"{q['ours_s']:.2f}",
+                f"{q['local_views_s'] + q['verify_views_s']:.2f}",
+                f"{q['prep_used_s']:.2f} / {q['prep_discarded_s']:.2f}",
                 f"{q['mllm_s']:.2f}",
                 str(q["mllm_calls"]),
                 str(q["rounds"]),
@@ -277,32 +295,41 @@ def print_report(r: dict[str, Any]) -> None:
                 "/".join(q["image_sizes"]),
             )
         )
-    med = {
-        k: statistics.median(q[k] for q in r["queries"]) for k in ("wall_s", "ours_s", "mllm_calls", "rounds")
-    }
-    med["wall_excl"] = statistics.median(q["wall_s"] - q["oracle_s"] for q in r["queries"])
-    rows.append(
-        (
-            "**median**",
-            f"{sum(q['correct'] for q in r['queries'])}/{len(r['queries'])}",
-            f"**{med['wall_s']:.2f}**",
-            f"**{med['wall_excl']:.2f}**",
-            f"{med['ours_s']:.2f}",
-            "",
-            f"{med['mllm_calls']:g}",
-            f"**{med['rounds']:g}**",
-            "",
-            "",
-            "",
-            "",
+    meds = {}
+    for mode in sorted({q["prepare"] for q in r["queries"]}):
+        qs = [q for q in r["queries"] if q["prepare"] == mode]
+        med = {k: statistics.median(q[k] for q in qs) for k in ("wall_s", "ours_s", "mllm_calls", "rounds")}
+        med["wall_excl"] = statistics.median(q["wall_s"] - q["oracle_s"] for q in qs)
+        med["views"] = statistics.median(q["local_views_s"] + q["verify_views_s"] for q in qs)
+        meds[mode] = med
+        rows.append(
+            (
+                "**median**",
+                "on" if mode else "off",
+                f"{sum(q['correct'] for q in qs)}/{len(qs)}",
+                f"**{med['wall_s']:.2f}**",
+                f"**{med['wall_excl']:.2f}**",
+                f"{med['ours_s']:.2f}",
+                f"{med['views']:.2f}",
+                "",
+                "",
+                f"{med['mllm_calls']:g}",
+                f"**{med['rounds']:g}**",
+                "",
+                "",
+                "",
+                "",
+            )
         )
-    )
     header = (
         "query",
+        "prepare",
         "target",
         "wall s",
         "wall - oracle s",
         "ours s",
+        "local+verify views s",
+        "prepared used / discarded s",
         "MLLM s",
         "MLLM calls",
         "rounds",
@@ -312,13 +339,21 @@ def print_report(r: dict[str, Any]) -> None:
         "sent sizes",
     )
     print_table(
-        "Per query (wall: end to end; oracle: ground-truth renders for the simulated models)", rows, header
+        "Per query (wall: end to end; oracle: ground-truth renders for the simulated models; ours: realm's "
+        "own time on the critical path; local+verify views: their renders on it; prepared: renders done "
+        "in the preparation thread while a round was in flight, taken / discarded)",
+        rows,
+        header,
     )
-    bound = (med["rounds"] * srv["latency_s"] + med["ours_s"]) * 1.1
+    for mode, med in meds.items():
+        bound = (med["rounds"] * srv["latency_s"] + med["ours_s"]) * 1.1
+        print(
+            f"\nprepare {'on' if mode else 'off'}: bound (median rounds x {srv['latency_s']:g} s + median ours) "
+            f"x 1.1 = {bound:.2f} s; median wall - oracle = {med['wall_excl']:.2f} s."
+        )
     print(
-        f"\nbound (median rounds x {srv['latency_s']:g} s + median ours) x 1.1 = {bound:.2f} s; "
-        f"median wall - oracle = {med['wall_excl']:.2f} s. Server: {srv['requests']} requests, at most "
-        f"{srv['max_in_service']} in service and {srv['max_waiting']} waiting at once."
+        f"Server: {srv['requests']} requests, at most {srv['max_in_service']} in service and "
+        f"{srv['max_waiting']} waiting at once."
     )
 
 

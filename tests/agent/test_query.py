@@ -295,3 +295,29 @@ def test_verification_folded_into_the_local_round_keeps_the_target(world):
         assert acc["mllm_rounds"] == len(acc["mllm_round_s"]) >= 1
         asked = len(r.global_answers) + len(r.verify_answers) + len(r.local_answers)
         assert acc["mllm_calls"] >= asked
+
+
+def test_local_views_rendered_during_the_round_leave_the_result_unchanged(world):
+    """With the next stage's views rendered while the round is in flight (prepare_next) the target, votes,
+    answers and 3D mask equal those rendered after the round; the leader's local views were taken from the
+    preparation thread (a wrong guess would have been rendered again), and its seconds are booked apart."""
+    *_, instances, prompts = world
+    seg = make_simulated_segmenter("sim")
+
+    def summary(r):
+        keys = ("global_answers", "verify_answers", "local_answers")
+        drop = {"timings_s"}
+        return {k: [{f: v for f, v in a.items() if f not in drop} for a in r.to_json()[k]] for k in keys}
+
+    hits = 0
+    for text, extra in (("the red ball", {}), ("the cyan ball", dict(verify_margin=100))):
+        grounder = make_simulated_grounder("sim:p=0.3", instances=instances, prompts=prompts)
+        out = {on: _engine(world, prepare_next=on, **extra).run(text, grounder, seg) for on in (False, True)}
+        a, b = out[False], out[True]
+        assert a.found and b.target_id == a.target_id and b.votes == a.votes, (a.votes, b.votes)
+        assert np.array_equal(a.mask3d, b.mask3d) and np.array_equal(a.coarse_mask3d, b.coarse_mask3d)
+        assert summary(a) == summary(b) and a.local_views == b.local_views
+        assert "prep_used" not in a.timings and "prep_discarded" not in a.timings
+        hits += b.timings.get("prep_used", 0.0) > 0
+        assert b.timings["ours_total"] <= b.timings["total"]
+    assert hits >= 1  # at least one query's local views came from the preparation thread

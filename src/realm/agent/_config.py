@@ -103,6 +103,16 @@ class QueryConfig:
     the dropped views. Off by default: which replies are dropped depends on their arrival order, so the
     votes and answers of a result would vary run to run (the target does not); the latency benchmark
     turns it on."""
+    prepare_next: bool = True
+    """Render the likely target's local views (candidates that see it, close-ups) in one worker thread
+    while the global (or fallback) round is still in flight, once the answers so far make one id the
+    leader by ``prepare_lead`` votes; the local stage then takes them at once when that id is the target,
+    and renders again when it is not (the guess is discarded). The result is the same either way; only
+    realm's time on the critical path drops (False: every stage renders after the round it follows)."""
+    prepare_lead: int = 2
+    """Votes the leader must be ahead of the runner-up (among the answers so far) before its local views
+    are rendered speculatively (``prepare_next``); a larger lead guesses later and wrongly less often (a
+    wrong guess still occupies the preparation thread until it finishes)."""
     call_timeout_s: float = 60.0
     """An MLLM call that runs longer than this many seconds is dropped (its view counts as not grounded)."""
     round_deadline_s: float = 180.0

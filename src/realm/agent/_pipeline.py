@@ -9,7 +9,9 @@ replies are still outstanding. After each finished answer the caller's hooks see
 * ``extend(answers, outstanding)`` may return more views to ask in the same round (speculative fallback
   views: issued while the round is in flight, they add calls but no sequential round);
 * ``decide(answers, outstanding)`` may say the outstanding replies can no longer change the outcome;
-  they are then dropped (cancelled; recorded as cancelled calls) and the round ends.
+  they are then dropped (cancelled; recorded as cancelled calls) and the round ends;
+* ``observe(answers, outstanding)`` may start work for the next stage (its return value is ignored:
+  e.g. rendering the likely target's local views, :class:`realm.agent._prepare.StagePrep`).
 
 Two limits bound every round: a call that runs longer than ``call_timeout_s`` is dropped (its view
 counts as not grounded), and ``deadline_s`` after the round started every outstanding call is dropped.
@@ -90,6 +92,7 @@ async def _run(
     deadline_s: float,
     decide: Hook | None,
     extend: Hook | None,
+    observe: Hook | None = None,
 ) -> RoundOutcome:
     t0 = time.perf_counter()
     sem = asyncio.Semaphore(max(1, concurrency))
@@ -175,6 +178,8 @@ async def _run(
                         jobs.append(job)
                         start(len(jobs) - 1)
                     outstanding = {i for i in tasks if i not in answers}
+            if observe is not None:
+                observe(dict(answers), outstanding)
             if outstanding and decide is not None and decide(dict(answers), outstanding):
                 for i in sorted(outstanding):
                     tasks[i].cancel()
@@ -214,6 +219,7 @@ def run_round(
     deadline_s: float = 180.0,
     decide: Hook | None = None,
     extend: Hook | None = None,
+    observe: Hook | None = None,
 ) -> RoundOutcome:
     """Ask ``grounder`` about every job's view and finish each answer as it arrives (see the module
     docstring). Works from inside a running event loop too (then in a worker thread)."""
@@ -227,6 +233,7 @@ def run_round(
         deadline_s=deadline_s,
         decide=decide,
         extend=extend,
+        observe=observe,
     )
     try:
         asyncio.get_running_loop()

@@ -7,6 +7,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -16,6 +17,7 @@ from realm.agent._config import QueryConfig
 from realm.agent._lmseg import LMSegResult
 from realm.agent._oracle import GroundTruthSource
 from realm.agent._pipeline import Answers, RoundOutcome, ViewJob, run_round, vote_decided
+from realm.agent._prepare import StagePrep
 from realm.agent._refine import refine_mask
 from realm.agent._robust import spatial_core
 from realm.agent._timing import ORACLE_KEY, StageTimer
@@ -142,6 +144,8 @@ class _Query:
     timer: StageTimer
     acc: QueryAccounting = field(default_factory=QueryAccounting)
     """The query's model calls (active while it runs)."""
+    prep: StagePrep = field(default_factory=lambda: StagePrep(enabled=False))
+    """The next stage's renders, started while a round is in flight (``QueryConfig.prepare_next``)."""
 
 
 def _no_stage(_: str) -> None:
@@ -272,9 +276,12 @@ class QueryEngine:
         q = _Query(
             query, cfg or self.cfg, grounder, segmenter, on_stage or _no_stage, StageTimer(self._clock)
         )
+        _ = self.labels  # cached before a preparation thread may read it
         t_all = self._clock()
-        with q.acc.activate():
+        with q.acc.activate(), StagePrep(enabled=q.cfg.prepare_next, clock=self._clock) as q.prep:
             result = self._stages(q)
+        for k, v in q.prep.seconds.items():  # the preparation thread's seconds (not in 'ours_total')
+            q.timer.book(k, v)
         q.timer.finish(self._clock() - t_all)
         result.accounting = q.acc.summary()
         return result
@@ -317,9 +324,9 @@ class QueryEngine:
                 verify, folded = self._verify_local_stage(q, votes, scores, cand)
             else:
                 verify = self._verify_stage(q, votes, scores, cand)
-        target = max(votes, key=lambda k: (votes[k], scores[k], -k))
+        target = _leader(votes, scores)
         with q.timer.add("ours_coarse"):
-            coarse = self._spatial_core((self.labels == target).cpu().numpy(), q.cfg)
+            coarse = self._coarse(target, cfg)
         common.update(
             found=True,
             target_id=target,
@@ -402,9 +409,20 @@ class QueryEngine:
                 _vote([a for i, a in ans.items() if i >= n_glob])[0], len(outstanding), margin=margin
             )
 
+        def observe(ans: Answers, outstanding: set[int]) -> None:
+            glob = [a for i, a in ans.items() if i < n_glob]
+            counted = glob if any(a.target_id is not None for a in glob) else list(ans.values())
+            self._prepare_local(q, cand, *_vote(counted))
+
         with q.acc.stage("global"):
             rnd = self._round(
-                q, self._jobs(asked, contexts), "global", ids_key="ours_vote", decide=decide, extend=extend
+                q,
+                self._jobs(asked, contexts),
+                "global",
+                ids_key="ours_vote",
+                decide=decide,
+                extend=extend,
+                observe=observe,
             )
         answers = rnd.answers[:n_glob]
         cams = asked.cameras
@@ -440,34 +458,55 @@ class QueryEngine:
                 _vote(list(ans.values()))[0], len(outstanding), margin=margin
             )
 
+        def observe(ans: Answers, outstanding: set[int]) -> None:
+            self._prepare_local(q, cand, *_vote(list(ans.values())))
+
         with q.acc.stage("fallback"):
-            rnd = self._round(q, self._jobs(fb, contexts), "fallback", ids_key="ours_vote", decide=decide)
+            rnd = self._round(
+                q, self._jobs(fb, contexts), "fallback", ids_key="ours_vote", decide=decide, observe=observe
+            )
         return rnd.answers, fb.cameras
 
     def _verify_views(
         self, q: _Query, votes: Counter[int], scores: dict[int, float], cand: RenderedViews
     ) -> tuple[RenderedViews | None, list[int]]:
         """Close-ups around each leading candidate id (rendered) and the candidates, by rank."""
-        cfg = q.cfg
-        ranked = sorted(votes, key=lambda k: (votes[k], scores[k], -k), reverse=True)[: cfg.verify_candidates]
-        with q.timer.add("ours_verify_views", exclude=ORACLE_KEY):
-            cams = []
-            for c in ranked:
-                seen = sorted(((int((m == c).sum()), i) for i, m in enumerate(cand.id_maps)), reverse=True)
-                src = [cand.source[i] for n_px, i in seen if n_px >= cfg.min_id_pixels] or [
-                    cand.source[seen[0][1]]
-                ]
-                close = self._closeups_around((self.labels == c).cpu().numpy(), src, cfg.verify_views, cfg)
-                if close is not None:
-                    close.names = [f"verify_id{c}_{n}" for n in close.names]  # unique per render
-                    cams.append(close)
-            if not cams:
-                return None, ranked
-            vc = Cameras.concat(cams)
-            if cfg.local_scale != 1.0:
-                vc = vc.scaled(cfg.local_scale)
-            rv = self.render_views(vc, [-1] * len(vc), cfg=cfg)
+        ranked = sorted(votes, key=lambda k: (votes[k], scores[k], -k), reverse=True)[
+            : q.cfg.verify_candidates
+        ]
+        with q.timer.add("ours_verify_views"):
+            rv = q.prep.run(
+                ("verify", tuple(ranked)), partial(self._render_verify_views, q.cfg, cand, ranked)
+            )
         return rv, ranked
+
+    def _render_verify_views(
+        self, cfg: QueryConfig, cand: RenderedViews, ranked: list[int]
+    ) -> RenderedViews | None:
+        """The close-ups around each of the ``ranked`` candidate ids, rendered (None: none placed)."""
+        cams = []
+        for c in ranked:
+            seen = sorted(((int((m == c).sum()), i) for i, m in enumerate(cand.id_maps)), reverse=True)
+            src = [cand.source[i] for n_px, i in seen if n_px >= cfg.min_id_pixels] or [
+                cand.source[seen[0][1]]
+            ]
+            close = self._closeups_around((self.labels == c).cpu().numpy(), src, cfg.verify_views, cfg)
+            if close is not None:
+                close.names = [f"verify_id{c}_{n}" for n in close.names]  # unique per render
+                cams.append(close)
+        return self._render_local_scale(cams, [], cfg)
+
+    def _render_local_scale(
+        self, parts: list[Cameras], source: list[int], cfg: QueryConfig
+    ) -> RenderedViews | None:
+        """The cameras of ``parts`` at ``local_scale``, rendered (None: no camera); ``source`` gives the
+        training index of the first ones (the rest are synthesised close-ups)."""
+        if not parts:
+            return None
+        cams = Cameras.concat(parts)
+        if cfg.local_scale != 1.0:
+            cams = cams.scaled(cfg.local_scale)
+        return self.render_views(cams, source + [-1] * (len(cams) - len(source)), cfg=cfg)
 
     def _apply_verify(
         self,
@@ -479,12 +518,26 @@ class QueryEngine:
     ) -> None:
         """Add the close-ups' answers for the ranked candidates to ``votes`` and ``scores`` in place."""
         with q.timer.add("ours_verify_vote"):
-            # verification decides among the candidates: an id a close-up's mask names that no global
-            # view voted for is more likely the field's reading of an unfamiliar viewpoint than a new target
-            for a in answers:
-                if a.target_id in ranked:
-                    votes[a.target_id] += 1
-                    scores[a.target_id] = scores.get(a.target_id, 0.0) + a.score
+            _add_verify_votes(votes, scores, answers, ranked)
+
+    def _observe_verify(
+        self,
+        q: _Query,
+        cand: RenderedViews,
+        votes: Counter[int],
+        scores: dict[int, float],
+        ranked: list[int],
+        n_verify: int,
+    ) -> Callable[[Answers, set[int]], None]:
+        """A round's ``observe`` hook that renders the local views of the leader after the close-ups
+        answered so far (jobs ``0..n_verify-1``) voted (a copy of the votes: they apply after the round)."""
+
+        def observe(ans: Answers, outstanding: set[int]) -> None:
+            v, s = Counter(votes), dict(scores)
+            _add_verify_votes(v, s, [a for i, a in ans.items() if i < n_verify], ranked)
+            self._prepare_local(q, cand, v, s)
+
+        return observe
 
     def _verify_stage(
         self, q: _Query, votes: Counter[int], scores: dict[int, float], cand: RenderedViews
@@ -498,8 +551,10 @@ class QueryEngine:
             return []
         with q.timer.add("ours_verify_views", exclude=ORACLE_KEY):
             contexts = self.view_contexts(rv, q.timer)
+        observe = self._observe_verify(q, cand, votes, scores, ranked, len(rv.images))
         with q.acc.stage("verify"):
-            answers = self._round(q, self._jobs(rv, contexts), "verify", ids_key="ours_verify_vote").answers
+            jobs = self._jobs(rv, contexts)
+            answers = self._round(q, jobs, "verify", ids_key="ours_verify_vote", observe=observe).answers
         self._apply_verify(q, answers, ranked, votes, scores)
         return answers
 
@@ -510,9 +565,9 @@ class QueryEngine:
         views of the current leader, asked together. The close-ups' votes apply exactly as in
         :meth:`_verify_stage`; returns their answers and (leader, its local stage result) for the caller
         to use when the leader still wins after them."""
-        leader = max(votes, key=lambda k: (votes[k], scores[k], -k))
+        leader = _leader(votes, scores)
         rv, ranked = self._verify_views(q, votes, scores, cand)
-        coarse = (self.labels == leader).cpu().numpy()
+        coarse = self._coarse(leader, q.cfg)
         local = self._local_views(q, cand, leader, coarse) if coarse.sum() > 0 else None
         with q.timer.add("ours_verify_views", exclude=ORACLE_KEY):
             jobs = [] if rv is None else self._jobs(rv, self.view_contexts(rv, q.timer), "verify")
@@ -523,8 +578,9 @@ class QueryEngine:
         if not jobs:
             return [], (leader, None)
         q.stage("local views")
+        observe = self._observe_verify(q, cand, votes, scores, ranked, n_v)
         with q.acc.stage("verify+local"):
-            rnd = self._round(q, jobs, "local", ids_key="ours_local_filter")
+            rnd = self._round(q, jobs, "local", ids_key="ours_local_filter", observe=observe)
         verify = rnd.answers[:n_v]
         self._apply_verify(q, verify, ranked, votes, scores)
         if local is None:
@@ -535,24 +591,45 @@ class QueryEngine:
     def _local_views(
         self, q: _Query, cand: RenderedViews, target: int, coarse: np.ndarray
     ) -> RenderedViews | None:
-        """Target-seeing candidates plus close-ups around the target, rendered (None: no view sees it)."""
+        """Target-seeing candidates plus close-ups around the target, rendered (None: no view sees it);
+        taken from the preparation thread when a round already started them (``prepare_next``)."""
+        with q.timer.add("ours_local_views"):
+            return q.prep.run(
+                ("local", target), partial(self._render_local_views, q.cfg, cand, target, coarse)
+            )
+
+    def _render_local_views(
+        self, cfg: QueryConfig, cand: RenderedViews, target: int, coarse: np.ndarray | None = None
+    ) -> RenderedViews | None:
+        """:meth:`_local_views`' renders, a pure function of ``target`` (``coarse``: its coarse mask,
+        :meth:`_coarse`, when already computed)."""
+        if coarse is None:
+            coarse = self._coarse(target, cfg)
+        seen = [(int((m == target).sum()), i) for i, m in enumerate(cand.id_maps)]
+        seen_pos = [i for c, i in sorted(seen, reverse=True) if c >= cfg.min_id_pixels][: cfg.max_local_views]
+        src_idx = [cand.source[i] for i in seen_pos]
+        lcams_list = [self.cameras[src_idx]] if src_idx else []
+        close = self._closeups_around(coarse, src_idx, cfg.n_closeups, cfg)
+        if close is not None:
+            lcams_list.append(close)
+        return self._render_local_scale(lcams_list, src_idx, cfg)
+
+    def _prepare_local(
+        self, q: _Query, cand: RenderedViews, votes: Counter[int], scores: dict[int, float]
+    ) -> None:
+        """Start rendering the leader's local views when it leads by ``prepare_lead`` votes (a guess: the
+        local stage takes them only when the leader is the target)."""
         cfg = q.cfg
-        with q.timer.add("ours_local_views", exclude=ORACLE_KEY):
-            seen = [(int((m == target).sum()), i) for i, m in enumerate(cand.id_maps)]
-            seen_pos = [i for c, i in sorted(seen, reverse=True) if c >= cfg.min_id_pixels][
-                : cfg.max_local_views
-            ]
-            src_idx = [cand.source[i] for i in seen_pos]
-            lcams_list = [self.cameras[src_idx]] if src_idx else []
-            close = self._closeups_around(coarse, src_idx, cfg.n_closeups, cfg)
-            if close is not None:
-                lcams_list.append(close)
-            if not lcams_list:
-                return None
-            lcams = Cameras.concat(lcams_list)
-            if cfg.local_scale != 1.0:
-                lcams = lcams.scaled(cfg.local_scale)
-            return self.render_views(lcams, src_idx + [-1] * (len(lcams) - len(src_idx)), cfg=cfg)
+        if not q.prep.enabled or not cfg.use_local or not votes:
+            return
+        ranked = sorted(votes.values(), reverse=True) + [0]
+        if ranked[0] - ranked[1] < max(1, cfg.prepare_lead):
+            return
+        leader = _leader(votes, scores)
+        if not (self.labels == leader).any():
+            return
+        fn = partial(self._render_local_views, cfg, cand, leader)
+        q.prep.start(("local", leader), fn, supersedes=lambda key: key[0] == "local")
 
     def _local_filter(
         self, q: _Query, local: RenderedViews, lanswers: list[LMSegResult], target: int
@@ -666,6 +743,10 @@ class QueryEngine:
             self.cameras, source, center, max(extent, 1e-3), fill=cfg.closeup_fill, n=n, up=self._up
         )
 
+    def _coarse(self, target: int, cfg: QueryConfig) -> np.ndarray:
+        """(N,) bool coarse mask of field id ``target`` (its Gaussians, ``QueryConfig.spatial_core``)."""
+        return self._spatial_core((self.labels == target).cpu().numpy(), cfg)
+
     def _spatial_core(self, mask3d: np.ndarray, cfg: QueryConfig) -> np.ndarray:
         """``mask3d`` without the Gaussians apart from its body (floaters; ``QueryConfig.spatial_core``)."""
         if not cfg.spatial_core:
@@ -707,6 +788,23 @@ class QueryEngine:
             timings=timings,
             clock=self._clock,
         )
+
+
+def _leader(votes: Counter[int], scores: dict[int, float]) -> int:
+    """The id that wins ``votes`` (ties: the higher score, then the lower id)."""
+    return max(votes, key=lambda k: (votes[k], scores[k], -k))
+
+
+def _add_verify_votes(
+    votes: Counter[int], scores: dict[int, float], answers: list[LMSegResult], ranked: list[int]
+) -> None:
+    """Add the close-up ``answers`` that name one of the ``ranked`` candidates to ``votes`` and ``scores``
+    in place: verification decides among the candidates (an id a close-up's mask names that no global
+    view voted for is more likely the field's reading of an unfamiliar viewpoint than a new target)."""
+    for a in answers:
+        if a.target_id in ranked:
+            votes[a.target_id] += 1
+            scores[a.target_id] = scores.get(a.target_id, 0.0) + a.score
 
 
 def _vote(answers: list[LMSegResult]) -> tuple[Counter[int], dict[int, float]]:
