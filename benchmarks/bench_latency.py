@@ -22,10 +22,15 @@ real session does not have; "wall - oracle" leaves them out), the MLLM calls, th
 (from :class:`realm.models._accounting.QueryAccounting`: calls whose issue-to-answer intervals overlap
 form one round) with each round's span (issue of its first call to the answer of its last: the slowest
 reply decides it), SAM calls, the tokens the server reported and whether the answer was the target; then
-the medians and the bound ``(rounds x latency + ours_total) x 1.1``.
+the medians and the bound ``(rounds x latency + ours_total) x 1.1``. ``--prepare both`` runs each query
+without and then with the next stage's views rendered while a round is in flight
+(``QueryConfig.prepare_next``; the order alternates query by query), so both are measured under the
+same load; the columns "local+verify views" (their renders on the critical path) and "prepared used /
+discarded" (renders done in the preparation thread) show where the time went.
 
     python benchmarks/bench_latency.py                      # CPU or CUDA (auto), the defaults above
     python benchmarks/bench_latency.py --quick              # small scene, 0.2 s per call (smoke test)
+    python benchmarks/bench_latency.py --prepare both       # with and without the overlap, paired
     source .gpu/setup.sh && PYTHONPATH=src:$PYTHONPATH python benchmarks/bench_latency.py   # GPU
 """
 
@@ -236,6 +241,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     "prompt_tokens": s["prompt_tokens"],
                     "completion_tokens": s["completion_tokens"],
                     "image_sizes": s["image_sizes"],
+                    "timings": {k: round(v, 4) for k, v in tm.items()},
                 }
             )
         stats = server.stats()

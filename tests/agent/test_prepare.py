@@ -74,3 +74,13 @@ def test_an_error_in_the_prepared_work_reaches_the_stage():
             assert "bad view" in str(e)
         else:
             raise AssertionError("the error was swallowed")
+
+
+def test_a_taken_key_is_not_started_again():
+    """A later round that guesses the same leader again (e.g. verification keeps it) renders nothing."""
+    log: list = []
+    with StagePrep() as prep:
+        prep.start(("local", 3), _work(log, "3"), supersedes=_local)
+        prep.run(("local", 3), _work(log, "inline"))
+        prep.start(("local", 3), _work(log, "3 again"), supersedes=_local)
+    assert [k for k, _ in log] == ["3"] and prep.started == [("local", 3)]

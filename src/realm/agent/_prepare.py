@@ -34,6 +34,7 @@ class StagePrep:
         self._jobs: dict[Hashable, concurrent.futures.Future] = {}
         self.seconds: dict[str, float] = {}
         """'prep_used' / 'prep_discarded': the preparation thread's seconds of taken / discarded guesses."""
+        self._taken: set[Hashable] = set()
         self.started: list[Hashable] = []
         """Keys started, in order (a key is started once)."""
         self.hits: list[Hashable] = []
@@ -57,9 +58,9 @@ class StagePrep:
         return fut
 
     def start(self, key: Hashable, fn: Callable[[], Any], *, supersedes: Callable[[Hashable], bool]) -> None:
-        """Start ``fn`` for ``key`` unless already started; queued (not yet running) work whose key
-        ``supersedes(other)`` says this guess replaces is cancelled."""
-        if not self.enabled or key in self._jobs:
+        """Start ``fn`` for ``key`` unless already started (or taken by a stage); queued (not yet running)
+        work whose key ``supersedes(other)`` says this guess replaces is cancelled."""
+        if not self.enabled or key in self._jobs or key in self._taken:
             return
         for other, fut in list(self._jobs.items()):
             if supersedes(other) and fut.cancel():
@@ -80,6 +81,7 @@ class StagePrep:
             fut = self._submit(key, fn)
         out, spent = fut.result()
         del self._jobs[key]
+        self._taken.add(key)
         if hit:  # a guess's work (hidden behind the round as far as it finished before this call)
             self.hits.append(key)
             self._book("prep_used", spent)
