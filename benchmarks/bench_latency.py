@@ -244,6 +244,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     "timings": {k: round(v, 4) for k, v in tm.items()},
                 }
             )
+            print(  # as it goes: a run cut short still tells its queries
+                f"{len(rows)}/{len(runs)} {text!r} prepare {'on' if prepare else 'off'}: wall {wall:.2f} s, "
+                f"wall - oracle {wall - rows[-1]['oracle_s']:.2f} s, ours {tm['ours_total']:.2f} s, "
+                f"{s['mllm_rounds']} rounds",
+                file=sys.stderr,
+                flush=True,
+            )
         stats = server.stats()
     finally:
         server.close()
