@@ -160,7 +160,7 @@ def run_density(
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from realm._util import resize_nearest
+    from realm._io import resize_nearest
     from realm.field import TrainConfig
     from realm.field._train import training_cameras
     from realm.sim import simulate_instance_masks
@@ -174,8 +174,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     masks = [
         resize_nearest(
             simulate_instance_masks(g, seed=args.seed, view_key=big.train.names[i]),
-            int(small.width[i]),
-            int(small.height[i]),
+            width=int(small.width[i]),
+            height=int(small.height[i]),
         )
         for i, g in enumerate(gt_train)
     ]

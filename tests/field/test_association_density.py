@@ -62,11 +62,6 @@ def test_same_scene_at_1x_and_3x_gives_the_same_ids(base):
     assert min(s for _, s in p3.values()) > 0.85
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="floaters do not open objects, but some still join one: piece merging (_merge_pieces) compares "
-    "majority masks only, with no spatial test",
-)
 def test_floaters_never_open_an_object_nor_join_one(base):
     scene, train, masks = base
     cfg = TrainLikeConfig(

@@ -480,11 +480,13 @@ def _propagate(
     assign: list[dict[int, int]],
     cfg: AssociationConfig,
     pts: np.ndarray,
+    spacing: np.ndarray | None = None,
 ) -> np.ndarray:
     """Every seen Gaussian without an id takes the id its assigned masks vote for most, provided those
     masks hold it in at least ``propagate_share`` of the views that label it, and (``density_relative``)
-    a Gaussian of that id lies within ``link_radius`` times its own local spacing (labelled by its neighbours: a floater in
-    front of an object, which the object's masks cover in every view, stays unlabelled)."""
+    a Gaussian of that id lies within ``link_radius`` times the (N,) scene ``spacing`` of the denser of
+    the two and the median spacing of the id's Gaussians (labelled by its neighbours: a floater in front of an object, which the object's masks cover
+    in every view, stays unlabelled, and passes no id on to the floaters near it)."""
     votes = np.zeros((len(gid), g_count + 1), np.int32)
     for v, amap in enumerate(assign):
         col = labels[:, v]
@@ -500,37 +502,57 @@ def _propagate(
     best = votes.max(1)
     out = np.where((best > 0) & (best >= cfg.propagate_share * seen), votes.argmax(1), 0)
     out[gid > 0] = gid[gid > 0]
-    if not cfg.density_relative:
+    if not cfg.density_relative or spacing is None:
         return out
     # grown from the Gaussians that have an id, ring by ring (``propagate_rounds`` at most)
     want = out.copy()
     out = gid.copy()
+    typical = np.full(g_count + 1, np.inf)  # per id: the median spacing of the Gaussians it starts with
+    for k in np.unique(gid[gid > 0]):
+        typical[k] = np.median(spacing[gid == k])
     for _ in range(cfg.propagate_rounds):
         cand = np.nonzero((want > 0) & (out == 0))[0]
-        ok = _near_own_id(pts, out, cand, want[cand], cfg)
+        ok = _near_own_id(pts, spacing, typical, out, cand, want[cand], cfg)
         if not ok.any():
             break
         out[cand[ok]] = want[cand[ok]]
     return out
 
 
+def local_spacing(pts: np.ndarray, k: int) -> np.ndarray:
+    """(M,) each point's distance to its ``k``-th nearest other point (the scene's own spacing: small on
+    a surface, large for a floater in free space); zeros when there are too few points."""
+    from scipy.spatial import cKDTree
+
+    if len(pts) < 2:
+        return np.zeros(len(pts))
+    k = min(k, len(pts) - 1)
+    return cKDTree(pts).query(pts, k=k + 1)[0][:, k]
+
+
 def _near_own_id(
-    pts: np.ndarray, gid: np.ndarray, cand: np.ndarray, want: np.ndarray, cfg: AssociationConfig
+    pts: np.ndarray,
+    spacing: np.ndarray,
+    typical: np.ndarray,
+    gid: np.ndarray,
+    cand: np.ndarray,
+    want: np.ndarray,
+    cfg: AssociationConfig,
 ) -> np.ndarray:
     """(len(cand),) bool: Gaussian ``cand[i]`` has a Gaussian of id ``want[i]`` (by ``gid``) among its
-    ``graph_k`` nearest id-holding Gaussians, within ``link_radius`` times that Gaussian's spacing."""
+    ``graph_k`` nearest id-holding Gaussians, within ``link_radius`` times the least of the (N,) scene
+    ``spacing`` at either end and the object's ``typical`` (G + 1,) spacing: a chain of floaters, whose
+    own spacing is large, never carries an id from a sparse edge of a surface into free space."""
     from scipy.spatial import cKDTree
 
     anchors = np.nonzero(gid > 0)[0]
     if not len(cand) or len(anchors) < 2:
         return np.zeros(len(cand), bool)
     k = min(cfg.graph_k, len(anchors) - 1)
-    tree = cKDTree(pts[anchors])
-    spacing = tree.query(pts[anchors], k=k + 1)[0][:, k]
-    d, nb = tree.query(pts[cand], k=k)
-    d, nb = d.reshape(len(cand), k), nb.reshape(len(cand), k)
-    ok = (gid[anchors[nb]] == want[:, None]) & (d <= cfg.link_radius * spacing[nb])
-    return ok.any(1)
+    d, nb = cKDTree(pts[anchors]).query(pts[cand], k=k)
+    d, nb = d.reshape(len(cand), k), anchors[nb.reshape(len(cand), k)]
+    reach = np.minimum(np.minimum(spacing[nb], spacing[cand][:, None]), typical[want][:, None])
+    return ((gid[nb] == want[:, None]) & (d <= cfg.link_radius * reach)).any(1)
 
 
 def _leftover_objects(
@@ -659,6 +681,7 @@ def associate(
     seen = np.nonzero(n_seen >= max(cfg.min_core_views, 1))[0]
     comp_of = np.full(n, -1, np.int64)
     pts = scene.means.detach().cpu().numpy()
+    spacing = local_spacing(pts, cfg.graph_k) if cfg.density_relative else None
     if len(seen):
         comp_of[seen] = _linkage(labels[seen], pts[seen], cfg, counts)
     comp_of = _merge_pieces(comp_of, labels, cfg, counts)
@@ -672,14 +695,14 @@ def associate(
     gid[comp_of < 0] = 0
 
     g_count = len(order)
-    full = _propagate(labels, gid, g_count, _assign_masks(labels, gid, g_count, cfg, counts), cfg, pts)
+    full = _propagate(labels, gid, g_count, _assign_masks(labels, gid, g_count, cfg, counts), cfg, pts, spacing)
     # objects too rarely seen to have core Gaussians: a greedy bank over masks that no object owns
     full, g_count = _leftover_objects(labels, full, g_count, cfg, counts)
     # objects that turn out to be the same (their majority masks coincide in most views) are merged
     merged = _merge_pieces(full - 1, labels, cfg, counts)
     full, g_count = _renumber(merged, counts.object)
     mask_assignment = _assign_masks(labels, full, g_count, cfg, counts)
-    full = _propagate(labels, full, g_count, mask_assignment, cfg, pts)
+    full = _propagate(labels, full, g_count, mask_assignment, cfg, pts, spacing)
     gaussian_sets = {i + 1: np.nonzero(full == i + 1)[0] for i in range(g_count)}
     id_maps = []
     for v, m in enumerate(masks):
