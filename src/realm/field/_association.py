@@ -695,7 +695,9 @@ def associate(
     gid[comp_of < 0] = 0
 
     g_count = len(order)
-    full = _propagate(labels, gid, g_count, _assign_masks(labels, gid, g_count, cfg, counts), cfg, pts, spacing)
+    full = _propagate(
+        labels, gid, g_count, _assign_masks(labels, gid, g_count, cfg, counts), cfg, pts, spacing
+    )
     # objects too rarely seen to have core Gaussians: a greedy bank over masks that no object owns
     full, g_count = _leftover_objects(labels, full, g_count, cfg, counts)
     # objects that turn out to be the same (their majority masks coincide in most views) are merged
