@@ -64,6 +64,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         choices=["absolute", "relative"],
         help="association thresholds: AssociationConfig(density_relative=False / True); default both",
     )
+    ap.add_argument(
+        "--fill-votes", type=int, default=0, help="relative mode: AssociationConfig.fill_votes (default 0)"
+    )
+    ap.add_argument(
+        "--view-unit", type=float, default=0.0, help="relative mode: AssociationConfig.view_unit (default 0)"
+    )
     ap.add_argument("--trainlike", action="store_true", help="give the scene trained-3DGS statistics first")
     ap.add_argument("--device", default="cpu", help="'cpu' (default), 'cuda' or 'auto'")
     ap.add_argument("--backend", default="auto", help="render backend: auto, gsplat, torch")
@@ -104,6 +110,39 @@ def base_scene(args: argparse.Namespace, dev: torch.device) -> BigScene:
     )
 
 
+def association_config(args: argparse.Namespace, mode: str) -> Any:
+    """The sweep's ``AssociationConfig`` for ``mode`` ('absolute' or 'relative')."""
+    from realm.field import AssociationConfig
+
+    if mode == "absolute":
+        return AssociationConfig()
+    return AssociationConfig(density_relative=True, fill_votes=args.fill_votes, view_unit=args.view_unit)
+
+
+def label_iou(
+    scene: Any, assoc: Any, test: Any, gt_test: list[np.ndarray], *, batch: int, backend: str
+) -> float:
+    """Held-out best-match IoU of the association's own labels, no field trained: each Gaussian's id as
+    a one-hot feature (a class for 'no id'), alpha-blended, argmax per pixel (0 where opacity < 0.5 or
+    'no id' wins). Against the field's IoU it tells association losses from training losses."""
+    from realm.field import best_match_iou
+    from realm.render import render
+
+    n = scene.num_gaussians
+    lab = torch.zeros(n, dtype=torch.int64)
+    for k, members in assoc.gaussian_sets.items():
+        lab[torch.as_tensor(members, dtype=torch.int64)] = k
+    onehot = torch.nn.functional.one_hot(lab, assoc.num_objects + 1).to(scene.device, torch.float32)
+    preds = []
+    for s in range(0, len(test), batch):
+        out = render(scene, test[s : s + batch], features=onehot, rgb=False, depth="none", backend=backend)
+        ids = out.features.argmax(-1)
+        ids[out.alpha[..., 0] < 0.5] = 0
+        preds.extend(ids.cpu().numpy())
+    per = best_match_iou(preds, gt_test)
+    return float(np.mean(list(per.values()))) if per else 0.0
+
+
 def run_density(
     big: BigScene,
     factor: float,
@@ -116,7 +155,7 @@ def run_density(
     """Association (``mode``: 'absolute' or 'relative' thresholds) + training + held-out quality of
     ``big`` resampled to ``factor`` x its Gaussians."""
     from bench_field import _quality
-    from realm.field import AssociationConfig, TrainConfig, associate, train_field
+    from realm.field import TrainConfig, associate, train_field
     from realm.field._train import training_cameras
 
     n = max(1, round(big.scene.num_gaussians * factor))
@@ -137,7 +176,7 @@ def run_density(
         scene,
         small,
         masks,
-        cfg=AssociationConfig(density_relative=mode == "relative"),
+        cfg=association_config(args, mode),
         backend=args.backend,
         **kw,
     )
@@ -147,6 +186,7 @@ def run_density(
     )
     t3 = time.perf_counter()
     q = _quality(field, dense, gt_test, batch=args.gt_batch, backend=args.backend)
+    q["labels_iou"] = label_iou(scene, assoc, big.test, gt_test, batch=args.gt_batch, backend=args.backend)
     seen = {int(i) for g in gt_train for i in np.unique(g) if i > 0}
     return {
         "factor": factor,
@@ -188,6 +228,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "train_views": len(big.train),
         "test_views": len(big.test),
         "steps": args.steps,
+        "relative_options": {"fill_votes": args.fill_votes, "view_unit": args.view_unit},
         "instances": [i.name for i in big.instances],
         "densities": rows,
     }
@@ -213,6 +254,7 @@ def print_report(r: dict[str, Any]) -> None:
                 str(d["gaussians"]),
                 f"{q['best_match_iou_mean_all']:.4f}",
                 f"{q['best_match_iou_mean_all'] - base[mode]:+.4f}",
+                f"{q.get('labels_iou', float('nan')):.4f}",
                 f"{q['best_match_iou_mean_objects']:.4f}",
                 f"{d['ids']} / {inst}",
                 f"{(d['ids'] - inst) / max(inst, 1):+.0%}",
@@ -226,6 +268,7 @@ def print_report(r: dict[str, Any]) -> None:
         "Gaussians",
         "held-out IoU",
         "vs 1x",
+        "labels IoU",
         "objects IoU",
         "ids / instances",
         "ids off",

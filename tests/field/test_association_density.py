@@ -81,3 +81,21 @@ def test_floaters_never_open_an_object_nor_join_one(base):
     assert a.num_objects == 9
     banked = np.concatenate(list(a.gaussian_sets.values()))
     assert not np.isin(floaters, banked).any()
+
+
+def test_fill_labels_takes_the_neighbours_label_in_that_view_only_when_near():
+    from realm.field._association import fill_labels, neighbourhood
+
+    # a line of Gaussians 1 cm apart, one of them (index 5) unlabelled in view 0; a lone one 1 m away
+    pts = np.c_[np.r_[np.arange(10) * 0.01, 1.0], np.zeros(11), np.zeros(11)]
+    labels = np.zeros((11, 2), np.int32)
+    labels[:10, 0] = 3
+    labels[5, 0] = 0
+    labels[:10, 1] = 0  # view 1 labels nothing: nothing to fill from
+    dist, nb = neighbourhood(pts, 4)
+    out = fill_labels(labels, dist, nb, AssociationConfig(density_relative=True, graph_k=4, fill_votes=2))
+    assert out[5, 0] == 3
+    assert out[10, 0] == 0  # the lone Gaussian's neighbours are labelled, but 1 m away
+    assert not out[:, 1].any()
+    off = fill_labels(labels, dist, nb, AssociationConfig(density_relative=True, graph_k=4, fill_votes=0))
+    assert np.array_equal(off, labels)

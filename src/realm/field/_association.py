@@ -219,6 +219,10 @@ class Counts:
     """``min_piece_area`` in Gaussians."""
     object: int
     """``min_object_area`` in Gaussians."""
+    core_views: int
+    """``min_core_views`` at this density."""
+    common_views: int
+    """``min_common_views`` at this density."""
 
     @staticmethod
     def measure(labels: np.ndarray, masks: Sequence[np.ndarray], cfg: AssociationConfig) -> Counts:
@@ -231,6 +235,8 @@ class Counts:
                 cfg.modal_view_gaussians,
                 cfg.min_piece_gaussians,
                 cfg.min_object_gaussians,
+                cfg.min_core_views,
+                cfg.min_common_views,
             )
         per_view = []
         for v, m in enumerate(masks):
@@ -242,6 +248,10 @@ class Counts:
         def count(area: float) -> int:
             return max(1, int(round(area * unit)))
 
+        scale = 1.0
+        if cfg.view_unit > 0 and unit > cfg.view_unit:
+            scale = (cfg.view_unit / unit) ** cfg.view_exponent
+
         return Counts(
             unit,
             count(cfg.min_mask_area),
@@ -249,6 +259,8 @@ class Counts:
             count(cfg.modal_view_area),
             count(cfg.min_piece_area),
             count(cfg.min_object_area),
+            max(1, int(round(cfg.min_core_views * scale))),
+            max(1, int(round(cfg.min_common_views * scale))),
         )
 
 
@@ -305,7 +317,7 @@ def _linkage(labels: np.ndarray, pts: np.ndarray, cfg: AssociationConfig, counts
         both = (li > 0) & (lj > 0)
         common[s0 : s0 + chunk] = both.sum(1)
         agree[s0 : s0 + chunk] = ((li == lj) & both).sum(1)
-    keep = common >= cfg.min_common_views
+    keep = common >= counts.common_views
     i, j = i[keep], j[keep]
     w, s = common[keep].astype(np.float64), agree[keep].astype(np.float64)
     parent = np.arange(m)
@@ -519,15 +531,44 @@ def _propagate(
     return out
 
 
-def local_spacing(pts: np.ndarray, k: int) -> np.ndarray:
-    """(M,) each point's distance to its ``k``-th nearest other point (the scene's own spacing: small on
-    a surface, large for a floater in free space); zeros when there are too few points."""
+def neighbourhood(pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each point's ``k`` nearest other points: (M, k) distances and indices, ascending (fewer columns
+    when there are fewer points). Column -1 is the point's spacing in the scene's own units: small on a
+    surface, large for a floater in free space."""
     from scipy.spatial import cKDTree
 
-    if len(pts) < 2:
-        return np.zeros(len(pts))
     k = min(k, len(pts) - 1)
-    return cKDTree(pts).query(pts, k=k + 1)[0][:, k]
+    if k < 1:
+        return np.zeros((len(pts), 0)), np.zeros((len(pts), 0), np.int64)
+    dist, nb = cKDTree(pts).query(pts, k=k + 1)
+    return dist[:, 1:], nb[:, 1:]
+
+
+def fill_labels(
+    labels: np.ndarray, dist: np.ndarray, nb: np.ndarray, cfg: AssociationConfig, *, chunk: int = 1 << 15
+) -> np.ndarray:
+    """(N, V) per-view labels where each Gaussian a view leaves unlabelled takes the label that most of
+    its nearest neighbours (``dist``, ``nb``: (N, k) from :func:`neighbourhood`) within ``link_radius``
+    times the denser end's spacing carry in that view, when at least ``fill_votes`` of them do (ties:
+    the nearer neighbour's). Only the view's own labels vote (one pass, no chains)."""
+    out = labels.copy()
+    k = nb.shape[1]
+    if cfg.fill_votes < 1 or k == 0:
+        return out
+    spacing = dist[:, -1]
+    for s0 in range(0, len(labels), chunk):
+        sl = slice(s0, s0 + chunk)
+        near = dist[sl] <= cfg.link_radius * np.minimum(spacing[sl, None], spacing[nb[sl]])  # (B, k)
+        lab = labels[nb[sl]] * near[..., None]  # (B, k, V) neighbour labels, 0 = none or too far
+        votes = np.zeros(lab.shape, np.int16)
+        for j in range(k):
+            votes[:, j] = ((lab == lab[:, j : j + 1]) & (lab[:, j : j + 1] > 0)).sum(1)
+        best = votes.argmax(1)  # (B, V) first (nearest) neighbour with the most votes
+        top = np.take_along_axis(votes, best[:, None], 1)[:, 0]
+        pick = np.take_along_axis(lab, best[:, None], 1)[:, 0]
+        own = out[sl]
+        own[:] = np.where((own == 0) & (top >= cfg.fill_votes), pick, own)
+    return out
 
 
 def _near_own_id(
@@ -666,6 +707,12 @@ def associate(
         else:
             smp = surface_from_render(scene, cameras[v].resized_to(w, h), masks[v], cfg=cfg, backend=backend)
         labels[smp.gaussians, v] = smp.labels
+    pts = scene.means.detach().cpu().numpy()
+    spacing = None
+    if cfg.density_relative:
+        dist, nb = neighbourhood(pts, cfg.graph_k)
+        spacing = dist[:, -1] if dist.shape[1] else np.zeros(n)
+        labels = fill_labels(labels, dist, nb, cfg)
     # every count threshold in Gaussians at this scene's density
     counts = Counts.measure(labels, masks, cfg)
     # masks with too few visible Gaussians carry no reliable evidence
@@ -678,10 +725,8 @@ def associate(
 
     # only "core" Gaussians, seen in enough views, enter the graph; the others get ids afterwards
     n_seen = (labels > 0).sum(1)
-    seen = np.nonzero(n_seen >= max(cfg.min_core_views, 1))[0]
+    seen = np.nonzero(n_seen >= max(counts.core_views, 1))[0]
     comp_of = np.full(n, -1, np.int64)
-    pts = scene.means.detach().cpu().numpy()
-    spacing = local_spacing(pts, cfg.graph_k) if cfg.density_relative else None
     if len(seen):
         comp_of[seen] = _linkage(labels[seen], pts[seen], cfg, counts)
     comp_of = _merge_pieces(comp_of, labels, cfg, counts)

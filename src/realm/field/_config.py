@@ -45,6 +45,18 @@ class AssociationConfig:
     min_core_views: int = 10
     """Gaussians seen in fewer views than this take no part in the linking graph (their labels are too
     few to compare; they get an id afterwards from the masks they lie in)."""
+    view_unit: float = 0.0
+    """(``density_relative``) The density unit (visible Gaussians per mask pixel, see ``min_mask_area``)
+    up to which ``min_core_views`` and ``min_common_views`` hold as given (0: fixed view counts). In a
+    denser scene both scale by ``(view_unit / unit) ** view_exponent``: each training pixel then hides
+    more Gaussians behind its own surface's nearest ones, so each Gaussian is labelled in fewer views
+    (the small room's table: a median of 21 views at 1x, 13 at 10x), and fixed view counts would leave
+    most of a dense scene out of the linking graph."""
+    view_exponent: float = 0.25
+    """(``density_relative``) See ``view_unit``: measured on ``realm.sim``'s small room resampled to 10x
+    (unit 0.2 -> 1.5, labelled views per Gaussian down by about 0.6 = 7.6 ** -0.25). The unit at 1x
+    differs between scenes (0.2 for the small room, 0.9 for a plane of spheres seen from afar), so
+    ``view_unit`` is a calibration of one scene, off by default."""
     graph_k: int = 8
     """Each labelled Gaussian is compared with its k nearest labelled neighbours in 3D (a neighbourhood
     in the scene's own spacing, whatever the density)."""
@@ -53,6 +65,14 @@ class AssociationConfig:
     of the denser of the two (each Gaussian's distance to its ``graph_k``-th neighbour): an isolated
     Gaussian (a floater in free space) links to no surface, and a Gaussian outside the bank takes an id
     only from a Gaussian of that id this near."""
+    fill_votes: int = 0
+    """(``density_relative``) A Gaussian that a view does not label (at high density most Gaussians are
+    hidden behind their own surface's neighbours at the training resolution, so each is labelled in
+    fewer views than at 1x) takes, in that view, the label most of its ``graph_k`` nearest neighbours
+    within ``link_radius`` spacings carry there, when at least this many of them carry it (0: no fill).
+    With 2 (and ``view_unit`` 0.2) the small room's labels hold far better at 10x (docs/BENCHMARKS.md),
+    but on two touching objects the fill blurs their contact band (a sphere above a plane merges with
+    it at 3x), so it is off by default."""
     min_common_views: int = 8
     """Two neighbours are compared only when both are visible in at least this many views."""
     link_agreement: float = 0.85
