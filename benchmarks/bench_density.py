@@ -6,17 +6,19 @@ its Gaussian count with ``benchmarks/_bigscene.resample_gaussians`` (copies that
 covariance: the same surfaces, denser). Every density sees the same cameras, the same ground-truth id
 maps (rendered once from the 1x scene) and the same SIMULATED masks (``realm.sim.simulate_instance_masks``,
 an EVALUATION TOOL drawing SAM-like errors from ground truth), so only the density changes. Per density:
-association (``realm.field.associate``, default ``AssociationConfig``), training (``TrainConfig`` with
-``--steps``), held-out best-match IoU per GT instance, and the number of ids against the number of GT
-instances the training views show.
+association (``realm.field.associate``; ``--modes``: absolute and/or density-relative thresholds, the
+latter with ``--fill-votes`` / ``--view-unit``), training (``TrainConfig`` with ``--steps``), held-out
+best-match IoU per GT instance, the same IoU of the association's labels rendered without a field
+("labels IoU": association losses apart from training losses), and the number of ids against the
+number of GT instances the training views show.
 
 Target (issue: real-scene statistics): IoU at 10x within 0.03 of 1x, ids within 10 % of the instances.
 
-CPU (small preset, 1x/3x/10x; about 10-20 minutes on 2 cores):
-    PYTHONPATH=src python benchmarks/bench_density.py --threads 2
+CPU (small preset, 1x/3x/10x; about 12 minutes per mode on a loaded 2-core machine):
+    PYTHONPATH=src python benchmarks/bench_density.py --threads 1
 GPU (the default room, 1x/3x/10x = 52k/157k/525k Gaussians):
     source .gpu/setup.sh && PYTHONPATH=src:$PYTHONPATH python benchmarks/bench_density.py --device cuda \
-        --preset default --steps 1500 --json density.json
+        --preset default --steps 1500 --modes relative --fill-votes 2 --view-unit 0.2 --json density.json
 """
 
 from __future__ import annotations
