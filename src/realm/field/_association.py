@@ -496,9 +496,10 @@ def _propagate(
 ) -> np.ndarray:
     """Every seen Gaussian without an id takes the id its assigned masks vote for most, provided those
     masks hold it in at least ``propagate_share`` of the views that label it, and (``density_relative``)
-    a Gaussian of that id lies within ``link_radius`` times the (N,) scene ``spacing`` of the denser of
-    the two and the median spacing of the id's Gaussians (labelled by its neighbours: a floater in front of an object, which the object's masks cover
-    in every view, stays unlabelled, and passes no id on to the floaters near it)."""
+    a Gaussian of that id lies within ``link_radius`` times its spacing among the id-holding Gaussians
+    and at most the id's median (N,) scene ``spacing`` (labelled by its neighbours: a floater in front
+    of an object, which the object's masks cover in every view, stays unlabelled, and passes no id on
+    to the floaters near it)."""
     votes = np.zeros((len(gid), g_count + 1), np.int32)
     for v, amap in enumerate(assign):
         col = labels[:, v]
@@ -524,7 +525,7 @@ def _propagate(
         typical[k] = np.median(spacing[gid == k])
     for _ in range(cfg.propagate_rounds):
         cand = np.nonzero((want > 0) & (out == 0))[0]
-        ok = _near_own_id(pts, spacing, typical, out, cand, want[cand], cfg)
+        ok = _near_own_id(pts, typical, out, cand, want[cand], cfg)
         if not ok.any():
             break
         out[cand[ok]] = want[cand[ok]]
@@ -573,7 +574,6 @@ def fill_labels(
 
 def _near_own_id(
     pts: np.ndarray,
-    spacing: np.ndarray,
     typical: np.ndarray,
     gid: np.ndarray,
     cand: np.ndarray,
@@ -581,19 +581,22 @@ def _near_own_id(
     cfg: AssociationConfig,
 ) -> np.ndarray:
     """(len(cand),) bool: Gaussian ``cand[i]`` has a Gaussian of id ``want[i]`` (by ``gid``) among its
-    ``graph_k`` nearest id-holding Gaussians, within ``link_radius`` times the least of the (N,) scene
-    ``spacing`` at either end and the object's ``typical`` (G + 1,) spacing: a chain of floaters, whose
-    own spacing is large, never carries an id from a sparse edge of a surface into free space."""
+    ``graph_k`` nearest id-holding Gaussians, within ``link_radius`` times the lesser of that Gaussian's
+    spacing among the id-holding ones and the id's ``typical`` (G + 1,) spacing in the scene (the median
+    of its Gaussians' spacings): a chain of floaters, each far from the next, never carries an
+    id from a sparse edge of a surface into free space."""
     from scipy.spatial import cKDTree
 
     anchors = np.nonzero(gid > 0)[0]
     if not len(cand) or len(anchors) < 2:
         return np.zeros(len(cand), bool)
     k = min(cfg.graph_k, len(anchors) - 1)
-    d, nb = cKDTree(pts[anchors]).query(pts[cand], k=k)
-    d, nb = d.reshape(len(cand), k), anchors[nb.reshape(len(cand), k)]
-    reach = np.minimum(np.minimum(spacing[nb], spacing[cand][:, None]), typical[want][:, None])
-    return ((gid[nb] == want[:, None]) & (d <= cfg.link_radius * reach)).any(1)
+    tree = cKDTree(pts[anchors])
+    among = tree.query(pts[anchors], k=k + 1)[0][:, k]  # each anchor's spacing among the anchors
+    d, nb = tree.query(pts[cand], k=k)
+    d, nb = d.reshape(len(cand), k), nb.reshape(len(cand), k)
+    reach = np.minimum(among[nb], typical[want][:, None])
+    return ((gid[anchors[nb]] == want[:, None]) & (d <= cfg.link_radius * reach)).any(1)
 
 
 def _leftover_objects(
