@@ -219,6 +219,10 @@ class Counts:
     """``min_piece_area`` in Gaussians."""
     object: int
     """``min_object_area`` in Gaussians."""
+    core_views: int
+    """``min_core_views`` at this density."""
+    common_views: int
+    """``min_common_views`` at this density."""
 
     @staticmethod
     def measure(labels: np.ndarray, masks: Sequence[np.ndarray], cfg: AssociationConfig) -> Counts:
@@ -231,6 +235,8 @@ class Counts:
                 cfg.modal_view_gaussians,
                 cfg.min_piece_gaussians,
                 cfg.min_object_gaussians,
+                cfg.min_core_views,
+                cfg.min_common_views,
             )
         per_view = []
         for v, m in enumerate(masks):
@@ -242,6 +248,10 @@ class Counts:
         def count(area: float) -> int:
             return max(1, int(round(area * unit)))
 
+        scale = 1.0
+        if cfg.view_unit > 0 and unit > cfg.view_unit:
+            scale = (cfg.view_unit / unit) ** cfg.view_exponent
+
         return Counts(
             unit,
             count(cfg.min_mask_area),
@@ -249,6 +259,8 @@ class Counts:
             count(cfg.modal_view_area),
             count(cfg.min_piece_area),
             count(cfg.min_object_area),
+            max(1, int(round(cfg.min_core_views * scale))),
+            max(1, int(round(cfg.min_common_views * scale))),
         )
 
 
@@ -305,7 +317,7 @@ def _linkage(labels: np.ndarray, pts: np.ndarray, cfg: AssociationConfig, counts
         both = (li > 0) & (lj > 0)
         common[s0 : s0 + chunk] = both.sum(1)
         agree[s0 : s0 + chunk] = ((li == lj) & both).sum(1)
-    keep = common >= cfg.min_common_views
+    keep = common >= counts.common_views
     i, j = i[keep], j[keep]
     w, s = common[keep].astype(np.float64), agree[keep].astype(np.float64)
     parent = np.arange(m)
@@ -480,11 +492,14 @@ def _propagate(
     assign: list[dict[int, int]],
     cfg: AssociationConfig,
     pts: np.ndarray,
+    spacing: np.ndarray | None = None,
 ) -> np.ndarray:
     """Every seen Gaussian without an id takes the id its assigned masks vote for most, provided those
     masks hold it in at least ``propagate_share`` of the views that label it, and (``density_relative``)
-    a Gaussian of that id lies within ``link_radius`` times its own local spacing (labelled by its neighbours: a floater in
-    front of an object, which the object's masks cover in every view, stays unlabelled)."""
+    a Gaussian of that id lies within ``link_radius`` times its spacing among the id-holding Gaussians
+    and at most the id's median (N,) scene ``spacing`` (labelled by its neighbours: a floater in front
+    of an object, which the object's masks cover in every view, stays unlabelled, and passes no id on
+    to the floaters near it)."""
     votes = np.zeros((len(gid), g_count + 1), np.int32)
     for v, amap in enumerate(assign):
         col = labels[:, v]
@@ -500,25 +515,76 @@ def _propagate(
     best = votes.max(1)
     out = np.where((best > 0) & (best >= cfg.propagate_share * seen), votes.argmax(1), 0)
     out[gid > 0] = gid[gid > 0]
-    if not cfg.density_relative:
+    if not cfg.density_relative or spacing is None:
         return out
     # grown from the Gaussians that have an id, ring by ring (``propagate_rounds`` at most)
     want = out.copy()
     out = gid.copy()
+    typical = np.full(g_count + 1, np.inf)  # per id: the median spacing of the Gaussians it starts with
+    for k in np.unique(gid[gid > 0]):
+        typical[k] = np.median(spacing[gid == k])
     for _ in range(cfg.propagate_rounds):
         cand = np.nonzero((want > 0) & (out == 0))[0]
-        ok = _near_own_id(pts, out, cand, want[cand], cfg)
+        ok = _near_own_id(pts, typical, out, cand, want[cand], cfg)
         if not ok.any():
             break
         out[cand[ok]] = want[cand[ok]]
     return out
 
 
+def neighbourhood(pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each point's ``k`` nearest other points: (M, k) distances and indices, ascending (fewer columns
+    when there are fewer points). Column -1 is the point's spacing in the scene's own units: small on a
+    surface, large for a floater in free space."""
+    from scipy.spatial import cKDTree
+
+    k = min(k, len(pts) - 1)
+    if k < 1:
+        return np.zeros((len(pts), 0)), np.zeros((len(pts), 0), np.int64)
+    dist, nb = cKDTree(pts).query(pts, k=k + 1)
+    return dist[:, 1:], nb[:, 1:]
+
+
+def fill_labels(
+    labels: np.ndarray, dist: np.ndarray, nb: np.ndarray, cfg: AssociationConfig, *, chunk: int = 1 << 15
+) -> np.ndarray:
+    """(N, V) per-view labels where each Gaussian a view leaves unlabelled takes the label that most of
+    its nearest neighbours (``dist``, ``nb``: (N, k) from :func:`neighbourhood`) within ``link_radius``
+    times the denser end's spacing carry in that view, when at least ``fill_votes`` of them do (ties:
+    the nearer neighbour's). Only the view's own labels vote (one pass, no chains)."""
+    out = labels.copy()
+    k = nb.shape[1]
+    if cfg.fill_votes < 1 or k == 0:
+        return out
+    spacing = dist[:, -1]
+    for s0 in range(0, len(labels), chunk):
+        sl = slice(s0, s0 + chunk)
+        near = dist[sl] <= cfg.link_radius * np.minimum(spacing[sl, None], spacing[nb[sl]])  # (B, k)
+        lab = labels[nb[sl]] * near[..., None]  # (B, k, V) neighbour labels, 0 = none or too far
+        votes = np.zeros(lab.shape, np.int16)
+        for j in range(k):
+            votes[:, j] = ((lab == lab[:, j : j + 1]) & (lab[:, j : j + 1] > 0)).sum(1)
+        best = votes.argmax(1)  # (B, V) first (nearest) neighbour with the most votes
+        top = np.take_along_axis(votes, best[:, None], 1)[:, 0]
+        pick = np.take_along_axis(lab, best[:, None], 1)[:, 0]
+        own = out[sl]
+        own[:] = np.where((own == 0) & (top >= cfg.fill_votes), pick, own)
+    return out
+
+
 def _near_own_id(
-    pts: np.ndarray, gid: np.ndarray, cand: np.ndarray, want: np.ndarray, cfg: AssociationConfig
+    pts: np.ndarray,
+    typical: np.ndarray,
+    gid: np.ndarray,
+    cand: np.ndarray,
+    want: np.ndarray,
+    cfg: AssociationConfig,
 ) -> np.ndarray:
     """(len(cand),) bool: Gaussian ``cand[i]`` has a Gaussian of id ``want[i]`` (by ``gid``) among its
-    ``graph_k`` nearest id-holding Gaussians, within ``link_radius`` times that Gaussian's spacing."""
+    ``graph_k`` nearest id-holding Gaussians, within ``link_radius`` times the lesser of that Gaussian's
+    spacing among the id-holding ones and the id's ``typical`` (G + 1,) spacing in the scene (the median
+    of its Gaussians' spacings): a chain of floaters, each far from the next, never carries an
+    id from a sparse edge of a surface into free space."""
     from scipy.spatial import cKDTree
 
     anchors = np.nonzero(gid > 0)[0]
@@ -526,11 +592,11 @@ def _near_own_id(
         return np.zeros(len(cand), bool)
     k = min(cfg.graph_k, len(anchors) - 1)
     tree = cKDTree(pts[anchors])
-    spacing = tree.query(pts[anchors], k=k + 1)[0][:, k]
+    among = tree.query(pts[anchors], k=k + 1)[0][:, k]  # each anchor's spacing among the anchors
     d, nb = tree.query(pts[cand], k=k)
     d, nb = d.reshape(len(cand), k), nb.reshape(len(cand), k)
-    ok = (gid[anchors[nb]] == want[:, None]) & (d <= cfg.link_radius * spacing[nb])
-    return ok.any(1)
+    reach = np.minimum(among[nb], typical[want][:, None])
+    return ((gid[anchors[nb]] == want[:, None]) & (d <= cfg.link_radius * reach)).any(1)
 
 
 def _leftover_objects(
@@ -644,6 +710,12 @@ def associate(
         else:
             smp = surface_from_render(scene, cameras[v].resized_to(w, h), masks[v], cfg=cfg, backend=backend)
         labels[smp.gaussians, v] = smp.labels
+    pts = scene.means.detach().cpu().numpy()
+    spacing = None
+    if cfg.density_relative:
+        dist, nb = neighbourhood(pts, cfg.graph_k)
+        spacing = dist[:, -1] if dist.shape[1] else np.zeros(n)
+        labels = fill_labels(labels, dist, nb, cfg)
     # every count threshold in Gaussians at this scene's density
     counts = Counts.measure(labels, masks, cfg)
     # masks with too few visible Gaussians carry no reliable evidence
@@ -656,9 +728,8 @@ def associate(
 
     # only "core" Gaussians, seen in enough views, enter the graph; the others get ids afterwards
     n_seen = (labels > 0).sum(1)
-    seen = np.nonzero(n_seen >= max(cfg.min_core_views, 1))[0]
+    seen = np.nonzero(n_seen >= max(counts.core_views, 1))[0]
     comp_of = np.full(n, -1, np.int64)
-    pts = scene.means.detach().cpu().numpy()
     if len(seen):
         comp_of[seen] = _linkage(labels[seen], pts[seen], cfg, counts)
     comp_of = _merge_pieces(comp_of, labels, cfg, counts)
@@ -672,14 +743,16 @@ def associate(
     gid[comp_of < 0] = 0
 
     g_count = len(order)
-    full = _propagate(labels, gid, g_count, _assign_masks(labels, gid, g_count, cfg, counts), cfg, pts)
+    full = _propagate(
+        labels, gid, g_count, _assign_masks(labels, gid, g_count, cfg, counts), cfg, pts, spacing
+    )
     # objects too rarely seen to have core Gaussians: a greedy bank over masks that no object owns
     full, g_count = _leftover_objects(labels, full, g_count, cfg, counts)
     # objects that turn out to be the same (their majority masks coincide in most views) are merged
     merged = _merge_pieces(full - 1, labels, cfg, counts)
     full, g_count = _renumber(merged, counts.object)
     mask_assignment = _assign_masks(labels, full, g_count, cfg, counts)
-    full = _propagate(labels, full, g_count, mask_assignment, cfg, pts)
+    full = _propagate(labels, full, g_count, mask_assignment, cfg, pts, spacing)
     gaussian_sets = {i + 1: np.nonzero(full == i + 1)[0] for i in range(g_count)}
     id_maps = []
     for v, m in enumerate(masks):
