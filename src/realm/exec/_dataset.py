@@ -303,9 +303,9 @@ class DatasetRun:
         }
 
 
-def _mean(xs: Sequence[float]) -> float:
-    xs = [x for x in xs if x is not None and not math.isnan(x)]
-    return float(sum(xs) / len(xs)) if xs else float("nan")
+def _mean(xs: Sequence[float | None]) -> float:
+    vals = [x for x in xs if x is not None and not math.isnan(x)]
+    return float(sum(vals) / len(vals)) if vals else float("nan")
 
 
 def _drive(
