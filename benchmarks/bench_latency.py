@@ -26,11 +26,16 @@ the medians and the bound ``(rounds x latency + ours_total) x 1.1``. ``--prepare
 without and then with the next stage's views rendered while a round is in flight
 (``QueryConfig.prepare_next``; the order alternates query by query), so both are measured under the
 same load; the columns "local+verify views" (their renders on the critical path) and "prepared used /
-discarded" (renders done in the preparation thread) show where the time went.
+discarded" (renders done in the preparation thread) show where the time went. ``--tail`` switches the
+local (and verification) round's slow-tail rule (``QueryConfig.drop_tail``: once ``tail_quorum`` of the
+round's replies are in and the outstanding calls have run ``tail_grace`` times the median latency so
+far, they are dropped; on by default here, off in ``QueryConfig``); ``--tail both`` pairs runs without and
+with it like ``--prepare both``; the column "local round s" is the span of the last round (the local one).
 
     python benchmarks/bench_latency.py                      # CPU or CUDA (auto), the defaults above
     python benchmarks/bench_latency.py --quick              # small scene, 0.2 s per call (smoke test)
     python benchmarks/bench_latency.py --prepare both       # with and without the overlap, paired
+    python benchmarks/bench_latency.py --tail both          # with and without the slow-tail rule, paired
     source .gpu/setup.sh && PYTHONPATH=src:$PYTHONPATH python benchmarks/bench_latency.py   # GPU
 """
 
@@ -106,6 +111,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="render the next stage's views while a round is in flight (QueryConfig.prepare_next); "
         "'both': each query without, then with it (a paired comparison under the same load)",
     )
+    ap.add_argument(
+        "--tail",
+        choices=["on", "off", "both"],
+        default="on",
+        help="end the local round without its slow tail (QueryConfig.drop_tail); 'both': paired as --prepare",
+    )
+    ap.add_argument("--tail-quorum", type=float, default=None, help="QueryConfig.tail_quorum (default: its)")
+    ap.add_argument("--tail-grace", type=float, default=None, help="QueryConfig.tail_grace (default: its)")
     ap.add_argument("--quick", action="store_true", help="small scene, 24 views, 0.2 s per call, 3 queries")
     ap.add_argument("--json", type=Path, default=None, help="also write the report as JSON here")
     args = ap.parse_args(argv)
@@ -192,6 +205,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     cfg = QueryConfig(seed=args.seed, fold_verification=not args.no_fold, drop_decided=True)
     if args.realm_concurrency:
         cfg = dataclasses.replace(cfg, concurrency=args.realm_concurrency)
+    if args.tail_quorum is not None:
+        cfg = dataclasses.replace(cfg, tail_quorum=args.tail_quorum)
+    if args.tail_grace is not None:
+        cfg = dataclasses.replace(cfg, tail_grace=args.tail_grace)
     with tempfile.TemporaryDirectory() as tmp:
         gt_dir = Path(tmp)
         (gt_dir / "instances.json").write_text(json.dumps([i.to_json() for i in big.instances]))
@@ -209,12 +226,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         _ = engine.labels
         warm_s = time.perf_counter() - t0
         rows = []
-        modes = {"on": [True], "off": [False], "both": [False, True]}[args.prepare]
+        switch = {"on": [True], "off": [False], "both": [False, True]}
+        modes = [(p, t) for p in switch[args.prepare] for t in switch[args.tail]]
         runs = [(t, m) for i, t in enumerate(_queries(big, args.queries)) for m in modes[:: 1 - 2 * (i % 2)]]
-        for (text, target), prepare in runs:  # 'both': off first, then on first, alternately
+        for (text, target), (prepare, tail) in runs:  # 'both': off first, then on first, alternately
             _sync(dev)
             t0 = time.perf_counter()
-            res = engine.run(text, grounder, segmenter, cfg=dataclasses.replace(cfg, prepare_next=prepare))
+            qcfg = dataclasses.replace(cfg, prepare_next=prepare, drop_tail=tail)
+            res = engine.run(text, grounder, segmenter, cfg=qcfg)
             _sync(dev)
             wall = time.perf_counter() - t0
             s = res.accounting  # the engine's QueryAccounting summary
@@ -223,6 +242,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 {
                     "query": text,
                     "prepare": prepare,
+                    "tail": tail,
+                    "mllm_cancelled": s["mllm_cancelled"],
                     "local_views_s": tm.get("ours_local_views", 0.0),
                     "verify_views_s": tm.get("ours_verify_views", 0.0),
                     "refine_s": tm.get("ours_refine", 0.0),
@@ -245,9 +266,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 }
             )
             print(  # as it goes: a run cut short still tells its queries
-                f"{len(rows)}/{len(runs)} {text!r} prepare {'on' if prepare else 'off'}: wall {wall:.2f} s, "
+                f"{len(rows)}/{len(runs)} {text!r} {_mode(prepare, tail)}: wall {wall:.2f} s, "
                 f"wall - oracle {wall - rows[-1]['oracle_s']:.2f} s, ours {tm['ours_total']:.2f} s, "
-                f"{s['mllm_rounds']} rounds",
+                f"{s['mllm_rounds']} rounds ({' + '.join(f'{x:.2f}' for x in s['mllm_round_s'])} s), "
+                f"{s['mllm_cancelled']} dropped",
                 file=sys.stderr,
                 flush=True,
             )
@@ -270,10 +292,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         },
         "sam_latency_s": args.sam_latency,
         "realm_concurrency": cfg.concurrency,
+        "tail_rule": {"quorum": cfg.tail_quorum, "grace": cfg.tail_grace},
         "image_format": args.image_format,
         "candidate_views_s": warm_s,
         "queries": rows,
     }
+
+
+def _mode(prepare: bool, tail: bool) -> str:
+    return f"prepare {'on' if prepare else 'off'}, tail rule {'on' if tail else 'off'}"
+
+
+def _local_round_s(q: dict[str, Any]) -> float:
+    """The span of the query's last MLLM round (the local one, when the query got that far)."""
+    return q["round_s"][-1] if q["round_s"] else 0.0
 
 
 def print_report(r: dict[str, Any]) -> None:
@@ -285,7 +317,9 @@ def print_report(r: dict[str, Any]) -> None:
         f"{srv['latency_s']:g} s per call, {srv['concurrency']} slots, jitter {srv['jitter']:g}, slow tail "
         f"{srv['tail']}; realm keeps {r['realm_concurrency']} requests in flight, views sent as "
         f"{r['image_format']}; SAM: simulated, {r['sam_latency_s'] * 1000:g} ms per call. Candidate views "
-        f"rendered and cached before the first query: {r['candidate_views_s']:.2f} s."
+        f"rendered and cached before the first query: {r['candidate_views_s']:.2f} s. Slow-tail rule "
+        f"(QueryConfig.drop_tail) {'/'.join(sorted({'on' if q['tail'] else 'off' for q in r['queries']}))}: "
+        f"quorum {r['tail_rule']['quorum']:g}, grace {r['tail_rule']['grace']:g}x the median latency."
     )
     rows = []
     for q in r["queries"]:
@@ -293,6 +327,7 @@ def print_report(r: dict[str, Any]) -> None:
             (
                 q["query"],
                 "on" if q["prepare"] else "off",
+                "on" if q["tail"] else "off",
                 "yes" if q["correct"] else "no",
                 f"{q['wall_s']:.2f}",
                 f"{q['wall_s'] - q['oracle_s']:.2f}",
@@ -303,22 +338,26 @@ def print_report(r: dict[str, Any]) -> None:
                 str(q["mllm_calls"]),
                 str(q["rounds"]),
                 " + ".join(f"{t:.2f}" for t in q["round_s"]),
+                f"{_local_round_s(q):.2f}",
+                str(q["mllm_cancelled"]),
                 str(q["sam_calls"]),
                 str(q["prompt_tokens"]),
                 "/".join(q["image_sizes"]),
             )
         )
     meds = {}
-    for mode in sorted({q["prepare"] for q in r["queries"]}):
-        qs = [q for q in r["queries"] if q["prepare"] == mode]
+    for mode in sorted({(q["prepare"], q["tail"]) for q in r["queries"]}):
+        qs = [q for q in r["queries"] if (q["prepare"], q["tail"]) == mode]
         med = {k: statistics.median(q[k] for q in qs) for k in ("wall_s", "ours_s", "mllm_calls", "rounds")}
         med["wall_excl"] = statistics.median(q["wall_s"] - q["oracle_s"] for q in qs)
         med["views"] = statistics.median(q["local_views_s"] + q["verify_views_s"] for q in qs)
+        med["local_round"] = statistics.median(_local_round_s(q) for q in qs)
         meds[mode] = med
         rows.append(
             (
                 "**median**",
-                "on" if mode else "off",
+                "on" if mode[0] else "off",
+                "on" if mode[1] else "off",
                 f"{sum(q['correct'] for q in qs)}/{len(qs)}",
                 f"**{med['wall_s']:.2f}**",
                 f"**{med['wall_excl']:.2f}**",
@@ -329,6 +368,8 @@ def print_report(r: dict[str, Any]) -> None:
                 f"{med['mllm_calls']:g}",
                 f"**{med['rounds']:g}**",
                 "",
+                f"**{med['local_round']:.2f}**",
+                "",
                 "",
                 "",
                 "",
@@ -337,6 +378,7 @@ def print_report(r: dict[str, Any]) -> None:
     header = (
         "query",
         "prepare",
+        "tail rule",
         "target",
         "wall s",
         "wall - oracle s",
@@ -347,6 +389,8 @@ def print_report(r: dict[str, Any]) -> None:
         "MLLM calls",
         "rounds",
         "round s",
+        "local round s",
+        "MLLM dropped",
         "SAM calls",
         "prompt tokens",
         "sent sizes",
@@ -361,8 +405,10 @@ def print_report(r: dict[str, Any]) -> None:
     for mode, med in meds.items():
         bound = (med["rounds"] * srv["latency_s"] + med["ours_s"]) * 1.1
         print(
-            f"\nprepare {'on' if mode else 'off'}: bound (median rounds x {srv['latency_s']:g} s + median ours) "
-            f"x 1.1 = {bound:.2f} s; median wall - oracle = {med['wall_excl']:.2f} s."
+            f"\n{_mode(*mode)}: bound (median rounds x {srv['latency_s']:g} s + median ours) x 1.1 = "
+            f"{bound:.2f} s; median wall - oracle = {med['wall_excl']:.2f} s "
+            f"({'within' if med['wall_excl'] <= bound else 'over'} the bound); median local round "
+            f"{med['local_round']:.2f} s."
         )
     print(
         f"Server: {srv['requests']} requests, at most {srv['max_in_service']} in service and "

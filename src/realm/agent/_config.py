@@ -103,6 +103,19 @@ class QueryConfig:
     the dropped views. Off by default: which replies are dropped depends on their arrival order, so the
     votes and answers of a result would vary run to run (the target does not); the latency benchmark
     turns it on."""
+    drop_tail: bool = False
+    """End the local round (with the verification close-ups folded in, or the verification round of its
+    own) without its slow tail: once ``tail_quorum`` of its replies are in and every outstanding call has
+    run longer than ``tail_grace`` times the median latency of the replies received so far, the
+    outstanding calls are cancelled (booked as cancelled calls) and their views count as not grounded (no
+    local mask; a close-up's vote lost). Off by default: which replies are dropped depends on their
+    arrival order, so a result's local masks and refined mask would vary run to run; the latency
+    benchmark turns it on."""
+    tail_quorum: float = 0.75
+    """Share of a round's calls whose replies must be in before ``drop_tail`` may end it (1.0: never)."""
+    tail_grace: float = 1.5
+    """``drop_tail`` drops the outstanding calls once each has run this many times the median latency of
+    the round's replies so far (above 1 + the server's jitter, so that an ordinary reply is not dropped)."""
     prepare_next: bool = True
     """Render the likely target's local views (candidates that see it, close-ups) in one worker thread
     while the global (or fallback) round is still in flight, once the answers so far make one id the

@@ -16,6 +16,12 @@ replies are still outstanding. After each finished answer the caller's hooks see
 Two limits bound every round: a call that runs longer than ``call_timeout_s`` is dropped (its view
 counts as not grounded), and ``deadline_s`` after the round started every outstanding call is dropped.
 A round is never waited for indefinitely.
+
+A round may also end without its slow tail (``tail``, a :class:`TailRule`): once ``quorum`` of its
+replies are in and every outstanding call has run longer than ``grace`` times the median latency of the
+replies received so far, the outstanding calls are dropped (cancelled; recorded as cancelled calls;
+their views count as not grounded). Which calls that drops depends on arrival order, so callers keep it
+off unless asked (``QueryConfig.drop_tail``).
 """
 
 from __future__ import annotations
@@ -24,6 +30,8 @@ import asyncio
 import concurrent.futures
 import contextvars
 import dataclasses
+import math
+import statistics
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -75,6 +83,35 @@ class RoundOutcome:
     """Seconds from the round's start until the first SAM call began (None: no SAM call)."""
     last_reply_s: float | None = None
     """Seconds from the round's start until the last reply that was not dropped arrived."""
+    tail_dropped: list[int] = dataclasses.field(default_factory=list)
+    """Indices of the jobs dropped by the tail rule (a subset of ``dropped``)."""
+
+
+@dataclass(frozen=True)
+class TailRule:
+    """End a round without its slow tail (see the module docstring)."""
+
+    quorum: float
+    """Share of the round's calls whose replies must be in before the outstanding ones may be dropped."""
+    grace: float
+    """The outstanding calls are dropped once each has run this many times the median latency of the
+    replies received so far in the round."""
+
+    def wait_s(
+        self, n_calls: int, latencies: Sequence[float], running: Sequence[float | None]
+    ) -> float | None:
+        """Seconds until the outstanding calls may be dropped (<= 0: now), or None while this rule cannot
+        end the round: nothing outstanding, fewer than ``quorum`` of the ``n_calls`` replies in
+        (``latencies``: their seconds from call start to reply), or a call still queued (None in
+        ``running``: the outstanding calls' seconds since they started)."""
+        need = max(1, math.ceil(self.quorum * n_calls - 1e-9))
+        if not running or len(latencies) < need or any(r is None for r in running):
+            return None
+        return self.grace * statistics.median(latencies) - min(r for r in running if r is not None)
+
+    def reason(self) -> str:
+        """The ``grounding.error`` of a dropped call."""
+        return f"dropped: slow tail (quorum {self.quorum:g} in, past {self.grace:g}x their median latency)"
 
 
 def _dropped(job: ViewJob, why: str) -> LMSegResult:
@@ -93,6 +130,7 @@ async def _run(
     decide: Hook | None,
     extend: Hook | None,
     observe: Hook | None = None,
+    tail: TailRule | None = None,
 ) -> RoundOutcome:
     t0 = time.perf_counter()
     sem = asyncio.Semaphore(max(1, concurrency))
@@ -106,14 +144,18 @@ async def _run(
     tasks: dict[int, asyncio.Task] = {}
     first_sam: list[float] = []
     last_reply: list[float] = []
+    started: dict[int, float] = {}  # job index -> its call's start (a slot taken)
+    replied: dict[int, float] = {}  # job index -> seconds from its call's start to its reply
+    tail_dropped: list[int] = []
 
-    async def ground(job: ViewJob) -> Grounding:
+    async def ground(i: int) -> Grounding:
+        job = jobs[i]
         if job.stage:
             book_stage(job.stage)  # this task's own context
         kw = {} if job.context is None else {"context": job.context}
         issued = time.perf_counter()
         async with sem:
-            t1 = time.perf_counter()
+            t1 = started[i] = time.perf_counter()
             if native is not None:
                 coro = native(job.image, query, **kw)
             else:
@@ -127,13 +169,14 @@ async def _run(
         if not records:
             wh = (int(job.image.shape[1]), int(job.image.shape[0]))
             record_call("mllm", issued=issued, image_wh=wh, orig_wh=wh, ok=g.error is None)
+        replied[i] = time.perf_counter() - t1
         if not g.latency_s:
-            g = dataclasses.replace(g, latency_s=time.perf_counter() - t1)
+            g = dataclasses.replace(g, latency_s=replied[i])
         return g
 
     async def one(i: int) -> None:
         job = jobs[i]
-        g = await ground(job)
+        g = await ground(i)
         last_reply.append(time.perf_counter() - t0)
 
         def finish() -> LMSegResult:
@@ -147,6 +190,24 @@ async def _run(
     def start(i: int) -> None:
         tasks[i] = asyncio.ensure_future(one(i))
 
+    def drop(idx: list[int], why: str) -> None:
+        for i in idx:
+            tasks[i].cancel()
+            dropped.append(i)
+            answers[i] = _dropped(jobs[i], why)
+
+    def waiting() -> list[int]:
+        """The jobs whose replies have not come (a job whose reply came may still be in SAM)."""
+        return [i for i in tasks if i not in replied and i not in answers]
+
+    def tail_wait() -> float | None:
+        """:meth:`TailRule.wait_s` for the calls still waiting, now (None: no rule, or it cannot apply)."""
+        if tail is None or not waiting():
+            return None
+        now = time.perf_counter()
+        running = [now - started[i] if i in started else None for i in waiting()]
+        return tail.wait_s(len(jobs), list(replied.values()), running)
+
     for i in range(len(jobs)):
         start(i)
     extended = False
@@ -157,12 +218,18 @@ async def _run(
                 break
             left = deadline_s - (time.perf_counter() - t0)
             if left <= 0:
-                for i in [i for i, t in tasks.items() if t in pending]:
-                    tasks[i].cancel()
-                    dropped.append(i)
-                    answers[i] = _dropped(jobs[i], f"dropped: round deadline {deadline_s:g} s")
+                late = [i for i, t in tasks.items() if t in pending]
+                drop(late, f"dropped: round deadline {deadline_s:g} s")
                 break
-            done, _ = await asyncio.wait(pending, timeout=left, return_when=asyncio.FIRST_COMPLETED)
+            wait = tail_wait()
+            if wait is not None and wait <= 0 and tail is not None:
+                tail_dropped.extend(waiting())
+                drop(waiting(), tail.reason())
+                continue  # the replies already in still finish (SAM)
+            timeout = left if wait is None else min(left, wait)
+            done, _ = await asyncio.wait(pending, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+            if not done:
+                continue  # the tail rule's wait (or the deadline) ran out: check again
             for i, t in tasks.items():
                 if t in done and i not in answers:
                     exc = t.exception()
@@ -181,10 +248,7 @@ async def _run(
             if observe is not None:
                 observe(dict(answers), outstanding)
             if outstanding and decide is not None and decide(dict(answers), outstanding):
-                for i in sorted(outstanding):
-                    tasks[i].cancel()
-                    dropped.append(i)
-                    answers[i] = _dropped(jobs[i], "dropped: the votes already decided")
+                drop(sorted(outstanding), "dropped: the votes already decided")
                 break
     finally:
         for t in tasks.values():
@@ -205,6 +269,7 @@ async def _run(
         ids,
         first_sam_s=min(first_sam) if first_sam else None,
         last_reply_s=max(kept) if kept else None,
+        tail_dropped=sorted(tail_dropped),
     )
 
 
@@ -220,6 +285,7 @@ def run_round(
     decide: Hook | None = None,
     extend: Hook | None = None,
     observe: Hook | None = None,
+    tail: TailRule | None = None,
 ) -> RoundOutcome:
     """Ask ``grounder`` about every job's view and finish each answer as it arrives (see the module
     docstring). Works from inside a running event loop too (then in a worker thread)."""
@@ -234,6 +300,7 @@ def run_round(
         decide=decide,
         extend=extend,
         observe=observe,
+        tail=tail,
     )
     try:
         asyncio.get_running_loop()

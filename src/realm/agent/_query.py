@@ -16,7 +16,7 @@ import torch
 from realm.agent._config import QueryConfig
 from realm.agent._lmseg import LMSegResult
 from realm.agent._oracle import GroundTruthSource
-from realm.agent._pipeline import Answers, RoundOutcome, ViewJob, run_round, vote_decided
+from realm.agent._pipeline import Answers, RoundOutcome, TailRule, ViewJob, run_round, vote_decided
 from realm.agent._prepare import StagePrep
 from realm.agent._refine import refine_mask
 from realm.agent._robust import spatial_core
@@ -554,7 +554,9 @@ class QueryEngine:
         observe = self._observe_verify(q, cand, votes, scores, ranked, len(rv.images))
         with q.acc.stage("verify"):
             jobs = self._jobs(rv, contexts)
-            answers = self._round(q, jobs, "verify", ids_key="ours_verify_vote", observe=observe).answers
+            answers = self._round(
+                q, jobs, "verify", ids_key="ours_verify_vote", observe=observe, tail=self._tail_rule(q.cfg)
+            ).answers
         self._apply_verify(q, answers, ranked, votes, scores)
         return answers
 
@@ -580,7 +582,9 @@ class QueryEngine:
         q.stage("local views")
         observe = self._observe_verify(q, cand, votes, scores, ranked, n_v)
         with q.acc.stage("verify+local"):
-            rnd = self._round(q, jobs, "local", ids_key="ours_local_filter", observe=observe)
+            rnd = self._round(
+                q, jobs, "local", ids_key="ours_local_filter", observe=observe, tail=self._tail_rule(q.cfg)
+            )
         verify = rnd.answers[:n_v]
         self._apply_verify(q, verify, ranked, votes, scores)
         if local is None:
@@ -659,7 +663,9 @@ class QueryEngine:
         with q.timer.add("ours_local_views", exclude=ORACLE_KEY):
             contexts = self.view_contexts(local, q.timer)
         with q.acc.stage("local"):
-            lanswers = self._lmseg_views(q, local, contexts, "local", ids_key="ours_local_filter")
+            jobs = self._jobs(local, contexts)
+            tail = self._tail_rule(q.cfg)
+            lanswers = self._round(q, jobs, "local", ids_key="ours_local_filter", tail=tail).answers
         return local, lanswers, self._local_filter(q, local, lanswers, target)
 
     def _refinement_stage(
@@ -685,12 +691,6 @@ class QueryEngine:
             cfg=q.cfg,
         )
         return self._spatial_core(refined, q.cfg)
-
-    def _lmseg_views(
-        self, q: _Query, rv: RenderedViews, contexts: list[ViewContext | None], key: str, *, ids_key: str
-    ) -> list[LMSegResult]:
-        """LMSeg on the rendered views ``rv`` as one round (:meth:`_round`)."""
-        return self._round(q, self._jobs(rv, contexts), key, ids_key=ids_key).answers
 
     @staticmethod
     def _jobs(rv: RenderedViews, contexts: list[ViewContext | None], stage: str = "") -> list[ViewJob]:
@@ -721,6 +721,11 @@ class QueryEngine:
         q.timer.book(f"sam_{key}", rnd.sam_s)
         q.timer.book(ids_key, rnd.ids_s)
         return rnd
+
+    @staticmethod
+    def _tail_rule(cfg: QueryConfig) -> TailRule | None:
+        """The local (and verification) rounds' slow-tail rule (``QueryConfig.drop_tail``; None: off)."""
+        return TailRule(cfg.tail_quorum, cfg.tail_grace) if cfg.drop_tail else None
 
     def _decide_margin(self, cfg: QueryConfig) -> int:
         """Votes the leader must keep ahead for outstanding replies to be dropped (``verify_margin`` when
