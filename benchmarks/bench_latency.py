@@ -244,6 +244,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     "prepare": prepare,
                     "tail": tail,
                     "mllm_cancelled": s["mllm_cancelled"],
+                    "tail_dropped": sum(
+                        (a.grounding.error or "").startswith("dropped: slow tail")
+                        for a in res.local_answers + res.verify_answers
+                    ),
                     "local_views_s": tm.get("ours_local_views", 0.0),
                     "verify_views_s": tm.get("ours_verify_views", 0.0),
                     "refine_s": tm.get("ours_refine", 0.0),
@@ -269,7 +273,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 f"{len(rows)}/{len(runs)} {text!r} {_mode(prepare, tail)}: wall {wall:.2f} s, "
                 f"wall - oracle {wall - rows[-1]['oracle_s']:.2f} s, ours {tm['ours_total']:.2f} s, "
                 f"{s['mllm_rounds']} rounds ({' + '.join(f'{x:.2f}' for x in s['mllm_round_s'])} s), "
-                f"{s['mllm_cancelled']} dropped",
+                f"{s['mllm_cancelled']} dropped ({rows[-1]['tail_dropped']} by the tail rule)",
                 file=sys.stderr,
                 flush=True,
             )
@@ -339,7 +343,7 @@ def print_report(r: dict[str, Any]) -> None:
                 str(q["rounds"]),
                 " + ".join(f"{t:.2f}" for t in q["round_s"]),
                 f"{_local_round_s(q):.2f}",
-                str(q["mllm_cancelled"]),
+                f"{q['mllm_cancelled']} ({q['tail_dropped']})",
                 str(q["sam_calls"]),
                 str(q["prompt_tokens"]),
                 "/".join(q["image_sizes"]),
@@ -390,7 +394,7 @@ def print_report(r: dict[str, Any]) -> None:
         "rounds",
         "round s",
         "local round s",
-        "MLLM dropped",
+        "MLLM dropped (tail rule)",
         "SAM calls",
         "prompt tokens",
         "sent sizes",

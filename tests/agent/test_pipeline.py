@@ -207,7 +207,7 @@ def test_tail_rule_in_a_query_and_the_result_unchanged_with_it_off():
         scene,
         field,
         orbit(16, 4.0, 0.0),
-        cfg=QueryConfig(render_max_side=96, n_cluster=8, steps=5),
+        cfg=QueryConfig(render_max_side=96, n_cluster=8, steps=5, local_scale=1.0, refine_max_side=48),
         backend="torch",
         ground_truth=oracle,
     )
