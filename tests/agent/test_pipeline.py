@@ -10,9 +10,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from realm.agent._pipeline import TailRule, ViewJob, run_round, vote_decided
+from realm.errors import ConfigError
 from realm.models._accounting import QueryAccounting, call_rounds, current_stage
 from realm.models._types import BoxMask, Grounding
 
@@ -145,6 +147,9 @@ def test_tail_rule_waits_for_a_quorum_then_for_grace_times_the_median():
     assert rule.wait_s(8, [1.0] * 8, []) is None  # nothing outstanding
     assert TailRule(quorum=1.0, grace=1.5).wait_s(8, [1.0] * 7, [9.0]) is None  # 1.0: never
     assert TailRule(quorum=0.0, grace=1.5).wait_s(4, [], [9.0]) is None  # at least one reply
+    assert TailRule(quorum=0.7, grace=1.0).wait_s(10, [1.0] * 7, [1.0, 1.0, 1.0]) <= 0  # 7 of 10 suffice
+    with pytest.raises(ConfigError, match="grace 0.5"):
+        TailRule(quorum=0.75, grace=0.5)
 
 
 def test_tail_rule_ends_a_round_without_its_slow_reply():

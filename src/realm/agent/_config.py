@@ -115,7 +115,8 @@ class QueryConfig:
     """Share of a round's calls whose replies must be in before ``drop_tail`` may end it (1.0: never)."""
     tail_grace: float = 1.5
     """``drop_tail`` drops the outstanding calls once each has run this many times the median latency of
-    the round's replies so far (above 1 + the server's jitter, so that an ordinary reply is not dropped)."""
+    the round's replies so far (at least 1; above 1 + the server's jitter, so that an ordinary reply is
+    not dropped)."""
     prepare_next: bool = True
     """Render the likely target's local views (candidates that see it, close-ups) in one worker thread
     while the global (or fallback) round is still in flight, once the answers so far make one id the

@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from realm.agent._lmseg import LMSegResult, finish_lmseg
+from realm.errors import ConfigError
 from realm.models._accounting import book_stage, record_call
 from realm.models._types import BoxSegmenter, Grounder, Grounding, ViewContext
 
@@ -97,6 +98,12 @@ class TailRule:
     """The outstanding calls are dropped once each has run this many times the median latency of the
     replies received so far in the round."""
 
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.quorum <= 1.0 and self.grace >= 1.0):
+            raise ConfigError(
+                f"tail rule: quorum {self.quorum:g} must be in [0, 1] and grace {self.grace:g} at least 1"
+            )
+
     def wait_s(
         self, n_calls: int, latencies: Sequence[float], running: Sequence[float | None]
     ) -> float | None:
@@ -104,7 +111,7 @@ class TailRule:
         end the round: nothing outstanding, fewer than ``quorum`` of the ``n_calls`` replies in
         (``latencies``: their seconds from call start to reply), or a call still queued (None in
         ``running``: the outstanding calls' seconds since they started)."""
-        need = max(1, math.ceil(self.quorum * n_calls - 1e-9))
+        need = max(1, math.ceil(self.quorum * n_calls - 1e-9))  # 1e-9: 0.7 x 10 is 7 replies, not 8
         if not running or len(latencies) < need or any(r is None for r in running):
             return None
         return self.grace * statistics.median(latencies) - min(r for r in running if r is not None)
