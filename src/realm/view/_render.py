@@ -12,7 +12,7 @@ stopped.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -45,8 +45,9 @@ class RenderConfig:
     largest (0: all). With the PyTorch backend a frame's cost hardly falls with its size, because every
     Gaussian still fills a whole tile (a 64x48 frame of 52k Gaussians costs as much as a 320x240 one),
     so moving frames thin the scene instead; the full-size frame after a stop shows every Gaussian."""
-    frame_budget_s: float = 0.1
-    """Target time for one frame while the camera moves; the moving resolution adapts to meet it."""
+    frame_budget_s: float = 0.05
+    """Target time for one frame while the camera moves; the moving resolution adapts to meet it (a
+    moving frame in flight when the camera stops delays the still frame by up to this much)."""
     still_after_s: float = 0.03
     """Shortest stop delay: a camera with no update for this long (or for ``stop_gap_factor`` times
     the browser's recent interval between camera messages, if longer) counts as stopped and gets a
@@ -78,6 +79,14 @@ class RenderConfig:
     """torch intra-op threads while the server draws a frame on the CPU (None: leave torch's setting).
     One: on a 2-core machine shared with other work, two threads made the projection 5-60x slower
     (every operation waits for a descheduled thread), and the query worker needs a core too."""
+    still_cpu_threads: int | None = None
+    """torch intra-op threads for the full-size frame after a camera stop (None: torch's own setting,
+    every core). On an idle 2-core CPU two threads drew the 320x240 default room in 0.34 s against
+    0.58 s with one, which decides whether the still frame arrives within half a second."""
+
+    def still(self) -> RenderConfig:
+        """This configuration for the full-size frame after a camera stop (``still_cpu_threads``)."""
+        return replace(self, cpu_threads=self.still_cpu_threads)
 
     def raster(self):
         from realm.render import RasterConfig

@@ -295,7 +295,7 @@ class Viewer:
             scene, sel, segs, feats = self._moving(scene, sel, segs, feats)
         return render_frame(
             scene, camera, mode=mode, selection=sel, segments=segs, field_features=feats, field=self.field,
-            cfg=self.cfg.render,
+            cfg=self.cfg.render if moving else self.cfg.render.still(),
         )  # fmt: skip
 
     def pick(self, camera, uv: tuple[float, float]) -> int:
