@@ -239,7 +239,16 @@ def test_sigint_to_a_field_build_leaves_nothing(synth):
     }
     cmd = [sys.executable, "-m", "realm.cli", "field", "build", str(root / "scene"), "--out", str(out)]
     cmd += ["--device", "cpu", "--backend", "torch", "--train.steps", "1000000", "--train.max-side", "48"]
-    p = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # the child gets SIGINT's default action, as from a shell: a pytest-xdist worker may run with SIGINT
+    # ignored, which a child inherits (and then Python installs no KeyboardInterrupt handler)
+    p = subprocess.Popen(
+        cmd,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     try:
         t0 = time.monotonic()
         while p.poll() is None and time.monotonic() - t0 < 60:
@@ -248,8 +257,7 @@ def test_sigint_to_a_field_build_leaves_nothing(synth):
                 break
         time.sleep(1.0)
         p.send_signal(signal.SIGINT)
-        # generous: on a loaded 2-core machine the interrupted step and the clean-up took over 30 s
-        _, err = p.communicate(timeout=120)
+        _, err = p.communicate(timeout=60)
     finally:
         if p.poll() is None:
             p.kill()
