@@ -159,6 +159,17 @@ def write_json(path: Path, obj: Any) -> None:
     path.write_text(json.dumps(obj, indent=2, default=num) + "\n")
 
 
+def finish_report(report: dict, *, t0: float, print_report, json_path: Path | None) -> int:
+    """A benchmark's ending: ``report["wall_s"]`` since ``t0`` (perf_counter), the tables, the wall
+    clock, and the report as JSON at ``json_path`` (None: none). Returns the exit status 0."""
+    report["wall_s"] = time.perf_counter() - t0
+    print_report(report)
+    print(f"\nwall clock, everything: {report['wall_s']:.1f} s")
+    if json_path is not None:
+        write_json(json_path, report)
+    return 0
+
+
 def _sync(device: torch.device | str) -> None:
     if torch.device(device).type == "cuda":
         torch.cuda.synchronize()

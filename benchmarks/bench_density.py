@@ -43,12 +43,12 @@ import torch  # noqa: E402
 from _bigscene import (  # noqa: E402
     BigScene,
     device_name,
+    finish_report,
     print_table,
     render_backend,
     render_gt_maps,
     resample_gaussians,
     resolve,
-    write_json,
 )
 
 
@@ -298,12 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     t0 = time.perf_counter()
     report = run(args)
-    report["wall_s"] = time.perf_counter() - t0
-    print_report(report)
-    print(f"\nwall clock, everything: {report['wall_s']:.1f} s")
-    if args.json is not None:
-        write_json(args.json, report)
-    return 0
+    return finish_report(report, t0=t0, print_report=print_report, json_path=args.json)
 
 
 if __name__ == "__main__":

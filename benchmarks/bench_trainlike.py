@@ -217,7 +217,7 @@ def print_report(r: dict[str, Any]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    from _bigscene import device_name, resolve, write_json
+    from _bigscene import device_name, finish_report, resolve
 
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -227,12 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         "p": args.p,
         "tracks": {f"{t} {m}": run_track(t, dirs[t], args, m) for t in args.tracks for m in args.modes},
     }
-    report["wall_s"] = time.perf_counter() - t0
-    print_report(report)
-    print(f"\nwall clock: {report['wall_s']:.0f} s")
-    if args.json is not None:
-        write_json(args.json, report)
-    return 0
+    return finish_report(report, t0=t0, print_report=print_report, json_path=args.json)
 
 
 if __name__ == "__main__":

@@ -19,8 +19,11 @@ from __future__ import annotations
 import concurrent.futures
 import contextvars
 import time
-from collections.abc import Callable, Hashable
+from collections.abc import Callable
 from typing import Any
+
+PrepKey = tuple
+"""A piece of work's key: (stage, ...), e.g. ("local", target id)."""
 
 
 class StagePrep:
@@ -31,13 +34,13 @@ class StagePrep:
         self.enabled = enabled
         self.clock = clock
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
-        self._jobs: dict[Hashable, concurrent.futures.Future] = {}
+        self._jobs: dict[PrepKey, concurrent.futures.Future] = {}
         self.seconds: dict[str, float] = {}
         """'prep_used' / 'prep_discarded': the preparation thread's seconds of taken / discarded guesses."""
-        self._taken: set[Hashable] = set()
-        self.started: list[Hashable] = []
+        self._taken: set[PrepKey] = set()
+        self.started: list[PrepKey] = []
         """Keys started, in order (a key is started once)."""
-        self.hits: list[Hashable] = []
+        self.hits: list[PrepKey] = []
         """Keys a stage took from the preparation thread."""
 
     def _timed(self, fn: Callable[[], Any]) -> Callable[[], tuple[Any, float]]:
@@ -49,7 +52,7 @@ class StagePrep:
         ctx = contextvars.copy_context()
         return lambda: ctx.run(job)
 
-    def _submit(self, key: Hashable, fn: Callable[[], Any]) -> concurrent.futures.Future:
+    def _submit(self, key: PrepKey, fn: Callable[[], Any]) -> concurrent.futures.Future:
         if self._pool is None:
             self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="realm-prepare")
         fut = self._pool.submit(self._timed(fn))
@@ -57,7 +60,7 @@ class StagePrep:
         self.started.append(key)
         return fut
 
-    def start(self, key: Hashable, fn: Callable[[], Any], *, supersedes: Callable[[Hashable], bool]) -> None:
+    def start(self, key: PrepKey, fn: Callable[[], Any], *, supersedes: Callable[[PrepKey], bool]) -> None:
         """Start ``fn`` for ``key`` unless already started (or taken by a stage); queued (not yet running)
         work whose key ``supersedes(other)`` says this guess replaces is cancelled."""
         if not self.enabled or key in self._jobs or key in self._taken:
@@ -67,7 +70,7 @@ class StagePrep:
                 del self._jobs[other]
         self._submit(key, fn)
 
-    def run(self, key: Hashable, fn: Callable[[], Any]) -> Any:
+    def run(self, key: PrepKey, fn: Callable[[], Any]) -> Any:
         """The result of ``fn`` for ``key``: the prepared one (waiting for it), else ``fn()`` computed in
         the preparation thread now (queued guesses for other keys are cancelled first)."""
         if not self.enabled:

@@ -633,9 +633,7 @@ class QueryEngine:
         if not (self.labels == leader).any():
             return
         fn = partial(self._render_local_views, cfg, cand, leader)
-        q.prep.start(
-            ("local", leader), fn, supersedes=lambda key: isinstance(key, tuple) and key[0] == "local"
-        )
+        q.prep.start(("local", leader), fn, supersedes=lambda key: key[0] == "local")
 
     def _local_filter(
         self, q: _Query, local: RenderedViews, lanswers: list[LMSegResult], target: int
