@@ -27,10 +27,12 @@ without and then with the next stage's views rendered while a round is in flight
 (``QueryConfig.prepare_next``; the order alternates query by query), so both are measured under the
 same load; the columns "local+verify views" (their renders on the critical path) and "prepared used /
 discarded" (renders done in the preparation thread) show where the time went. ``--tail`` switches the
-local (and verification) round's slow-tail rule (``QueryConfig.drop_tail``: once ``tail_quorum`` of the
-round's replies are in and the outstanding calls have run ``tail_grace`` times the median latency so
-far, they are dropped; on by default here, off in ``QueryConfig``); ``--tail both`` pairs runs without and
-with it like ``--prepare both``; the column "local round s" is the span of the last round (the local one).
+slow-tail rule (``QueryConfig.drop_tail``: once ``tail_quorum`` of a round's replies are in and the
+outstanding calls have run ``tail_grace`` times the median latency so far, they are dropped; on by
+default here, off in ``QueryConfig``; ``--tail-global off`` keeps it to the local and verification
+rounds); ``--tail both`` pairs runs without and with it like ``--prepare both``; the column "local
+round s" is the span of the last round (the local one). realm keeps as many requests in flight as the
+server has batch slots (``--realm-concurrency`` to change).
 
     python benchmarks/bench_latency.py                      # CPU or CUDA (auto), the defaults above
     python benchmarks/bench_latency.py --quick              # small scene, 0.2 s per call (smoke test)
@@ -95,7 +97,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--realm-concurrency",
         type=int,
         default=None,
-        help="realm's requests in flight (default: QueryConfig's)",
+        help="realm's requests in flight (default: the server's --concurrency, as the README advises; "
+        "QueryConfig's default is 8)",
     )
     ap.add_argument("--image-format", choices=["jpeg", "png"], default="jpeg", help="encoding of sent views")
     ap.add_argument("--seed", type=int, default=0)
@@ -116,6 +119,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         choices=["on", "off", "both"],
         default="on",
         help="end the local round without its slow tail (QueryConfig.drop_tail); 'both': paired as --prepare",
+    )
+    ap.add_argument(
+        "--tail-global",
+        choices=["on", "off"],
+        default="on",
+        help="with --tail on, the global round drops its slow tail too (QueryConfig.drop_tail_global)",
     )
     ap.add_argument("--tail-quorum", type=float, default=None, help="QueryConfig.tail_quorum (default: its)")
     ap.add_argument("--tail-grace", type=float, default=None, help="QueryConfig.tail_grace (default: its)")
@@ -202,9 +211,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     backend = render_backend(args.backend, dev)
     big = build_scene(args, dev)
     field = gt_field(big, noise=0.05, scale=10.0, seed=args.seed)
-    cfg = QueryConfig(seed=args.seed, fold_verification=not args.no_fold, drop_decided=True)
-    if args.realm_concurrency:
-        cfg = dataclasses.replace(cfg, concurrency=args.realm_concurrency)
+    cfg = QueryConfig(
+        seed=args.seed,
+        fold_verification=not args.no_fold,
+        drop_decided=True,
+        drop_tail_global=args.tail_global == "on",
+        concurrency=args.realm_concurrency or args.concurrency,
+    )
     if args.tail_quorum is not None:
         cfg = dataclasses.replace(cfg, tail_quorum=args.tail_quorum)
     if args.tail_grace is not None:
@@ -296,7 +309,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         },
         "sam_latency_s": args.sam_latency,
         "realm_concurrency": cfg.concurrency,
-        "tail_rule": {"quorum": cfg.tail_quorum, "grace": cfg.tail_grace},
+        "tail_rule": {"quorum": cfg.tail_quorum, "grace": cfg.tail_grace, "global": cfg.drop_tail_global},
         "image_format": args.image_format,
         "candidate_views_s": warm_s,
         "queries": rows,
@@ -323,7 +336,8 @@ def print_report(r: dict[str, Any]) -> None:
         f"{r['image_format']}; SAM: simulated, {r['sam_latency_s'] * 1000:g} ms per call. Candidate views "
         f"rendered and cached before the first query: {r['candidate_views_s']:.2f} s. Slow-tail rule "
         f"(QueryConfig.drop_tail) {'/'.join(sorted({'on' if q['tail'] else 'off' for q in r['queries']}))}: "
-        f"quorum {r['tail_rule']['quorum']:g}, grace {r['tail_rule']['grace']:g}x the median latency."
+        f"quorum {r['tail_rule']['quorum']:g}, grace {r['tail_rule']['grace']:g}x the median latency, "
+        f"{'every round' if r['tail_rule'].get('global', False) else 'local and verification rounds'}."
     )
     rows = []
     for q in r["queries"]:

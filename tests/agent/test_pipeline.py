@@ -7,6 +7,7 @@ import asyncio
 import dataclasses
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -176,14 +177,14 @@ def test_tail_rule_ends_a_round_without_its_slow_reply():
 
 class _SlowLocalCall:
     """The simulated grounder (an evaluation tool) with ``base_s`` per call, and the first call of the
-    'local' stage taking ``slow_s`` (one slow reply in the local round)."""
+    ``stage`` stage taking ``slow_s`` (one slow reply in that round)."""
 
-    def __init__(self, inner, base_s: float, slow_s: float):
+    def __init__(self, inner, base_s: float, slow_s: float, stage: str = "local"):
         self.inner, self.base_s, self.slow_s, self.slowed = inner, base_s, slow_s, 0
-        self.name = inner.name
+        self.name, self.stage = inner.name, stage
 
     async def aground(self, image, query, *, context=None):
-        slow = current_stage() == "local" and not self.slowed
+        slow = current_stage() == self.stage and not self.slowed
         self.slowed += slow
         await asyncio.sleep(self.slow_s if slow else self.base_s)
         return self.inner.ground(image, query, context=context)
@@ -219,8 +220,8 @@ def test_tail_rule_in_a_query_and_the_result_unchanged_with_it_off():
     sim = make_simulated_grounder("sim:p=0", instances=instances, prompts=prompts)
     seg = make_simulated_segmenter("sim")
 
-    def run(slow_s, **cfg):
-        g = _SlowLocalCall(sim, 0.05, slow_s)
+    def run(slow_s, stage="local", **cfg):
+        g = _SlowLocalCall(sim, 0.05, slow_s, stage)
         return eng.run("the green ball", g, seg, cfg=dataclasses.replace(eng.cfg, **cfg)), g
 
     def summary(r):
@@ -240,3 +241,16 @@ def test_tail_rule_in_a_query_and_the_result_unchanged_with_it_off():
     assert sum(e.startswith("dropped: slow tail") for e in errors) == 1, errors
     assert on.accounting["mllm_cancelled"] == 1
     assert on.accounting["stages"]["local"]["mllm_calls"] == len(on.local_answers)
+    # the global round drops its slow reply too (drop_tail_global, on with drop_tail) and the target stays;
+    # the dropped reply counts as a possible vote for the runner-up in the verification decision
+    on, g = run(1.5, "global", drop_tail=True, tail_grace=4.0)
+    assert g.slowed == 1 and on.target_id == base.target_id and on.accounting["mllm_round_s"][0] < 1.2
+    assert sum((a.grounding.error or "").startswith("dropped: slow tail") for a in on.global_answers) == 1
+    local_only, g = run(1.5, "global", drop_tail=True, drop_tail_global=False, tail_grace=4.0)
+    assert g.slowed == 1 and local_only.accounting["mllm_round_s"][0] >= 1.5
+    lead = max(base.votes.values())
+    cfg = dataclasses.replace(eng.cfg, verify_margin=2)
+    assert not eng._undecided(Counter({3: lead}), cfg) and eng._undecided(Counter({3: 2}), cfg, unseen=1)
+    assert eng._undecided(Counter({3: 4, 1: 1}), cfg, unseen=2) and not eng._undecided(
+        Counter({3: 4, 1: 1}), cfg
+    )

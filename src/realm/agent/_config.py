@@ -104,13 +104,20 @@ class QueryConfig:
     votes and answers of a result would vary run to run (the target does not); the latency benchmark
     turns it on."""
     drop_tail: bool = False
-    """End the local round (with the verification close-ups folded in, or the verification round of its
-    own) without its slow tail: once ``tail_quorum`` of its replies are in and every outstanding call has
+    """End a round without its slow tail (the local round with the verification close-ups folded in, the
+    verification round of its own, and the global and fallback rounds unless ``drop_tail_global`` is
+    off): once ``tail_quorum`` of its replies are in and every outstanding call has
     run longer than ``tail_grace`` times the median latency of the replies received so far, the
     outstanding calls are cancelled (booked as cancelled calls) and their views count as not grounded (no
-    local mask; a close-up's vote lost). Off by default: which replies are dropped depends on their
+    local mask; a close-up's or a global view's vote lost). Off by default: which replies are dropped depends on their
     arrival order, so a result's local masks and refined mask would vary run to run; the latency
     benchmark turns it on."""
+    drop_tail_global: bool = True
+    """With ``drop_tail``, end the global (and fallback) round without its slow tail too, by the same
+    rule; each dropped reply then counts as a possible vote for the runner-up when deciding whether the
+    vote is close enough for the verification close-ups (``verify_margin``), so a dropped reply that
+    could have changed the target sends the query to verification instead (folded into the local round:
+    no extra round). False: only the local and verification rounds drop their tail."""
     tail_quorum: float = 0.75
     """Share of a round's calls whose replies must be in before ``drop_tail`` may end it (1.0: never)."""
     tail_grace: float = 1.5

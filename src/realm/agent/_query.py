@@ -146,6 +146,8 @@ class _Query:
     """The query's model calls (active while it runs)."""
     prep: StagePrep = field(default_factory=lambda: StagePrep(enabled=False))
     """The next stage's renders, started while a round is in flight (``QueryConfig.prepare_next``)."""
+    unseen_global: int = 0
+    """Global (and fallback) replies the tail rule dropped: votes that might have gone to the runner-up."""
 
 
 def _no_stage(_: str) -> None:
@@ -318,7 +320,7 @@ class QueryEngine:
             )
         verify: list[LMSegResult] = []
         folded: tuple[int, tuple[RenderedViews, list[LMSegResult], list[int]] | None] | None = None
-        if self._undecided(votes, cfg):
+        if self._undecided(votes, cfg, unseen=q.unseen_global):
             q.stage("verification close-ups (MLLM)")
             if cfg.fold_verification and cfg.use_local:
                 verify, folded = self._verify_local_stage(q, votes, scores, cand)
@@ -423,7 +425,9 @@ class QueryEngine:
                 decide=decide,
                 extend=extend,
                 observe=observe,
+                tail=self._tail_rule(cfg, global_round=True),
             )
+        q.unseen_global += len(rnd.tail_dropped)
         answers = rnd.answers[:n_glob]
         cams = asked.cameras
         if fb_views and not any(a.target_id is not None for a in answers):
@@ -463,8 +467,15 @@ class QueryEngine:
 
         with q.acc.stage("fallback"):
             rnd = self._round(
-                q, self._jobs(fb, contexts), "fallback", ids_key="ours_vote", decide=decide, observe=observe
+                q,
+                self._jobs(fb, contexts),
+                "fallback",
+                ids_key="ours_vote",
+                decide=decide,
+                observe=observe,
+                tail=self._tail_rule(cfg, global_round=True),
             )
+        q.unseen_global += len(rnd.tail_dropped)
         return rnd.answers, fb.cameras
 
     def _verify_views(
@@ -723,9 +734,11 @@ class QueryEngine:
         return rnd
 
     @staticmethod
-    def _tail_rule(cfg: QueryConfig) -> TailRule | None:
-        """The local (and verification) rounds' slow-tail rule (``QueryConfig.drop_tail``; None: off)."""
-        return TailRule(cfg.tail_quorum, cfg.tail_grace) if cfg.drop_tail else None
+    def _tail_rule(cfg: QueryConfig, *, global_round: bool = False) -> TailRule | None:
+        """The slow-tail rule of the local and verification rounds (``QueryConfig.drop_tail``) and, with
+        ``global_round``, of the global and fallback rounds (also ``drop_tail_global``); None: off."""
+        on = cfg.drop_tail and (cfg.drop_tail_global or not global_round)
+        return TailRule(cfg.tail_quorum, cfg.tail_grace) if on else None
 
     def _decide_margin(self, cfg: QueryConfig) -> int:
         """Votes the leader must keep ahead for outstanding replies to be dropped (``verify_margin`` when
@@ -758,14 +771,18 @@ class QueryEngine:
             return mask3d
         return spatial_core(self.scene.means.detach().cpu().numpy(), mask3d)
 
-    def _undecided(self, votes: Counter[int], cfg: QueryConfig | None = None) -> bool:
-        """True when the global vote is too close to trust (see ``QueryConfig.verify_margin``)."""
+    def _undecided(self, votes: Counter[int], cfg: QueryConfig | None = None, *, unseen: int = 0) -> bool:
+        """True when the global vote is too close to trust (see ``QueryConfig.verify_margin``): the
+        leader is less than ``verify_margin`` votes ahead, counting ``unseen`` dropped replies as votes
+        for the runner-up (for no one else when only one id has votes)."""
         cfg = cfg or self.cfg
         m = cfg.verify_margin
         if m <= 0 or not cfg.use_global or cfg.verify_views <= 0:
             return False
         ranked = sorted(votes.values(), reverse=True)
-        return len(ranked) > 1 and ranked[0] - ranked[1] < m
+        if len(ranked) < 2 and unseen == 0:
+            return False
+        return ranked[0] - (ranked[1:] or [0])[0] - unseen < m
 
     # ------------------------------------------------------------------ refinement
     def refine(
