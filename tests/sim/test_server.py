@@ -242,3 +242,26 @@ def test_registry_tells_one_camera_at_two_resolutions_apart_by_size():
     with pytest.raises(HTTPFailure, match="matches no registered view"):
         reg.identify(np.full_like(big, 255))
     assert reg.identify(sent_big).gt_ids.dtype == np.uint8  # ids kept in the smallest type
+
+
+def test_the_answers_own_computation_is_inside_the_service_time():
+    """A reply that takes the server 0.2 s to compute still comes after the 0.4 s service time, not
+    0.6 s: the ground-truth lookup (an evaluation artifact) runs inside the batch slot's time."""
+    img, ids, _ = make_view(3)
+    with ground_truth_server(
+        INSTANCES, PROMPTS, fast(latency={"latency_s": 0.4}), p=0.0, grounder_cfg=EXACT
+    ) as server:
+        server.registry.add("v", img, ids)
+        inner = server.answerer
+
+        def slow(image, text):
+            time.sleep(0.2)
+            return inner(image, text)
+
+        server.answerer = slow
+        grounder = OpenAIGrounder(server.base_url, MODEL)
+        grounder.ground(img, "the red mug")  # connection set up
+        t0 = time.perf_counter()
+        g = grounder.ground(img, "the red mug")
+        wall = time.perf_counter() - t0
+    assert g.found and 0.4 <= wall < 0.55, wall

@@ -5,7 +5,7 @@
 batch-limited vLLM serving a vision-language model, as far as a client can tell:
 
 * **latency**: a request holds one of ``concurrency`` batch slots (vLLM's ``--max-num-seqs``) for its
-  service time ``latency_s * (1 + jitter * u)``, ``u`` uniform in [-1, 1], times ``tail_factor`` for a
+  service time (the reply's own computation inside it) ``latency_s * (1 + jitter * u)``, ``u`` uniform in [-1, 1], times ``tail_factor`` for a
   share ``tail_rate`` of the replies (the slow tail); requests beyond ``concurrency`` wait in FIFO order.
   Every draw is seeded by ``(seed, the request's image and text, how often that exact request came)``,
   so the latencies do not depend on arrival order or threads;
@@ -488,14 +488,13 @@ class LatencyServer:
             )
         if not images:
             raise HTTPFailure(400, "a grounding request needs an image")
-        reply = self.answerer(images[0], text)
-        completion_tokens = min(self.text_tokens(reply), max_tokens)
         digest = hashlib.blake2b(("\x1f".join(texts + urls)).encode(), digest_size=16).hexdigest()
         with self._lock:
             self._seen[digest] += 1
             nth = self._seen[digest]
         service = cfg.latency.service_time(digest, str(nth))
-        self._serve(service)
+        reply = self._serve(service, lambda: self.answerer(images[0], text))
+        completion_tokens = min(self.text_tokens(reply), max_tokens)
         with self._lock:
             self._stats.requests += 1
             self._stats.service_s.append(service)
@@ -516,8 +515,10 @@ class LatencyServer:
             },
         }
 
-    def _serve(self, seconds: float) -> None:
-        """Wait for a batch slot (FIFO), hold it for ``seconds``."""
+    def _serve(self, seconds: float, answer: Callable[[], str]) -> str:
+        """Wait for a batch slot (FIFO), compute the reply in it and hold it until ``seconds`` have passed
+        since the slot was taken: the answer's own computation (ground-truth lookup, an evaluation
+        artifact) is part of the service time, not added to it."""
         with self._lock:
             self._stats.waiting += 1
             self._stats.max_waiting = max(self._stats.max_waiting, self._stats.waiting)
@@ -528,7 +529,10 @@ class LatencyServer:
                 s.waiting -= 1
                 s.in_service += 1
                 s.max_in_service = max(s.max_in_service, s.in_service)
-            time.sleep(seconds)
+            t0 = time.perf_counter()
+            reply = answer()
+            time.sleep(max(0.0, seconds - (time.perf_counter() - t0)))
+            return reply
         finally:
             with self._lock:
                 self._stats.in_service -= 1
