@@ -3,9 +3,15 @@
 The scene is realm.sim's procedural room (``generate_scene``, ``--preset``), optionally given trained-3DGS
 statistics first (``--trainlike``: ``realm.sim.trainlike_scene``), then resampled to each multiple of
 its Gaussian count with ``benchmarks/_bigscene.resample_gaussians`` (copies that keep each surfel's
-covariance: the same surfaces, denser). Every density sees the same cameras, the same ground-truth id
-maps (rendered once from the 1x scene) and the same SIMULATED masks (``realm.sim.simulate_instance_masks``,
-an EVALUATION TOOL drawing SAM-like errors from ground truth), so only the density changes. Per density:
+covariance: the same surfaces, denser). Every density sees the same cameras and SIMULATED masks
+(``realm.sim.simulate_instance_masks``, an EVALUATION TOOL drawing SAM-like errors from ground truth)
+with the same seed. ``--reference own`` (default): each density's ground-truth id maps, train and held-out,
+are rendered from its own resampled scene (its exact per-Gaussian ids) and its masks drawn from those, so
+the masks and the held-out truth fit the geometry that is segmented; the resampling moves the rendered
+boundaries (the 10x room's own held-out id maps match the 1x room's at best-match IoU 0.88 only: small
+objects and the painting's edges), which ``--reference base`` (one set of maps and masks, rendered from the
+1x scene, as the earlier sweeps) counts as a loss of the field. The held-out IoU against the 1x maps is
+reported in both cases ("IoU vs 1x GT"). Per density:
 association (``realm.field.associate``; ``--modes``: absolute and/or density-relative thresholds, the
 latter with ``--fill-votes`` / ``--view-unit``), training (``TrainConfig`` with ``--steps``), held-out
 best-match IoU per GT instance, the same IoU of the association's labels rendered without a field
@@ -71,6 +77,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     ap.add_argument(
         "--view-unit", type=float, default=0.0, help="relative mode: AssociationConfig.view_unit (default 0)"
+    )
+    ap.add_argument(
+        "--reference",
+        default="own",
+        choices=["own", "base"],
+        help="ground truth and masks per density from its own scene (default) or all from the 1x scene",
     )
     ap.add_argument("--trainlike", action="store_true", help="give the scene trained-3DGS statistics first")
     ap.add_argument("--device", default="cpu", help="'cpu' (default), 'cuda' or 'auto'")
@@ -145,19 +157,50 @@ def label_iou(
     return float(np.mean(list(per.values()))) if per else 0.0
 
 
+def simulated_masks(big: BigScene, gt_train: list[np.ndarray], small: Any, seed: int) -> list[np.ndarray]:
+    """SIMULATED masks (an evaluation tool) of the training views from their ground-truth id maps,
+    at the training resolution of ``small``."""
+    from realm._io import resize_nearest
+    from realm.sim import simulate_instance_masks
+
+    return [
+        resize_nearest(
+            simulate_instance_masks(g, seed=seed, view_key=big.train.names[i]),
+            width=int(small.width[i]),
+            height=int(small.height[i]),
+        )
+        for i, g in enumerate(gt_train)
+    ]
+
+
+def reference_maps(
+    big: BigScene,
+    scene: Any,
+    base_gt: tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]],
+    small: Any,
+    args: argparse.Namespace,
+) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """(train id maps, held-out id maps, masks) of the resampled ``scene``: with ``--reference own``
+    rendered from its own per-Gaussian ids (masks drawn from them, same seed); else the 1x ``base_gt``."""
+    if args.reference != "own" or scene.num_gaussians == big.scene.num_gaussians:
+        return base_gt
+    gt_train = render_gt_maps(scene, big.train, batch=args.gt_batch, backend=args.backend)
+    gt_test = render_gt_maps(scene, big.test, batch=args.gt_batch, backend=args.backend)
+    return gt_train, gt_test, simulated_masks(big, gt_train, small, args.seed)
+
+
 def run_density(
     big: BigScene,
     factor: float,
-    gt_train: list[np.ndarray],
-    gt_test: list[np.ndarray],
-    masks: list[np.ndarray],
+    base_gt: tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]],
     args: argparse.Namespace,
     mode: str,
 ) -> dict[str, Any]:
     """Association (``mode``: 'absolute' or 'relative' thresholds) + training + held-out quality of
-    ``big`` resampled to ``factor`` x its Gaussians."""
+    ``big`` resampled to ``factor`` x its Gaussians; ``base_gt``: the 1x scene's (train id maps,
+    held-out id maps, masks), used as they are with ``--reference base``."""
     from bench_field import _quality
-    from realm.field import TrainConfig, associate, train_field
+    from realm.field import TrainConfig, associate, best_match_iou, train_field
     from realm.field._train import training_cameras
 
     n = max(1, round(big.scene.num_gaussians * factor))
@@ -165,6 +208,7 @@ def run_density(
     dense = dataclasses.replace(big, scene=scene)
     tcfg = TrainConfig(steps=args.steps, seed=args.seed)
     small = training_cameras(big.train, tcfg.max_side)
+    gt_train, gt_test, masks = reference_maps(big, scene, base_gt, small, args)
     dev = scene.device
     weights = None
     t0 = time.perf_counter()
@@ -189,6 +233,12 @@ def run_density(
     t3 = time.perf_counter()
     q = _quality(field, dense, gt_test, batch=args.gt_batch, backend=args.backend)
     q["labels_iou"] = label_iou(scene, assoc, big.test, gt_test, batch=args.gt_batch, backend=args.backend)
+    preds = [
+        field.render_ids(scene, big.test[s : s + 1], backend=args.backend)[0].cpu().numpy()
+        for s in range(len(big.test))
+    ]
+    vs_base = best_match_iou(preds, base_gt[1])
+    q["iou_vs_base_gt"] = float(np.mean(list(vs_base.values()))) if vs_base else 0.0
     seen = {int(i) for g in gt_train for i in np.unique(g) if i > 0}
     return {
         "factor": factor,
@@ -202,10 +252,8 @@ def run_density(
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from realm._io import resize_nearest
     from realm.field import TrainConfig
     from realm.field._train import training_cameras
-    from realm.sim import simulate_instance_masks
 
     dev = resolve(args.device)
     backend = render_backend(args.backend, dev)
@@ -213,15 +261,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     gt_train = render_gt_maps(big.scene, big.train, batch=args.gt_batch, backend=args.backend)
     gt_test = render_gt_maps(big.scene, big.test, batch=args.gt_batch, backend=args.backend)
     small = training_cameras(big.train, TrainConfig().max_side)
-    masks = [
-        resize_nearest(
-            simulate_instance_masks(g, seed=args.seed, view_key=big.train.names[i]),
-            width=int(small.width[i]),
-            height=int(small.height[i]),
-        )
-        for i, g in enumerate(gt_train)
-    ]
-    rows = [run_density(big, f, gt_train, gt_test, masks, args, m) for m in args.modes for f in args.factors]
+    base_gt = (gt_train, gt_test, simulated_masks(big, gt_train, small, args.seed))
+    rows = [run_density(big, f, base_gt, args, m) for m in args.modes for f in args.factors]
     return {
         "benchmark": "identity-field density sweep",
         "device": device_name(dev),
@@ -230,6 +271,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "train_views": len(big.train),
         "test_views": len(big.test),
         "steps": args.steps,
+        "reference": args.reference,
         "relative_options": {"fill_votes": args.fill_votes, "view_unit": args.view_unit},
         "instances": [i.name for i in big.instances],
         "densities": rows,
@@ -242,6 +284,8 @@ def print_report(r: dict[str, Any]) -> None:
         f"scene: {r['scene']}; {r['train_views']} train + {r['test_views']} held-out views, {r['steps']} steps"
     )
     print("masks are SIMULATED from ground truth (realm.sim, an evaluation tool), not SAM")
+    ref = r.get("reference", "base")
+    print(f"ground truth and masks per density: {'its own scene' if ref == 'own' else 'the 1x scene'}")
     rows = []
     base = {}
     for d in r["densities"]:
@@ -257,6 +301,7 @@ def print_report(r: dict[str, Any]) -> None:
                 f"{q['best_match_iou_mean_all']:.4f}",
                 f"{q['best_match_iou_mean_all'] - base[mode]:+.4f}",
                 f"{q.get('labels_iou', float('nan')):.4f}",
+                f"{q.get('iou_vs_base_gt', float('nan')):.4f}",
                 f"{q['best_match_iou_mean_objects']:.4f}",
                 f"{d['ids']} / {inst}",
                 f"{(d['ids'] - inst) / max(inst, 1):+.0%}",
@@ -271,6 +316,7 @@ def print_report(r: dict[str, Any]) -> None:
         "held-out IoU",
         "vs 1x",
         "labels IoU",
+        "IoU vs 1x GT",
         "objects IoU",
         "ids / instances",
         "ids off",

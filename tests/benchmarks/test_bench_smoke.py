@@ -174,3 +174,30 @@ def test_resample_keeps_surfels_and_ids() -> None:
     assert thin.num_gaussians == n // 4
     assert torch.allclose(thin.scales[:, 0], torch.full((n // 4,), 0.05 * 2.0), rtol=1e-5)
     assert torch.allclose(thin.scales[:, 2], torch.full((n // 4,), 0.001), rtol=1e-5)
+
+
+def test_density_reference_is_the_dense_scenes_own_truth() -> None:
+    """With ``--reference own`` a perfect labelling of the resampled scene scores 1.0 on the held-out
+    views (its own ground truth), while the 1x scene's maps, which the resampling's moved boundaries no
+    longer fit, score it below 1; ``--reference base`` keeps the 1x maps and masks."""
+    bench = _load("bench_density")
+    from realm.field import Association, TrainConfig
+    from realm.field._train import training_cameras
+
+    args = bench.parse_args(["--views", "3", "--test-views", "2", "--threads", "1"])
+    big = bench.base_scene(args, torch.device("cpu"))
+    gt_train = bench.render_gt_maps(big.scene, big.train)
+    gt_test = bench.render_gt_maps(big.scene, big.test)
+    small = training_cameras(big.train, TrainConfig().max_side)
+    base_gt = (gt_train, gt_test, bench.simulated_masks(big, gt_train, small, args.seed))
+    dense = bench.resample_gaussians(big.scene, 3 * big.scene.num_gaussians, seed=0)
+    own = bench.reference_maps(big, dense, base_gt, small, args)
+    assert len(own[0]) == len(own[2]) == 3 and len(own[1]) == 2
+    assert not all(np.array_equal(a, b) for a, b in zip(own[1], gt_test, strict=True))
+    ids = dense.attributes["instance_id"].numpy()
+    perfect = Association([], int(ids.max()), {k: np.nonzero(ids == k)[0] for k in np.unique(ids)}, [])
+    assert bench.label_iou(dense, perfect, big.test, own[1], batch=2, backend="auto") == pytest.approx(1.0)
+    assert bench.label_iou(dense, perfect, big.test, gt_test, batch=2, backend="auto") < 0.99
+    base = bench.reference_maps(big, dense, base_gt, small, bench.parse_args(["--reference", "base"]))
+    assert base is base_gt
+    assert bench.reference_maps(big, big.scene, base_gt, small, args) is base_gt
