@@ -79,6 +79,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--view-unit", type=float, default=0.0, help="relative mode: AssociationConfig.view_unit (default 0)"
     )
     ap.add_argument(
+        "--bank-weight", type=float, default=0.0, help="TrainConfig.bank_weight (default 0: id maps only)"
+    )
+    ap.add_argument(
         "--reference",
         default="own",
         choices=["own", "base"],
@@ -206,7 +209,7 @@ def run_density(
     n = max(1, round(big.scene.num_gaussians * factor))
     scene = resample_gaussians(big.scene, n, seed=args.seed)
     dense = dataclasses.replace(big, scene=scene)
-    tcfg = TrainConfig(steps=args.steps, seed=args.seed)
+    tcfg = TrainConfig(steps=args.steps, seed=args.seed, bank_weight=args.bank_weight)
     small = training_cameras(big.train, tcfg.max_side)
     gt_train, gt_test, masks = reference_maps(big, scene, base_gt, small, args)
     dev = scene.device
@@ -227,9 +230,9 @@ def run_density(
         **kw,
     )
     t2 = time.perf_counter()
-    field = train_field(
-        scene, small, assoc.id_maps, assoc.num_objects, cfg=tcfg, backend=args.backend, checkpoint=None, **kw
-    )
+    maps, k = assoc.id_maps, assoc.num_objects
+    opts = {"backend": args.backend, "checkpoint": None, "bank": assoc.gaussian_sets, **kw}
+    field = train_field(scene, small, maps, k, cfg=tcfg, **opts)
     t3 = time.perf_counter()
     q = _quality(field, dense, gt_test, batch=args.gt_batch, backend=args.backend)
     q["labels_iou"] = label_iou(scene, assoc, big.test, gt_test, batch=args.gt_batch, backend=args.backend)
@@ -272,6 +275,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "test_views": len(big.test),
         "steps": args.steps,
         "reference": args.reference,
+        "bank_weight": args.bank_weight,
         "relative_options": {"fill_votes": args.fill_votes, "view_unit": args.view_unit},
         "instances": [i.name for i in big.instances],
         "densities": rows,
@@ -282,6 +286,7 @@ def print_report(r: dict[str, Any]) -> None:
     print(f"\nidentity-field density sweep on {r['device']}, render backend {r['render_backend']!r}")
     print(
         f"scene: {r['scene']}; {r['train_views']} train + {r['test_views']} held-out views, {r['steps']} steps"
+        f", bank weight {r.get('bank_weight', 0.0):g}"
     )
     print("masks are SIMULATED from ground truth (realm.sim, an evaluation tool), not SAM")
     ref = r.get("reference", "base")

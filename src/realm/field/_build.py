@@ -199,6 +199,7 @@ def build_field(
         resume=resume,
         fingerprint=fingerprint,
         progress=progress,
+        bank=sets,
     )
     t["train"] = time.perf_counter() - t0
     labels = field.gaussian_labels().cpu().numpy()

@@ -157,6 +157,12 @@ class TrainConfig:
     """Gaussians sampled per 3D-regularisation step."""
     reg_max_distance: float = 0.0
     """Neighbours farther than this (world units) are ignored; 0 = no limit."""
+    bank_weight: float = 0.0
+    """Weight of the bank loss: the cross-entropy of each sampled Gaussian's own classified feature
+    against the id the association's bank gives it (``reg_samples`` Gaussians of the bank per
+    ``reg_every`` steps; 0: off, the field learns from the id maps alone). In a dense scene each
+    Gaussian carries little of any training pixel, so the id maps alone train its feature poorly
+    while the bank labels every one (docs/BENCHMARKS.md, density sweep)."""
     checkpoint_every: int = 500
     """Write a resumable checkpoint every this many steps (0 = only at the end)."""
     seed: int = 0

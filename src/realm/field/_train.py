@@ -57,6 +57,7 @@ def train_field(
     on_step: Callable[[int, float], None] | None = None,
     weights: Sequence | None = None,
     fingerprint: str | None = None,
+    bank: dict[int, np.ndarray] | None = None,
 ) -> IdentityField:
     """Fit per-Gaussian features (N, D) and a linear classifier D -> ``num_ids`` so that the
     classified alpha-blended feature map of each view matches its id map (cross-entropy, id 0 ignored),
@@ -66,6 +67,9 @@ def train_field(
     ``weights``: optional per-view blend weights at the training resolution (see
     :func:`realm.render._weights.blend_weights`); with ``cfg.renderer`` 'weights'/'auto' on the CPU the
     feature maps are then sparse products instead of renders (computed here when not given).
+
+    ``bank``: the association's id -> Gaussian indices (:attr:`realm.field.Association.gaussian_sets`),
+    used by the bank loss (``cfg.bank_weight`` > 0).
     """
     assert len(id_maps) == len(cameras), (len(id_maps), len(cameras))
     if num_ids < 1:
@@ -81,6 +85,7 @@ def train_field(
         raise ConfigError("no view has any labelled pixel")
     model = _FieldModel.init(n, num_ids, cfg, gen, dev)
     reg = _Neighbours.of(scene, cfg)
+    bank_idx, bank_cls = _bank_targets(bank if cfg.bank_weight > 0 else None, num_ids, dev)
     ckpt = _Checkpoint(Path(checkpoint) if checkpoint else None, fingerprint)
     start = ckpt.load(model, gen, dev) if resume else 0
     t0 = time.perf_counter()
@@ -98,6 +103,12 @@ def train_field(
             if cfg.reg_weight > 0 and reg.knn.shape[1] > 0 and step % cfg.reg_every == 0:
                 s = torch.randint(n, (min(cfg.reg_samples, n),), generator=gen).to(dev)
                 loss = loss + cfg.reg_weight * reg.kl(model, s)
+            if len(bank_idx) and step % cfg.reg_every == 0:
+                b = torch.randint(len(bank_idx), (min(cfg.reg_samples, len(bank_idx)),), generator=gen).to(
+                    dev
+                )
+                logits = model.classifier(model.features.index_select(0, bank_idx[b]))
+                loss = loss + cfg.bank_weight * F.cross_entropy(logits, bank_cls[b])
             model.opt.zero_grad(set_to_none=True)
             loss.backward()
             model.opt.step()
@@ -120,6 +131,20 @@ def train_field(
         ids=[],
         provenance={"train_seconds": train_s, "steps": cfg.steps, "resumed_from": start},
     )
+
+
+def _bank_targets(
+    bank: dict[int, np.ndarray] | None, num_ids: int, dev: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The bank as (M,) Gaussian indices and (M,) classes (id - 1); empty without a bank."""
+    if not bank:
+        return torch.zeros(0, dtype=torch.int64, device=dev), torch.zeros(0, dtype=torch.int64, device=dev)
+    ids = sorted(k for k in bank if 1 <= k <= num_ids and len(bank[k]))
+    if not ids:
+        return _bank_targets(None, num_ids, dev)
+    idx = np.concatenate([np.asarray(bank[k], np.int64) for k in ids])
+    cls = np.concatenate([np.full(len(bank[k]), k - 1, np.int64) for k in ids])
+    return torch.as_tensor(idx, device=dev), torch.as_tensor(cls, device=dev)
 
 
 def _class_targets(cams: Cameras, id_maps: Sequence[np.ndarray], dev: torch.device) -> list[torch.Tensor]:
