@@ -20,11 +20,16 @@ number of GT instances the training views show.
 
 Target (issue: real-scene statistics): IoU at 10x within 0.03 of 1x, ids within 10 % of the instances.
 
-CPU (small preset, 1x/3x/10x; about 12 minutes per mode on a loaded 2-core machine):
-    PYTHONPATH=src python benchmarks/bench_density.py --threads 1
+The training's bank loss (``--bank-weight``: ``TrainConfig.bank_weight``) lets the field follow the
+association's per-Gaussian ids where the id maps train it poorly (dense scenes; docs/BENCHMARKS.md).
+
+CPU (small preset, 1x/3x/10x; about 8 minutes per mode on a loaded 2-core machine, one thread):
+    PYTHONPATH=src python benchmarks/bench_density.py --threads 1 --modes relative --fill-votes 2 \
+        --view-unit 0.2 --bank-weight 1
 GPU (the default room, 1x/3x/10x = 52k/157k/525k Gaussians):
     source .gpu/setup.sh && PYTHONPATH=src:$PYTHONPATH python benchmarks/bench_density.py --device cuda \
-        --preset default --steps 1500 --modes relative --fill-votes 2 --view-unit 0.2 --json density.json
+        --preset default --steps 1500 --modes relative --fill-votes 2 --view-unit 0.2 --bank-weight 1 \
+        --json density.json
 """
 
 from __future__ import annotations
