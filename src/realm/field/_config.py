@@ -160,7 +160,8 @@ class TrainConfig:
     bank_weight: float = 0.0
     """Weight of the bank loss: the cross-entropy of each sampled Gaussian's own classified feature
     against the id the association's bank gives it (``reg_samples`` Gaussians of the bank per
-    ``reg_every`` steps; 0: off, the field learns from the id maps alone). In a dense scene each
+    ``reg_every`` steps; 0: off, the field learns from the id maps alone; masks given already associated
+    have no bank, hence no bank loss). In a dense scene each
     Gaussian carries little of any training pixel, so the id maps alone train its feature poorly
     while the bank labels every one (docs/BENCHMARKS.md, density sweep)."""
     checkpoint_every: int = 500
