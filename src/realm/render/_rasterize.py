@@ -64,6 +64,10 @@ class RasterConfig:
     many medium-sized operations; on a busy machine (load above the core count, e.g. tests run in
     parallel) several threads make it 5-10x *slower*, because every operation waits for a
     descheduled thread. Raise it on an idle many-core machine."""
+    fast: bool = True
+    """Drop the (tile, Gaussian) pairs that reach alpha 1/255 at no pixel of the tile and composite
+    with the lean forward pass (``_fast_raster.py``); False: the reference walk over gsplat's
+    bounding-box lists. Both give the same results up to float rounding."""
 
 
 @dataclass(frozen=True)
@@ -95,16 +99,26 @@ def bin_gaussians(
     Args:
         means2d: (C, N, 2); radii: (C, N, 2) int (0 = culled); depths: (C, N).
     """
+    flat, tile, tw, th = tile_pairs(means2d, radii, depths, width, height, tile_size)
+    return group_pairs(flat, tile, depths.shape[0] * th * tw, tw, th)
+
+
+@torch.no_grad()
+def tile_pairs(
+    means2d: Tensor, radii: Tensor, depths: Tensor, width: int, height: int, tile_size: int
+) -> tuple[Tensor, Tensor, int, int]:
+    """Every (Gaussian, tile) pair of :func:`bin_gaussians`, front to back: (K,) flat Gaussian ids
+    into the (C * N) Gaussians, (K,) tile ids into the (C * TH * TW) tiles, tiles per row and column."""
     c, n = depths.shape
     device = means2d.device
     tw, th = math.ceil(width / tile_size), math.ceil(height / tile_size)
     vis = (radii > 0).all(dim=-1).reshape(-1)
     ids = torch.nonzero(vis).squeeze(1)  # (V,) flat ids
-    # front to back (stable: ties keep index order), then grouped by tile with a stable sort
-    d = depths.detach().reshape(-1)[ids]
-    ids = ids[torch.sort(d, stable=True).indices]
-    m = means2d.detach().reshape(-1, 2)[ids].float()
-    r = radii.reshape(-1, 2)[ids].float()
+    # front to back (stable: ties keep index order); grouped by tile later with a stable sort
+    d = depths.detach().reshape(-1).index_select(0, ids)
+    ids = ids.index_select(0, torch.sort(d, stable=True).indices)
+    m = means2d.detach().reshape(-1, 2).index_select(0, ids).float()
+    r = radii.reshape(-1, 2).index_select(0, ids).float()
     x0 = torch.floor((m[:, 0] - r[:, 0]) / tile_size).clamp(0, tw).long()
     x1 = torch.ceil((m[:, 0] + r[:, 0]) / tile_size).clamp(0, tw).long()
     y0 = torch.floor((m[:, 1] - r[:, 1]) / tile_size).clamp(0, th).long()
@@ -114,14 +128,23 @@ def bin_gaussians(
     total = int(counts.sum())
     gi = torch.repeat_interleave(torch.arange(ids.numel(), device=device), counts, output_size=total)
     first = torch.cumsum(counts, 0) - counts
-    k = torch.arange(total, device=device) - first[gi]
-    tx = x0[gi] + k % nx[gi]
-    ty = y0[gi] + torch.div(k, nx[gi], rounding_mode="floor")
-    cam = ids[gi] // n
-    tile = (cam * th + ty) * tw + tx
+    k = torch.arange(total, device=device) - first.index_select(0, gi)
+    nx_g = nx.index_select(0, gi)
+    tx = x0.index_select(0, gi) + k % nx_g
+    ty = y0.index_select(0, gi) + torch.div(k, nx_g, rounding_mode="floor")
+    flat = ids.index_select(0, gi)
+    tile = ty * tw + tx
+    if c > 1:
+        tile += torch.div(flat, n, rounding_mode="floor") * (th * tw)
+    return flat, tile, tw, th
+
+
+def group_pairs(flat: Tensor, tile: Tensor, n_tiles: int, tw: int, th: int) -> TileBins:
+    """:class:`TileBins` of (Gaussian, tile) pairs given front to back (a stable sort by tile keeps
+    that order within each tile)."""
     tile_sorted, perm = torch.sort(tile, stable=True)
-    flat_ids = ids[gi[perm]]
-    tile_counts = torch.bincount(tile_sorted, minlength=c * th * tw)
+    flat_ids = flat.index_select(0, perm)
+    tile_counts = torch.bincount(tile_sorted, minlength=n_tiles)
     tile_starts = torch.cumsum(tile_counts, 0) - tile_counts
     return TileBins(flat_ids, tile_starts, tile_counts, tw, th)
 
@@ -412,7 +435,12 @@ class _RasterizeFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, opacities, colors, bins, cfg):  # type: ignore[override]
         with cpu_threads(cfg, colors.device):
-            acc, t_final = rasterize_forward(means2d, conics, opacities, colors, bins, cfg)
+            if cfg.fast:
+                from realm.render._fast_raster import rasterize_forward_fast
+
+                acc, t_final = rasterize_forward_fast(means2d, conics, opacities, colors, bins, cfg)
+            else:
+                acc, t_final = rasterize_forward(means2d, conics, opacities, colors, bins, cfg)
         ctx.save_for_backward(means2d, conics, opacities, colors, acc, t_final)
         ctx.bins, ctx.cfg = bins, cfg
         return acc, t_final
@@ -457,7 +485,12 @@ def rasterize(
     assert means2d.shape == (c, n, 2) and conics.shape == (c, n, 3), (means2d.shape, conics.shape)
     assert opacities.shape == (c, n) and radii.shape == (c, n, 2), (opacities.shape, radii.shape)
     ts = cfg.tile_size
-    bins = bin_gaussians(means2d, radii, depths, width, height, ts)
+    if cfg.fast:
+        from realm.render._fast_raster import bin_gaussians_culled
+
+        bins = bin_gaussians_culled(means2d, conics, opacities, radii, depths, width, height, ts)
+    else:
+        bins = bin_gaussians(means2d, radii, depths, width, height, ts)
     acc, t_final = _RasterizeFn.apply(
         means2d.reshape(c * n, 2),
         conics.reshape(c * n, 3),

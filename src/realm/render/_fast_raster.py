@@ -1,0 +1,185 @@
+"""The default forward pass of the tiled PyTorch rasteriser: the reference walk of ``_rasterize.py``,
+leaner.
+
+Two changes, neither of which changes a result beyond float rounding (tests/render/test_fast_raster.py
+compares both paths on random scenes):
+
+* :func:`bin_gaussians_culled` drops a (tile, Gaussian) pair when the Gaussian's alpha stays below 1/255 at every
+  pixel centre of the tile, from the minimum of its quadratic form over the tile's rectangle of pixel
+  centres (gsplat's bounding box keeps every tile the box touches: for elongated or diagonal Gaussians
+  most of them see nothing). Such a pair is skipped by the compositing anyway (alpha 0, factor 1 on the
+  transmittance), so dropping it changes nothing; the test keeps a float-rounding margin.
+* :func:`rasterize_forward_fast` gathers each pair's parameters once, up front (mean, the quadratic
+  form's coefficients, log opacity, colour), pads short lists with a zero-opacity row instead of
+  masking, works in place, and accumulates ``colours^T @ weights`` without a transposed copy.
+  Per contribution it computes the same numbers as the reference, in the same order.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from realm.render._projection import ALPHA_THRESHOLD
+from realm.render._rasterize import (
+    LOG_FLOOR,
+    MAX_ALPHA,
+    T_TERMINATE,
+    RasterConfig,
+    TileBins,
+    _below,
+    _flush,
+    group_pairs,
+    tile_pairs,
+)
+
+CULL_MARGIN = 1e-3
+"""A pair is culled only if its best log alpha over the tile is below log(1/255) by this much..."""
+
+CULL_MARGIN_REL = 1e-5
+"""... plus this fraction of the quadratic form's size over the tile (float rounding of the
+rasteriser's own evaluation grows with it)."""
+
+
+def _tile_origins(
+    n_tiles: int, tw: int, th: int, tile_size: int, dtype: torch.dtype, device
+) -> tuple[Tensor, Tensor]:
+    """(n_tiles,) x and y pixel coordinates of each tile's top-left corner (tiles of C images)."""
+    local = torch.arange(n_tiles, device=device) % (tw * th)
+    x0 = (local % tw).to(dtype) * tile_size
+    y0 = torch.div(local, tw, rounding_mode="floor").to(dtype) * tile_size
+    return x0, y0
+
+
+def _edge_min(a: Tensor, b: Tensor, c: Tensor, fixed: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
+    """min over t in [lo, hi] of 0.5 a f^2 + b f t + 0.5 c t^2, with f = ``fixed`` (c > 0)."""
+    t = torch.minimum(torch.maximum(-b * fixed / c, lo), hi)
+    return 0.5 * a * fixed * fixed + b * fixed * t + 0.5 * c * t * t
+
+
+@torch.no_grad()
+def bin_gaussians_culled(
+    means2d: Tensor,
+    conics: Tensor,
+    opacities: Tensor,
+    radii: Tensor,
+    depths: Tensor,
+    width: int,
+    height: int,
+    tile_size: int,
+) -> TileBins:
+    """:func:`realm.render._rasterize.bin_gaussians` without the pairs whose Gaussian reaches alpha
+    1/255 at no pixel centre of the tile.
+
+    Args:
+        means2d: (C, N, 2); conics: (C, N, 3); opacities: (C, N); radii: (C, N, 2); depths: (C, N).
+    """
+    flat, tile, tw, th = tile_pairs(means2d, radii, depths, width, height, tile_size)
+    n_tiles = depths.shape[0] * th * tw
+    if flat.numel():
+        m = means2d.detach().reshape(-1, 2).index_select(0, flat).float()
+        a, b, c = conics.detach().reshape(-1, 3).index_select(0, flat).float().unbind(-1)
+        log_o = torch.log(opacities.detach().reshape(-1).index_select(0, flat).float())
+        x0, y0 = _tile_origins(n_tiles, tw, th, tile_size, torch.float32, flat.device)
+        x0, y0 = x0.index_select(0, tile), y0.index_select(0, tile)
+        # d = mean - pixel centre ranges over [lo, hi] (pixel centres x0 + 0.5 .. x0 + tile_size - 0.5)
+        dx_lo, dx_hi = m[:, 0] - (x0 + (tile_size - 0.5)), m[:, 0] - (x0 + 0.5)
+        dy_lo, dy_hi = m[:, 1] - (y0 + (tile_size - 0.5)), m[:, 1] - (y0 + 0.5)
+        # a convex quadratic's minimum over a box: 0 if its centre is inside, else on one of the 4 edges
+        sig = torch.minimum(
+            torch.minimum(_edge_min(a, b, c, dx_lo, dy_lo, dy_hi), _edge_min(a, b, c, dx_hi, dy_lo, dy_hi)),
+            torch.minimum(_edge_min(c, b, a, dy_lo, dx_lo, dx_hi), _edge_min(c, b, a, dy_hi, dx_lo, dx_hi)),
+        )
+        inside = (dx_lo <= 0) & (dx_hi >= 0) & (dy_lo <= 0) & (dy_hi >= 0)
+        sig = torch.where(inside, 0.0, sig)
+        ex, ey = torch.maximum(dx_lo.abs(), dx_hi.abs()), torch.maximum(dy_lo.abs(), dy_hi.abs())
+        size = 0.5 * a.abs() * ex * ex + b.abs() * ex * ey + 0.5 * c.abs() * ey * ey
+        keep = log_o - sig >= math.log(ALPHA_THRESHOLD) - CULL_MARGIN - CULL_MARGIN_REL * size
+        flat, tile = flat[keep], tile[keep]
+    return group_pairs(flat, tile, n_tiles, tw, th)
+
+
+def rasterize_forward_fast(
+    means2d: Tensor, conics: Tensor, opacities: Tensor, colors: Tensor, bins: TileBins, cfg: RasterConfig
+) -> tuple[Tensor, Tensor]:
+    """:func:`realm.render._rasterize.rasterize_forward`'s result (accumulated colours (C*TH*TW, P, D)
+    without background, final transmittance (.., P)), computed leaner.
+
+    A step holds S list positions of B tiles in (S, P, B) layout, tiles innermost: every broadcast of
+    the separable quadratic form then runs over long contiguous rows (in (B, S, P) layout the
+    innermost dimension is a tile row of ``tile_size`` pixels, and broadcasting over it is ~5x slower
+    on the CPU), and the running product over S walks contiguous (P, B) slices.
+    """
+    dtype, dev = colors.dtype, colors.device
+    ts, seg = cfg.tile_size, cfg.segment
+    pix = ts * ts
+    n_tiles, d = bins.tile_counts.numel(), colors.shape[-1]
+    g = bins.flat_ids
+    m_ = g.numel()
+    # per pair: mean x, y, -a/2, -b, -c/2, log opacity; column m_ pads short lists (opacity 0: skipped)
+    con = conics.index_select(0, g)
+    params = torch.zeros(6, m_ + 1, dtype=dtype, device=dev)
+    params[:2, :m_] = means2d.index_select(0, g).T
+    params[2, :m_] = -0.5 * con[:, 0]
+    params[3, :m_] = -con[:, 1]
+    params[4, :m_] = -0.5 * con[:, 2]
+    params[5, :m_] = torch.log(opacities.index_select(0, g))
+    params[5, m_] = -torch.inf
+    # colours with a column of ones, which accumulates the sum of weights = 1 - final transmittance
+    ext = torch.zeros(m_ + 1, d + 1, dtype=dtype, device=dev)
+    ext[:m_, :d] = colors.index_select(0, g)
+    ext[:m_, d] = 1.0
+    x0, y0 = _tile_origins(n_tiles, bins.tiles_w, bins.tiles_h, ts, dtype, dev)
+    ar = torch.arange(ts, device=dev, dtype=dtype)[:, None] + 0.5
+    xs_all, ys_all = ar + x0, ar + y0  # (ts, tiles) pixel centres of each tile's columns / rows
+    acc = torch.zeros(n_tiles, d + 1, pix, dtype=dtype, device=dev)
+    t_run = torch.ones(pix, n_tiles, dtype=dtype, device=dev)  # (P, tiles)
+    thr = _below(ALPHA_THRESHOLD, dtype)
+    pos0 = torch.arange(seg, device=dev)[:, None]
+    counts, starts = bins.tile_counts, bins.tile_starts
+    active = torch.nonzero(counts).squeeze(1)
+    batch = max(1, min(cfg.chunk_elements // (seg * pix), active.numel()))
+    # working buffers of the largest step, reused by every step (fresh large tensors cost page faults)
+    size = seg * pix * batch
+    buf_alpha, buf_aux, buf_w = (torch.empty(size, dtype=dtype, device=dev) for _ in range(3))
+    buf_prod = torch.empty(size + pix * batch, dtype=dtype, device=dev)
+    s0 = 0
+    while active.numel():
+        for tiles in active.split(batch):
+            bsz = tiles.numel()
+            n_el = seg * pix * bsz
+            pos = s0 + pos0  # (S, 1)
+            cnt, st = counts.index_select(0, tiles), starts.index_select(0, tiles)
+            idx = torch.where(pos < cnt, st + pos, m_).view(-1)  # (S * B,)
+            mx, my, ha, nb, hc, lo = params.index_select(1, idx).view(6, seg, 1, bsz).unbind(0)
+            dx = mx - xs_all.index_select(1, tiles)  # (S, ts, B) over columns
+            dy = my - ys_all.index_select(1, tiles)  # (S, ts, B) over rows
+            col = (ha * dx).mul_(dx)
+            row = (hc * dy).mul_(dy).add_(lo)
+            log_raw = buf_alpha[:n_el].view(seg, ts, ts, bsz)  # (S, rows, columns, B)
+            torch.add(row[:, :, None], col[:, None], out=log_raw)
+            log_raw.addcmul_((nb * dy)[:, :, None], dx[:, None])
+            alpha = log_raw.clamp_min_(LOG_FLOOR).exp_().view(seg, pix, bsz)
+            F.threshold_(alpha, thr, 0.0).clamp_max_(MAX_ALPHA)
+            one_minus = torch.sub(1.0, alpha, out=buf_aux[:n_el].view(seg, pix, bsz))
+            prod = buf_prod[: n_el + pix * bsz].view(seg + 1, pix, bsz)
+            torch.index_select(t_run, 1, tiles, out=prod[0])
+            steps, factors = prod.unbind(0), one_minus.unbind(0)
+            for i in range(seg):
+                torch.mul(steps[i], factors[i], out=steps[i + 1])
+            alive = torch.gt(prod[1:], T_TERMINATE, out=one_minus)  # 1/0, in one_minus's buffer
+            alpha.mul_(prod[:-1]).mul_(alive)
+            w = buf_w[:n_el].view(bsz, seg * pix)
+            w.copy_(alpha.view(seg * pix, bsz).T)  # (B, S * P): torch's transposing copy is fast
+            colors_t = ext.index_select(0, idx).view(seg, bsz, d + 1).permute(1, 2, 0)  # (B, D + 1, S)
+            acc.index_add_(0, tiles, torch.bmm(colors_t, w.view(bsz, seg, pix)))
+            t_run.index_copy_(1, tiles, _flush(prod[-1]))
+        more = counts.index_select(0, active) > s0 + seg
+        live = (t_run.index_select(1, active) > T_TERMINATE).any(dim=0)
+        active = active[more & live]
+        s0 += seg
+    acc = acc.transpose(1, 2)
+    return acc[..., :d].contiguous(), (1.0 - acc[..., d]).clamp_min(0.0)
