@@ -63,12 +63,6 @@ def quat_to_rotmat(quats: Tensor) -> Tensor:
     return torch.stack(rows, dim=-1).reshape(*quats.shape[:-1], 3, 3)
 
 
-def covariances(quats: Tensor, scales: Tensor) -> Tensor:
-    """World covariances R S S^T R^T, (N, 3, 3), from (N, 4) quats and (N, 3) linear scales."""
-    m = quat_to_rotmat(quats) * scales[..., None, :]
-    return m @ m.transpose(-1, -2)
-
-
 def world_to_camera(means: Tensor, viewmats: Tensor) -> Tensor:
     """(N, 3) world points -> (C, N, 3) camera coordinates with (C, 4, 4) world-to-camera matrices."""
     rot, t = viewmats[:, :3, :3], viewmats[:, :3, 3]
@@ -123,8 +117,7 @@ def project_gaussians(
 
     rot = viewmats[:, :3, :3]  # (C, 3, 3)
     pc = world_to_camera(means, viewmats)  # (C, N, 3)
-    cov_w = covariances(quats, scales)  # (N, 3, 3)
-    cov_c = torch.einsum("cij,njk,clk->cnil", rot, cov_w, rot)  # (C, N, 3, 3)
+    factor = quat_to_rotmat(quats) * scales[..., None, :]  # (N, 3, 3): world covariance = F F^T
 
     fx, fy = Ks[:, 0, 0, None], Ks[:, 1, 1, None]  # (C, 1)
     cx, cy = Ks[:, 0, 2, None], Ks[:, 1, 2, None]
@@ -137,13 +130,18 @@ def project_gaussians(
     rz = 1.0 / z
     tx = z * torch.minimum(lim_x_pos, torch.maximum(-lim_x_neg, x * rz))
     ty = z * torch.minimum(lim_y_pos, torch.maximum(-lim_y_neg, y * rz))
-    zero = torch.zeros_like(z)
-    jac = torch.stack([fx * rz, zero, -fx * tx * rz * rz, zero, fy * rz, -fy * ty * rz * rz], dim=-1)
-    jac = jac.reshape(c, n, 2, 3)
-    cov2d = jac @ cov_c @ jac.transpose(-1, -2)  # (C, N, 2, 2)
+    # Jacobian J = [[fx/z, 0, -fx tx/z^2], [0, fy/z, -fy ty/z^2]]; cov2d = J rot F (J rot F)^T, the
+    # products written out (batched 3x3 matrix products are some 10x slower on the CPU)
+    jr0 = (fx * rz)[..., None] * rot[:, None, 0] - (fx * tx * rz * rz)[..., None] * rot[
+        :, None, 2
+    ]  # (C, N, 3)
+    jr1 = (fy * rz)[..., None] * rot[:, None, 1] - (fy * ty * rz * rz)[..., None] * rot[:, None, 2]
+    a0 = sum(jr0[..., k, None] * factor[:, k] for k in range(3))  # (C, N, 3): row 0 of J rot F
+    a1 = sum(jr1[..., k, None] * factor[:, k] for k in range(3))
     means2d = torch.stack([fx * x * rz + cx, fy * y * rz + cy], dim=-1)  # (C, N, 2)
 
-    c00, c01, c10, c11 = cov2d[..., 0, 0], cov2d[..., 0, 1], cov2d[..., 1, 0], cov2d[..., 1, 1]
+    c00, c01, c11 = (a0 * a0).sum(-1), (a0 * a1).sum(-1), (a1 * a1).sum(-1)
+    c10 = c01
     det_orig = c00 * c11 - c01 * c10
     c00, c11 = c00 + eps2d, c11 + eps2d
     det = c00 * c11 - c01 * c10
