@@ -20,6 +20,11 @@ ground-truth identity field unless ``--field`` is given.
         [--device auto] [--modes selection rgb depth] [--quick] [--json OUT.json]
     python benchmarks/bench_view.py --scene DIR --width 320 --height 240 --device cpu --backend torch \
         --latency [--drags 10] --query ["the sentence"] [--field DIR]
+
+``--raster fast reference`` measures the PyTorch rasteriser's default path and its reference walk
+(``RenderConfig.cpu_fast_raster``) in one run, one row / latency run each; ``--threads N`` sets the
+torch threads of the frames table (the viewer's moving-frame setting, 1, by default; the still frame
+after a stop uses every core).
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -267,7 +273,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--device", default="auto")
     ap.add_argument("--backend", default="auto")
-    ap.add_argument("--modes", nargs="+", default=["selection", "rgb", "depth"])
+    ap.add_argument(
+        "--modes", nargs="+", default=["selection", "rgb", "depth"], help="also: identity (the instance-id map)"
+    )
     ap.add_argument(
         "--scene", type=Path, default=None, help="a scene folder instead (its own Gaussians and cameras)"
     )
@@ -283,14 +291,27 @@ def main(argv: list[str] | None = None) -> int:
         "--field", type=Path, default=None, help="identity field of --query (default: ground truth)"
     )
     ap.add_argument("--query-repeats", type=int, default=2)
+    ap.add_argument(
+        "--raster",
+        nargs="+",
+        choices=["fast", "reference"],
+        default=["fast"],
+        help="PyTorch rasteriser path(s) to measure, one table row / latency run each",
+    )
+    ap.add_argument(
+        "--threads", type=int, default=None, help="torch threads of the frames table (default: the viewer's)"
+    )
     a = ap.parse_args(argv)
     if (a.latency or a.query) and a.scene is None:
         ap.error("--latency and --query need --scene DIR")
     if a.quick:
         a.gaussians, a.width, a.height, a.frames, a.warmup = 20_000, 160, 120, 3, 1
     dev = resolve(a.device)
+    segments = None  # per-Gaussian ids of the identity mode: the scene's instance ids, else the ground truth
     if a.scene is not None:
         scene, cams, source, selection = _load_scene(a.scene, a.frames + a.warmup, dev)
+        ids = scene.attributes.get("instance_id")
+        segments = ids.reshape(-1) if ids is not None else None
     else:
         big = build_big_scene(
             a.gaussians, num_train=1, num_test=a.frames + a.warmup, width=a.width, height=a.height, device=dev
@@ -298,18 +319,24 @@ def main(argv: list[str] | None = None) -> int:
         scene, cams, source = big.scene, big.test, f"{big.source} ({big.seconds:.1f} s)"
         objects = big.object_ids
         selection = (big.gt_ids == objects[0]) if objects else torch.zeros(len(scene), dtype=torch.bool)
-    cfg = RenderConfig(max_side=max(a.width, a.height), backend=a.backend)
+        segments = big.gt_ids
+    base = RenderConfig(max_side=max(a.width, a.height), backend=a.backend)
     enc_name, encode = _encoder()
     views = [view_of_camera(cams, i) for i in range(len(cams))]
-    print(f"device: {device_name(dev)}; scene: {source}; JPEG: {enc_name}")
+    print(
+        f"device: {device_name(dev)}; scene: {source}; JPEG: {enc_name}; load average {os.getloadavg()[0]:.1f}"
+    )
     rows = []
-    for mode in a.modes:
+    for raster, mode in ((r, m) for r in a.raster for m in a.modes):
+        cfg = replace(base, cpu_fast_raster=raster == "fast")
+        if a.threads is not None:
+            cfg = replace(cfg, cpu_threads=a.threads)
         render_s, total_s, cpu_s = [], [], []
         for k, (wxyz, pos, fov, _aspect) in enumerate(views):
             _sync(dev)
             t0, c0 = time.perf_counter(), time.process_time()
             cam = camera_from_view(wxyz, pos, fov, a.width, a.height)
-            frame = render_frame(scene, cam, mode=mode, selection=selection, cfg=cfg)  # ends on the host
+            frame = render_frame(scene, cam, mode=mode, selection=selection, segments=segments, cfg=cfg)
             t1 = time.perf_counter()
             encode(frame.image, cfg.jpeg_quality)
             t2, c2 = time.perf_counter(), time.process_time()
@@ -327,6 +354,7 @@ def main(argv: list[str] | None = None) -> int:
             adapt.update(s, med_r * (w * h) / (a.width * a.height))
         rows.append(
             {
+                "raster": raster,
                 "mode": mode,
                 "render_ms": 1e3 * med_r,
                 "loop_ms": 1e3 * med_t,
@@ -337,24 +365,30 @@ def main(argv: list[str] | None = None) -> int:
                 "moving_side": adapt.moving_side(side),
             }
         )
+    threads = a.threads if a.threads is not None else base.cpu_threads
     print(
-        f"\nrealm view render loop, {len(scene):,} Gaussians, {a.width}x{a.height}, median of {a.frames} frames\n"
+        f"\nrealm view render loop, {len(scene):,} Gaussians, {a.width}x{a.height}, median of {a.frames} frames"
+        f" ({threads} torch thread(s) on the CPU)\n"
     )
     print(
-        "| mode | render ms | render+JPEG ms | process CPU ms | fps (render) | fps (loop) | still frame after stop (s) | moving side (px) |"
+        "| raster | mode | render ms | render+JPEG ms | process CPU ms | fps (render) | fps (loop) | still frame after stop (s) | moving side (px) |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['mode']} | {r['render_ms']:.1f} | {r['loop_ms']:.1f} | {r['cpu_ms']:.1f} | {r['fps_render']:.1f} | "
+            f"| {r['raster']} | {r['mode']} | {r['render_ms']:.1f} | {r['loop_ms']:.1f} | {r['cpu_ms']:.1f} | {r['fps_render']:.1f} | "
             f"{r['fps_loop']:.1f} | {r['still_latency_s']:.3f} | {r['moving_side']} |"
         )
     extra = {}
-    if a.latency:
-        lat = extra["still"] = measure_still_latency(a, cfg)
+    cfg = replace(base, cpu_fast_raster=a.raster[0] == "fast")
+    for raster in a.raster if a.latency else []:
+        lat = extra["still" if raster == a.raster[0] else f"still_{raster}"] = measure_still_latency(
+            a, replace(base, cpu_fast_raster=raster == "fast")
+        )
         print(
-            f"\nstill frame after a camera stop, viewer render loop ({lat['drags']} drags, a camera message "
-            f"every 20 ms; stop delay {1e3 * lat['stop_delay_s']:.0f} ms; moving frames {lat['moving_side']} px)\n"
+            f"\nstill frame after a camera stop, viewer render loop, {raster} rasteriser ({lat['drags']} drags, a "
+            f"camera message every 20 ms; stop delay {1e3 * lat['stop_delay_s']:.0f} ms; moving frames "
+            f"{lat['moving_side']} px)\n"
         )
         print("| | median | min | max |\n|---|---|---|---|")
         for key, name in (("latency_s", "last camera message -> full frame sent (s)"), ("cpu_s", "process CPU (s)"), ("load1", "load average (1 min)")):  # fmt: skip

@@ -75,6 +75,9 @@ class RenderConfig:
 
     cpu_segment: int = 16
     """Gaussians per tile in one vectorised step of the PyTorch rasteriser (speed only)."""
+    cpu_fast_raster: bool = True
+    """The PyTorch rasteriser's default path (tile lists culled to the pairs that reach a pixel, a
+    lean forward pass); False: its reference walk (the same frames up to float rounding, ~2x slower)."""
     cpu_threads: int | None = 1
     """torch intra-op threads while the server draws a frame on the CPU (None: leave torch's setting).
     One: on a 2-core machine shared with other work, two threads made the projection 5-60x slower
@@ -92,7 +95,10 @@ class RenderConfig:
         from realm.render import RasterConfig
 
         return RasterConfig(
-            tile_size=self.cpu_tile_size, segment=self.cpu_segment, cpu_threads=self.cpu_threads
+            tile_size=self.cpu_tile_size,
+            segment=self.cpu_segment,
+            cpu_threads=self.cpu_threads,
+            fast=self.cpu_fast_raster,
         )
 
 
