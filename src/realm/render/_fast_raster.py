@@ -44,6 +44,11 @@ CULL_MARGIN_REL = 1e-5
 rasteriser's own evaluation grows with it)."""
 
 
+MAX_SEGMENT_GROWTH = 8
+"""Once few tiles are left, a step takes up to this many times ``RasterConfig.segment`` list positions
+(as many as the working buffers of a full step hold): fewer, larger steps for the long lists."""
+
+
 def _tile_origins(
     n_tiles: int, tw: int, th: int, tile_size: int, dtype: torch.dtype, device
 ) -> tuple[Tensor, Tensor]:
@@ -138,7 +143,7 @@ def rasterize_forward_fast(
     acc = torch.zeros(n_tiles, d + 1, pix, dtype=dtype, device=dev)
     t_run = torch.ones(pix, n_tiles, dtype=dtype, device=dev)  # (P, tiles)
     thr = _below(ALPHA_THRESHOLD, dtype)
-    pos0 = torch.arange(seg, device=dev)[:, None]
+    pos_all = torch.arange(seg * MAX_SEGMENT_GROWTH, device=dev)[:, None]
     counts, starts = bins.tile_counts, bins.tile_starts
     active = torch.nonzero(counts).squeeze(1)
     batch = max(1, min(cfg.chunk_elements // (seg * pix), active.numel()))
@@ -148,38 +153,42 @@ def rasterize_forward_fast(
     buf_prod = torch.empty(size + pix * batch, dtype=dtype, device=dev)
     s0 = 0
     while active.numel():
+        # once few tiles are left, a step takes more list positions (fewer, larger steps)
+        sl = seg
+        while 2 * sl * active.numel() <= seg * batch and sl < seg * MAX_SEGMENT_GROWTH:
+            sl *= 2
+        pos = s0 + pos_all[:sl]  # (S, 1)
         for tiles in active.split(batch):
             bsz = tiles.numel()
-            n_el = seg * pix * bsz
-            pos = s0 + pos0  # (S, 1)
+            n_el = sl * pix * bsz
             cnt, st = counts.index_select(0, tiles), starts.index_select(0, tiles)
             idx = torch.where(pos < cnt, st + pos, m_).view(-1)  # (S * B,)
-            mx, my, ha, nb, hc, lo = params.index_select(1, idx).view(6, seg, 1, bsz).unbind(0)
+            mx, my, ha, nb, hc, lo = params.index_select(1, idx).view(6, sl, 1, bsz).unbind(0)
             dx = mx - xs_all.index_select(1, tiles)  # (S, ts, B) over columns
             dy = my - ys_all.index_select(1, tiles)  # (S, ts, B) over rows
             col = (ha * dx).mul_(dx)
             row = (hc * dy).mul_(dy).add_(lo)
-            log_raw = buf_alpha[:n_el].view(seg, ts, ts, bsz)  # (S, rows, columns, B)
+            log_raw = buf_alpha[:n_el].view(sl, ts, ts, bsz)  # (S, rows, columns, B)
             torch.add(row[:, :, None], col[:, None], out=log_raw)
             log_raw.addcmul_((nb * dy)[:, :, None], dx[:, None])
-            alpha = log_raw.clamp_min_(LOG_FLOOR).exp_().view(seg, pix, bsz)
+            alpha = log_raw.clamp_min_(LOG_FLOOR).exp_().view(sl, pix, bsz)
             F.threshold_(alpha, thr, 0.0).clamp_max_(MAX_ALPHA)
-            one_minus = torch.sub(1.0, alpha, out=buf_aux[:n_el].view(seg, pix, bsz))
-            prod = buf_prod[: n_el + pix * bsz].view(seg + 1, pix, bsz)
+            one_minus = torch.sub(1.0, alpha, out=buf_aux[:n_el].view(sl, pix, bsz))
+            prod = buf_prod[: n_el + pix * bsz].view(sl + 1, pix, bsz)
             torch.index_select(t_run, 1, tiles, out=prod[0])
             steps, factors = prod.unbind(0), one_minus.unbind(0)
-            for i in range(seg):
+            for i in range(sl):
                 torch.mul(steps[i], factors[i], out=steps[i + 1])
             alive = torch.gt(prod[1:], T_TERMINATE, out=one_minus)  # 1/0, in one_minus's buffer
             alpha.mul_(prod[:-1]).mul_(alive)
-            w = buf_w[:n_el].view(bsz, seg * pix)
-            w.copy_(alpha.view(seg * pix, bsz).T)  # (B, S * P): torch's transposing copy is fast
-            colors_t = ext.index_select(0, idx).view(seg, bsz, d + 1).permute(1, 2, 0)  # (B, D + 1, S)
-            acc.index_add_(0, tiles, torch.bmm(colors_t, w.view(bsz, seg, pix)))
+            w = buf_w[:n_el].view(bsz, sl * pix)
+            w.copy_(alpha.view(sl * pix, bsz).T)  # (B, S * P): torch's transposing copy is fast
+            colors_t = ext.index_select(0, idx).view(sl, bsz, d + 1).permute(1, 2, 0)  # (B, D + 1, S)
+            acc.index_add_(0, tiles, torch.bmm(colors_t, w.view(bsz, sl, pix)))
             t_run.index_copy_(1, tiles, _flush(prod[-1]))
-        more = counts.index_select(0, active) > s0 + seg
+        more = counts.index_select(0, active) > s0 + sl
         live = (t_run.index_select(1, active) > T_TERMINATE).any(dim=0)
         active = active[more & live]
-        s0 += seg
+        s0 += sl
     acc = acc.transpose(1, 2)
     return acc[..., :d].contiguous(), (1.0 - acc[..., d]).clamp_min(0.0)
