@@ -82,17 +82,29 @@ def bin_gaussians_culled(
     Args:
         means2d: (C, N, 2); conics: (C, N, 3); opacities: (C, N); radii: (C, N, 2); depths: (C, N).
     """
-    flat, tile, tw, th = tile_pairs(means2d, radii, depths, width, height, tile_size)
+    pairs = tile_pairs(means2d, radii, depths, width, height, tile_size)
+    flat, tile, tw, th = pairs.flat, pairs.tile, pairs.tiles_w, pairs.tiles_h
     n_tiles = depths.shape[0] * th * tw
     if flat.numel():
-        m = means2d.detach().reshape(-1, 2).index_select(0, flat).float()
-        a, b, c = conics.detach().reshape(-1, 3).index_select(0, flat).float().unbind(-1)
-        log_o = torch.log(opacities.detach().reshape(-1).index_select(0, flat).float())
-        x0, y0 = _tile_origins(n_tiles, tw, th, tile_size, torch.float32, flat.device)
-        x0, y0 = x0.index_select(0, tile), y0.index_select(0, tile)
+        # per Gaussian: mean, conic, log opacity, in rows (strided views would make every op ~5x slower)
+        table = (
+            torch.cat(
+                [
+                    means2d.detach().reshape(-1, 2),
+                    conics.detach().reshape(-1, 3),
+                    opacities.detach().reshape(-1, 1),
+                ],
+                1,
+            )
+            .T.float()
+            .contiguous()
+        )
+        table[5].log_()
+        mx, my, a, b, c, log_o = table.index_select(1, flat)  # one gather for every pair
+        x0, y0 = (pairs.tx * tile_size).float(), (pairs.ty * tile_size).float()
         # d = mean - pixel centre ranges over [lo, hi] (pixel centres x0 + 0.5 .. x0 + tile_size - 0.5)
-        dx_lo, dx_hi = m[:, 0] - (x0 + (tile_size - 0.5)), m[:, 0] - (x0 + 0.5)
-        dy_lo, dy_hi = m[:, 1] - (y0 + (tile_size - 0.5)), m[:, 1] - (y0 + 0.5)
+        dx_lo, dx_hi = mx - (x0 + (tile_size - 0.5)), mx - (x0 + 0.5)
+        dy_lo, dy_hi = my - (y0 + (tile_size - 0.5)), my - (y0 + 0.5)
         # a convex quadratic's minimum over a box: 0 if its centre is inside, else on one of the 4 edges
         sig = torch.minimum(
             torch.minimum(_edge_min(a, b, c, dx_lo, dy_lo, dy_hi), _edge_min(a, b, c, dx_hi, dy_lo, dy_hi)),
@@ -103,7 +115,8 @@ def bin_gaussians_culled(
         ex, ey = torch.maximum(dx_lo.abs(), dx_hi.abs()), torch.maximum(dy_lo.abs(), dy_hi.abs())
         size = 0.5 * a.abs() * ex * ex + b.abs() * ex * ey + 0.5 * c.abs() * ey * ey
         keep = log_o - sig >= math.log(ALPHA_THRESHOLD) - CULL_MARGIN - CULL_MARGIN_REL * size
-        flat, tile = flat[keep], tile[keep]
+        kept = torch.nonzero(keep).squeeze(1)
+        flat, tile = flat.index_select(0, kept), tile.index_select(0, kept)
     return group_pairs(flat, tile, n_tiles, tw, th)
 
 
@@ -124,19 +137,21 @@ def rasterize_forward_fast(
     n_tiles, d = bins.tile_counts.numel(), colors.shape[-1]
     g = bins.flat_ids
     m_ = g.numel()
-    # per pair: mean x, y, -a/2, -b, -c/2, log opacity; column m_ pads short lists (opacity 0: skipped)
-    con = conics.index_select(0, g)
-    params = torch.zeros(6, m_ + 1, dtype=dtype, device=dev)
-    params[:2, :m_] = means2d.index_select(0, g).T
-    params[2, :m_] = -0.5 * con[:, 0]
-    params[3, :m_] = -con[:, 1]
-    params[4, :m_] = -0.5 * con[:, 2]
-    params[5, :m_] = torch.log(opacities.index_select(0, g))
+    # per pair: mean x, y, -a/2, -b, -c/2, log opacity, in rows (gathers along rows are the fast ones);
+    # column m_ pads short lists (opacity 0: skipped)
+    params = torch.empty(6, m_ + 1, dtype=dtype, device=dev)
+    table = torch.cat([means2d, conics, opacities[:, None]], 1).T.contiguous()  # (6, C * N)
+    torch.index_select(table, 1, g, out=params[:, :m_])
+    params[2].mul_(-0.5)
+    params[3].neg_()
+    params[4].mul_(-0.5)
+    params[5].log_()
+    params[:5, m_] = 0.0
     params[5, m_] = -torch.inf
     # colours with a column of ones, which accumulates the sum of weights = 1 - final transmittance
-    ext = torch.zeros(m_ + 1, d + 1, dtype=dtype, device=dev)
-    ext[:m_, :d] = colors.index_select(0, g)
-    ext[:m_, d] = 1.0
+    ext = torch.zeros(d + 1, m_ + 1, dtype=dtype, device=dev)  # (D + 1, pairs): gathers along rows
+    ext[:d, :m_] = colors.T.contiguous().index_select(1, g)
+    ext[d, :m_] = 1.0
     x0, y0 = _tile_origins(n_tiles, bins.tiles_w, bins.tiles_h, ts, dtype, dev)
     ar = torch.arange(ts, device=dev, dtype=dtype)[:, None] + 0.5
     xs_all, ys_all = ar + x0, ar + y0  # (ts, tiles) pixel centres of each tile's columns / rows
@@ -183,7 +198,7 @@ def rasterize_forward_fast(
             alpha.mul_(prod[:-1]).mul_(alive)
             w = buf_w[:n_el].view(bsz, sl * pix)
             w.copy_(alpha.view(sl * pix, bsz).T)  # (B, S * P): torch's transposing copy is fast
-            colors_t = ext.index_select(0, idx).view(sl, bsz, d + 1).permute(1, 2, 0)  # (B, D + 1, S)
+            colors_t = ext.index_select(1, idx).view(d + 1, sl, bsz).permute(2, 0, 1)  # (B, D + 1, S)
             acc.index_add_(0, tiles, torch.bmm(colors_t, w.view(bsz, sl, pix)))
             t_run.index_copy_(1, tiles, _flush(prod[-1]))
         more = counts.index_select(0, active) > s0 + sl

@@ -32,6 +32,7 @@ import contextlib
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -99,18 +100,43 @@ def bin_gaussians(
     Args:
         means2d: (C, N, 2); radii: (C, N, 2) int (0 = culled); depths: (C, N).
     """
-    flat, tile, tw, th = tile_pairs(means2d, radii, depths, width, height, tile_size)
-    return group_pairs(flat, tile, depths.shape[0] * th * tw, tw, th)
+    p = tile_pairs(means2d, radii, depths, width, height, tile_size)
+    return group_pairs(p.flat, p.tile, depths.shape[0] * p.tiles_h * p.tiles_w, p.tiles_w, p.tiles_h)
+
+
+class TilePairs(NamedTuple):
+    """(Gaussian, tile) pairs of C images, front to back (K pairs)."""
+
+    flat: Tensor
+    """(K,) int64 Gaussian index into the flattened (C * N) Gaussians."""
+    tile: Tensor
+    """(K,) int64 tile index into the (C * TH * TW) tiles."""
+    tx: Tensor
+    """(K,) int64 tile column in its image."""
+    ty: Tensor
+    """(K,) int64 tile row in its image."""
+    tiles_w: int
+    tiles_h: int
+
+
+def _ranges(starts: Tensor, lengths: Tensor) -> tuple[Tensor, Tensor]:
+    """For groups i of ``lengths[i]`` consecutive integers from ``starts[i]``: (group of each element,
+    the integers), concatenated in group order."""
+    total = int(lengths.sum())
+    group = torch.repeat_interleave(
+        torch.arange(lengths.numel(), device=lengths.device), lengths, output_size=total
+    )
+    first = torch.cumsum(lengths, 0) - lengths
+    offset = torch.arange(total, device=lengths.device) - first.index_select(0, group)
+    return group, starts.index_select(0, group) + offset
 
 
 @torch.no_grad()
 def tile_pairs(
     means2d: Tensor, radii: Tensor, depths: Tensor, width: int, height: int, tile_size: int
-) -> tuple[Tensor, Tensor, int, int]:
-    """Every (Gaussian, tile) pair of :func:`bin_gaussians`, front to back: (K,) flat Gaussian ids
-    into the (C * N) Gaussians, (K,) tile ids into the (C * TH * TW) tiles, tiles per row and column."""
+) -> TilePairs:
+    """Every (Gaussian, tile) pair of :func:`bin_gaussians`, Gaussians front to back."""
     c, n = depths.shape
-    device = means2d.device
     tw, th = math.ceil(width / tile_size), math.ceil(height / tile_size)
     vis = (radii > 0).all(dim=-1).reshape(-1)
     ids = torch.nonzero(vis).squeeze(1)  # (V,) flat ids
@@ -123,20 +149,15 @@ def tile_pairs(
     x1 = torch.ceil((m[:, 0] + r[:, 0]) / tile_size).clamp(0, tw).long()
     y0 = torch.floor((m[:, 1] - r[:, 1]) / tile_size).clamp(0, th).long()
     y1 = torch.ceil((m[:, 1] + r[:, 1]) / tile_size).clamp(0, th).long()
-    nx, ny = x1 - x0, y1 - y0
-    counts = nx * ny
-    total = int(counts.sum())
-    gi = torch.repeat_interleave(torch.arange(ids.numel(), device=device), counts, output_size=total)
-    first = torch.cumsum(counts, 0) - counts
-    k = torch.arange(total, device=device) - first.index_select(0, gi)
-    nx_g = nx.index_select(0, gi)
-    tx = x0.index_select(0, gi) + k % nx_g
-    ty = y0.index_select(0, gi) + torch.div(k, nx_g, rounding_mode="floor")
-    flat = ids.index_select(0, gi)
+    # each Gaussian's tile rows, then each row's tiles (no integer division: slow on CPUs)
+    row_g, ty_r = _ranges(y0, y1 - y0)
+    pair_r, tx = _ranges(x0.index_select(0, row_g), (x1 - x0).index_select(0, row_g))
+    flat = ids.index_select(0, row_g.index_select(0, pair_r))
+    ty = ty_r.index_select(0, pair_r)
     tile = ty * tw + tx
     if c > 1:
         tile += torch.div(flat, n, rounding_mode="floor") * (th * tw)
-    return flat, tile, tw, th
+    return TilePairs(flat, tile, tx, ty, tw, th)
 
 
 def group_pairs(flat: Tensor, tile: Tensor, n_tiles: int, tw: int, th: int) -> TileBins:
