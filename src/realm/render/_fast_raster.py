@@ -1,18 +1,20 @@
 """The default forward pass of the tiled PyTorch rasteriser: the reference walk of ``_rasterize.py``,
 leaner.
 
-Two changes, neither of which changes a result beyond float rounding (tests/render/test_fast_raster.py
-compares both paths on random scenes):
+Neither change alters a result beyond float rounding (tests/render/test_fast_raster.py compares both
+paths on random scenes):
 
-* :func:`bin_gaussians_culled` drops a (tile, Gaussian) pair when the Gaussian's alpha stays below 1/255 at every
-  pixel centre of the tile, from the minimum of its quadratic form over the tile's rectangle of pixel
-  centres (gsplat's bounding box keeps every tile the box touches: for elongated or diagonal Gaussians
-  most of them see nothing). Such a pair is skipped by the compositing anyway (alpha 0, factor 1 on the
-  transmittance), so dropping it changes nothing; the test keeps a float-rounding margin.
-* :func:`rasterize_forward_fast` gathers each pair's parameters once, up front (mean, the quadratic
-  form's coefficients, log opacity, colour), pads short lists with a zero-opacity row instead of
-  masking, works in place, and accumulates ``colours^T @ weights`` without a transposed copy.
-  Per contribution it computes the same numbers as the reference, in the same order.
+* :func:`bin_gaussians_culled` drops a (tile, Gaussian) pair when the Gaussian's alpha stays below
+  1/255 at every pixel centre of the tile, from the minimum of its quadratic form over the tile's
+  rectangle of pixel centres. gsplat's bounding box keeps every tile the box touches; for elongated or
+  diagonal Gaussians many of them see nothing (about a quarter of the pairs of the synthetic room).
+  Such a pair is skipped by the compositing anyway (alpha 0, a factor 1 on the transmittance), so
+  dropping it changes nothing; the test keeps a float-rounding margin.
+* :func:`rasterize_forward_fast` gathers each pair's parameters once (mean, the quadratic form's
+  coefficients, log opacity, colour), pads short lists with a zero-opacity pair instead of masking,
+  reuses its working buffers, holds a step in (S, P, B) layout (tiles innermost: contiguous broadcasts
+  and running products) and takes longer steps once few tiles are left. Per contribution it computes
+  the same numbers as the reference, in the same order; only the grouping of the colour sums differs.
 """
 
 from __future__ import annotations
@@ -65,6 +67,15 @@ def _edge_min(a: Tensor, b: Tensor, c: Tensor, fixed: Tensor, lo: Tensor, hi: Te
     return 0.5 * a * fixed * fixed + b * fixed * t + 0.5 * c * t * t
 
 
+def _gaussian_rows(means2d: Tensor, conics: Tensor, opacities: Tensor) -> Tensor:
+    """(6, C * N) rows mean x, mean y, a, b, c, log opacity of the flattened Gaussians (gathers along
+    contiguous rows are fast on the CPU; ops on strided columns of an (N, 6) table are ~5x slower)."""
+    rows = torch.cat([means2d.reshape(-1, 2), conics.reshape(-1, 3), opacities.reshape(-1, 1)], 1)
+    rows = rows.detach().T.contiguous()
+    rows[5].log_()
+    return rows
+
+
 @torch.no_grad()
 def bin_gaussians_culled(
     means2d: Tensor,
@@ -86,22 +97,8 @@ def bin_gaussians_culled(
     flat, tile, tw, th = pairs.flat, pairs.tile, pairs.tiles_w, pairs.tiles_h
     n_tiles = depths.shape[0] * th * tw
     if flat.numel():
-        # per Gaussian: mean, conic, log opacity, in rows (strided views would make every op ~5x slower)
-        table = (
-            torch.cat(
-                [
-                    means2d.detach().reshape(-1, 2),
-                    conics.detach().reshape(-1, 3),
-                    opacities.detach().reshape(-1, 1),
-                ],
-                1,
-            )
-            .T.float()
-            .contiguous()
-        )
-        table[5].log_()
-        mx, my, a, b, c, log_o = table.index_select(1, flat)  # one gather for every pair
-        x0, y0 = (pairs.tx * tile_size).float(), (pairs.ty * tile_size).float()
+        mx, my, a, b, c, log_o = _gaussian_rows(means2d, conics, opacities).index_select(1, flat)
+        x0, y0 = (pairs.tx * tile_size).to(mx.dtype), (pairs.ty * tile_size).to(mx.dtype)
         # d = mean - pixel centre ranges over [lo, hi] (pixel centres x0 + 0.5 .. x0 + tile_size - 0.5)
         dx_lo, dx_hi = mx - (x0 + (tile_size - 0.5)), mx - (x0 + 0.5)
         dy_lo, dy_hi = my - (y0 + (tile_size - 0.5)), my - (y0 + 0.5)
@@ -140,12 +137,10 @@ def rasterize_forward_fast(
     # per pair: mean x, y, -a/2, -b, -c/2, log opacity, in rows (gathers along rows are the fast ones);
     # column m_ pads short lists (opacity 0: skipped)
     params = torch.empty(6, m_ + 1, dtype=dtype, device=dev)
-    table = torch.cat([means2d, conics, opacities[:, None]], 1).T.contiguous()  # (6, C * N)
-    torch.index_select(table, 1, g, out=params[:, :m_])
+    torch.index_select(_gaussian_rows(means2d, conics, opacities), 1, g, out=params[:, :m_])
     params[2].mul_(-0.5)
     params[3].neg_()
     params[4].mul_(-0.5)
-    params[5].log_()
     params[:5, m_] = 0.0
     params[5, m_] = -torch.inf
     # colours with a column of ones, which accumulates the sum of weights = 1 - final transmittance
@@ -198,7 +193,8 @@ def rasterize_forward_fast(
             alpha.mul_(prod[:-1]).mul_(alive)
             w = buf_w[:n_el].view(bsz, sl * pix)
             w.copy_(alpha.view(sl * pix, bsz).T)  # (B, S * P): torch's transposing copy is fast
-            colors_t = ext.index_select(1, idx).view(d + 1, sl, bsz).permute(2, 0, 1)  # (B, D + 1, S)
+            # (B, D + 1, S), contiguous: torch's CPU bmm takes a slow per-matrix path on permuted batches
+            colors_t = ext.index_select(1, idx).view(d + 1, sl, bsz).permute(2, 0, 1).contiguous()
             acc.index_add_(0, tiles, torch.bmm(colors_t, w.view(bsz, sl, pix)))
             t_run.index_copy_(1, tiles, _flush(prod[-1]))
         more = counts.index_select(0, active) > s0 + sl
