@@ -156,7 +156,8 @@ def rasterize_forward_fast(
     pos_all = torch.arange(seg * MAX_SEGMENT_GROWTH, device=dev)[:, None]
     counts, starts = bins.tile_counts, bins.tile_starts
     active = torch.nonzero(counts).squeeze(1)
-    batch = max(1, min(cfg.chunk_elements // (seg * pix), active.numel()))
+    step_elements = min(cfg.chunk_elements, cfg.fast_chunk_elements)
+    batch = max(1, min(step_elements // (seg * pix), active.numel()))
     # working buffers of the largest step, reused by every step (fresh large tensors cost page faults)
     size = seg * pix * batch
     buf_alpha, buf_aux, buf_w = (torch.empty(size, dtype=dtype, device=dev) for _ in range(3))

@@ -69,6 +69,10 @@ class RasterConfig:
     """Drop the (tile, Gaussian) pairs that reach alpha 1/255 at no pixel of the tile and composite
     with the lean forward pass (``_fast_raster.py``); False: the reference walk over gsplat's
     bounding-box lists. Both give the same results up to float rounding."""
+    fast_chunk_elements: int = 1 << 19
+    """The fast path's steps hold at most this many (and at most ``chunk_elements``): its working
+    buffers then stay in the CPU caches (1 << 19 drew the 320x240 synthetic room fastest on 1 and 2
+    threads)."""
 
 
 @dataclass(frozen=True)
