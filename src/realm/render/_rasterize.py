@@ -24,6 +24,11 @@ stays bounded by one step whatever the scene size.
 Differences from gsplat, all at rounding level: ``alpha_out`` is computed as the sum of the weights
 (equal to 1 - T_final up to float rounding), the quadratic form is evaluated in another order, and
 ``sigma < 0`` is not tested (conics are positive definite, so it only arises from rounding).
+
+This walk is the reference. By default (``RasterConfig.fast``) the lists are first culled to the
+pairs that reach alpha 1/255 at a pixel of their tile, and the forward pass is the leaner
+``_fast_raster.py`` (the same numbers per contribution); the backward pass walks the culled lists
+with the code here. ``fast=False`` runs the reference end to end.
 """
 
 from __future__ import annotations
