@@ -390,3 +390,39 @@ def test_render_loop_draws_thin_moving_frames_and_the_full_frame_right_after_a_s
         r.stopped.set()
         r.wake.set()
         r.join(5)
+
+
+def test_full_frame_follows_the_stop_delay_after_a_moving_frame_of_the_last_view(viewer):
+    """The last camera message of a drag arrives while the loop waits for the stop delay, so the loop
+    draws a moving frame of that view; the full-size frame must follow once the stop delay has
+    passed, not after ``stop_max_s`` (2 s here)."""
+    from realm.view._server import ClientRenderer
+
+    cfg = RenderConfig(max_side=64, min_side=16, moving_gaussians=90, still_after_s=0.05, stop_max_s=2.0)
+    viewer.cfg = type(viewer.cfg)(**{**viewer.cfg.__dict__, "render": cfg})
+    drawn = []
+    draw = viewer.draw
+    viewer.draw = lambda cam, mode, moving=False: drawn.append(moving) or draw(cam, mode, moving=moving)
+    tab = _Tab(64, 48)
+    r = ClientRenderer(viewer, tab)
+    r.start()
+    try:
+        wxyz, pos, fov, _ = view_of_camera(_camera(), 0)
+        tab.move(wxyz, pos, fov)
+        t0 = time.monotonic()
+        while not r.log and time.monotonic() - t0 < 10:  # the first view's full frame
+            time.sleep(0.005)
+        n = len(drawn)
+        tab.move(wxyz, pos + np.array([0.01, 0.0, 0.0]), fov)  # the loop now waits for the stop delay
+        time.sleep(0.01)
+        tab.move(wxyz, pos + np.array([0.02, 0.0, 0.0]), fov)  # within it: a moving frame of this view
+        last = r.last_camera_update
+        while not any(t > last and not m for t, _s, m, _v in r.log) and time.monotonic() - last < 10:
+            time.sleep(0.005)
+        t_full = min(t for t, _s, m, _v in r.log if t > last and not m)
+        assert drawn[n:] == [True, False]
+        assert t_full - last < 1.0  # stop delay + two small frames, not stop_max_s
+    finally:
+        r.stopped.set()
+        r.wake.set()
+        r.join(5)

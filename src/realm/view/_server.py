@@ -109,7 +109,12 @@ class ClientRenderer(threading.Thread):
 
     def run(self) -> None:
         while not self.stopped.is_set():
-            self.wake.wait(timeout=self.cfg.stop_max_s)
+            timeout = self.cfg.stop_max_s
+            if self._drawn is not None and self._drawn[5]:
+                # after a moving frame the camera has stopped once the stop delay has passed since its
+                # last message: wait that long for another (not stop_max_s, which delayed the full frame)
+                timeout = max(0.0, self.last_camera_update + self.stop.delay - time.monotonic())
+            self.wake.wait(timeout=timeout)
             self.wake.clear()
             moving = False
             if time.monotonic() - self.last_camera_update < self.stop.delay:
