@@ -359,10 +359,11 @@ class _Tab:
             fn(self.camera)
 
 
-def test_render_loop_draws_thin_moving_frames_and_the_full_frame_right_after_a_stop(viewer):
+def _render_loop(viewer, cfg: RenderConfig):
+    """A started render loop of ``viewer`` with ``cfg`` for a stand-in tab, and the list of the
+    ``moving`` flags of the frames it draws."""
     from realm.view._server import ClientRenderer
 
-    cfg = RenderConfig(max_side=64, min_side=16, moving_gaussians=90)
     viewer.cfg = type(viewer.cfg)(**{**viewer.cfg.__dict__, "render": cfg})
     drawn = []
     draw = viewer.draw
@@ -370,6 +371,11 @@ def test_render_loop_draws_thin_moving_frames_and_the_full_frame_right_after_a_s
     tab = _Tab(64, 48)
     r = ClientRenderer(viewer, tab)
     r.start()
+    return r, tab, drawn
+
+
+def test_render_loop_draws_thin_moving_frames_and_the_full_frame_right_after_a_stop(viewer):
+    r, tab, drawn = _render_loop(viewer, RenderConfig(max_side=64, min_side=16, moving_gaussians=90))
     try:
         wxyz, pos, fov, _ = view_of_camera(_camera(), 0)
         for k in range(15):  # a drag: a camera message every 20 ms
@@ -396,16 +402,8 @@ def test_full_frame_follows_the_stop_delay_after_a_moving_frame_of_the_last_view
     """The last camera message of a drag arrives while the loop waits for the stop delay, so the loop
     draws a moving frame of that view; the full-size frame must follow once the stop delay has
     passed, not after ``stop_max_s`` (2 s here)."""
-    from realm.view._server import ClientRenderer
-
     cfg = RenderConfig(max_side=64, min_side=16, moving_gaussians=90, still_after_s=0.05, stop_max_s=2.0)
-    viewer.cfg = type(viewer.cfg)(**{**viewer.cfg.__dict__, "render": cfg})
-    drawn = []
-    draw = viewer.draw
-    viewer.draw = lambda cam, mode, moving=False: drawn.append(moving) or draw(cam, mode, moving=moving)
-    tab = _Tab(64, 48)
-    r = ClientRenderer(viewer, tab)
-    r.start()
+    r, tab, drawn = _render_loop(viewer, cfg)
     try:
         wxyz, pos, fov, _ = view_of_camera(_camera(), 0)
         tab.move(wxyz, pos, fov)
