@@ -274,7 +274,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--backend", default="auto")
     ap.add_argument(
-        "--modes", nargs="+", default=["selection", "rgb", "depth"], help="also: identity (the instance-id map)"
+        "--modes",
+        nargs="+",
+        default=["selection", "rgb", "depth"],
+        help="also: identity (the instance-id map)",
     )
     ap.add_argument(
         "--scene", type=Path, default=None, help="a scene folder instead (its own Gaussians and cameras)"
