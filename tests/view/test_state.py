@@ -359,10 +359,11 @@ class _Tab:
             fn(self.camera)
 
 
-def test_render_loop_draws_thin_moving_frames_and_the_full_frame_right_after_a_stop(viewer):
+def _render_loop(viewer, cfg: RenderConfig):
+    """A started render loop of ``viewer`` with ``cfg`` for a stand-in tab, and the list of the
+    ``moving`` flags of the frames it draws."""
     from realm.view._server import ClientRenderer
 
-    cfg = RenderConfig(max_side=64, min_side=16, moving_gaussians=90)
     viewer.cfg = type(viewer.cfg)(**{**viewer.cfg.__dict__, "render": cfg})
     drawn = []
     draw = viewer.draw
@@ -370,6 +371,11 @@ def test_render_loop_draws_thin_moving_frames_and_the_full_frame_right_after_a_s
     tab = _Tab(64, 48)
     r = ClientRenderer(viewer, tab)
     r.start()
+    return r, tab, drawn
+
+
+def test_render_loop_draws_thin_moving_frames_and_the_full_frame_right_after_a_stop(viewer):
+    r, tab, drawn = _render_loop(viewer, RenderConfig(max_side=64, min_side=16, moving_gaussians=90))
     try:
         wxyz, pos, fov, _ = view_of_camera(_camera(), 0)
         for k in range(15):  # a drag: a camera message every 20 ms
@@ -386,6 +392,34 @@ def test_render_loop_draws_thin_moving_frames_and_the_full_frame_right_after_a_s
         assert r.stop.delay == pytest.approx(0.04, abs=0.02)  # follows the 20 ms messages
         assert tab.sent[-1][:2] == (48, 64)
         assert viewer._moving_cache[2].num_gaussians == 90  # moving frames drew the thinned scene
+    finally:
+        r.stopped.set()
+        r.wake.set()
+        r.join(5)
+
+
+def test_full_frame_follows_the_stop_delay_after_a_moving_frame_of_the_last_view(viewer):
+    """The last camera message of a drag arrives while the loop waits for the stop delay, so the loop
+    draws a moving frame of that view; the full-size frame must follow once the stop delay has
+    passed, not after ``stop_max_s`` (2 s here)."""
+    cfg = RenderConfig(max_side=64, min_side=16, moving_gaussians=90, still_after_s=0.05, stop_max_s=2.0)
+    r, tab, drawn = _render_loop(viewer, cfg)
+    try:
+        wxyz, pos, fov, _ = view_of_camera(_camera(), 0)
+        tab.move(wxyz, pos, fov)
+        t0 = time.monotonic()
+        while not r.log and time.monotonic() - t0 < 10:  # the first view's full frame
+            time.sleep(0.005)
+        n = len(drawn)
+        tab.move(wxyz, pos + np.array([0.01, 0.0, 0.0]), fov)  # the loop now waits for the stop delay
+        time.sleep(0.01)
+        tab.move(wxyz, pos + np.array([0.02, 0.0, 0.0]), fov)  # within it: a moving frame of this view
+        last = r.last_camera_update
+        while not any(t > last and not m for t, _s, m, _v in r.log) and time.monotonic() - last < 10:
+            time.sleep(0.005)
+        t_full = min(t for t, _s, m, _v in r.log if t > last and not m)
+        assert drawn[n:] == [True, False]
+        assert t_full - last < 1.0  # stop delay + two small frames, not stop_max_s
     finally:
         r.stopped.set()
         r.wake.set()

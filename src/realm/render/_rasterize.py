@@ -24,6 +24,11 @@ stays bounded by one step whatever the scene size.
 Differences from gsplat, all at rounding level: ``alpha_out`` is computed as the sum of the weights
 (equal to 1 - T_final up to float rounding), the quadratic form is evaluated in another order, and
 ``sigma < 0`` is not tested (conics are positive definite, so it only arises from rounding).
+
+This walk is the reference. By default (``RasterConfig.fast``) the lists are first culled to the
+pairs that reach alpha 1/255 at a pixel of their tile, and the forward pass is the leaner
+``_fast_raster.py`` (the same numbers per contribution); the backward pass walks the culled lists
+with the code here. ``fast=False`` runs the reference end to end.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ import contextlib
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -64,6 +70,14 @@ class RasterConfig:
     many medium-sized operations; on a busy machine (load above the core count, e.g. tests run in
     parallel) several threads make it 5-10x *slower*, because every operation waits for a
     descheduled thread. Raise it on an idle many-core machine."""
+    fast: bool = True
+    """Drop the (tile, Gaussian) pairs that reach alpha 1/255 at no pixel of the tile and composite
+    with the lean forward pass (``_fast_raster.py``); False: the reference walk over gsplat's
+    bounding-box lists. Both give the same results up to float rounding."""
+    fast_chunk_elements: int = 1 << 19
+    """The fast path's steps hold at most this many (and at most ``chunk_elements``): its working
+    buffers then stay in the CPU caches (1 << 19 drew the 320x240 synthetic room fastest on 1 and 2
+    threads)."""
 
 
 @dataclass(frozen=True)
@@ -95,33 +109,72 @@ def bin_gaussians(
     Args:
         means2d: (C, N, 2); radii: (C, N, 2) int (0 = culled); depths: (C, N).
     """
+    p = tile_pairs(means2d, radii, depths, width, height, tile_size)
+    return group_pairs(p.flat, p.tile, depths.shape[0] * p.tiles_h * p.tiles_w, p.tiles_w, p.tiles_h)
+
+
+class TilePairs(NamedTuple):
+    """(Gaussian, tile) pairs of C images, front to back (K pairs)."""
+
+    flat: Tensor
+    """(K,) int64 Gaussian index into the flattened (C * N) Gaussians."""
+    tile: Tensor
+    """(K,) int64 tile index into the (C * TH * TW) tiles."""
+    tx: Tensor
+    """(K,) int64 tile column in its image."""
+    ty: Tensor
+    """(K,) int64 tile row in its image."""
+    tiles_w: int
+    tiles_h: int
+
+
+def _ranges(starts: Tensor, lengths: Tensor) -> tuple[Tensor, Tensor]:
+    """For groups i of ``lengths[i]`` consecutive integers from ``starts[i]``: (group of each element,
+    the integers), concatenated in group order."""
+    total = int(lengths.sum())
+    group = torch.repeat_interleave(
+        torch.arange(lengths.numel(), device=lengths.device), lengths, output_size=total
+    )
+    first = torch.cumsum(lengths, 0) - lengths
+    offset = torch.arange(total, device=lengths.device) - first.index_select(0, group)
+    return group, starts.index_select(0, group) + offset
+
+
+@torch.no_grad()
+def tile_pairs(
+    means2d: Tensor, radii: Tensor, depths: Tensor, width: int, height: int, tile_size: int
+) -> TilePairs:
+    """Every (Gaussian, tile) pair of :func:`bin_gaussians`, Gaussians front to back."""
     c, n = depths.shape
-    device = means2d.device
     tw, th = math.ceil(width / tile_size), math.ceil(height / tile_size)
     vis = (radii > 0).all(dim=-1).reshape(-1)
     ids = torch.nonzero(vis).squeeze(1)  # (V,) flat ids
-    # front to back (stable: ties keep index order), then grouped by tile with a stable sort
-    d = depths.detach().reshape(-1)[ids]
-    ids = ids[torch.sort(d, stable=True).indices]
-    m = means2d.detach().reshape(-1, 2)[ids].float()
-    r = radii.reshape(-1, 2)[ids].float()
+    # front to back (stable: ties keep index order); grouped by tile later with a stable sort
+    d = depths.detach().reshape(-1).index_select(0, ids)
+    ids = ids.index_select(0, torch.sort(d, stable=True).indices)
+    m = means2d.detach().reshape(-1, 2).index_select(0, ids).float()
+    r = radii.reshape(-1, 2).index_select(0, ids).float()
     x0 = torch.floor((m[:, 0] - r[:, 0]) / tile_size).clamp(0, tw).long()
     x1 = torch.ceil((m[:, 0] + r[:, 0]) / tile_size).clamp(0, tw).long()
     y0 = torch.floor((m[:, 1] - r[:, 1]) / tile_size).clamp(0, th).long()
     y1 = torch.ceil((m[:, 1] + r[:, 1]) / tile_size).clamp(0, th).long()
-    nx, ny = x1 - x0, y1 - y0
-    counts = nx * ny
-    total = int(counts.sum())
-    gi = torch.repeat_interleave(torch.arange(ids.numel(), device=device), counts, output_size=total)
-    first = torch.cumsum(counts, 0) - counts
-    k = torch.arange(total, device=device) - first[gi]
-    tx = x0[gi] + k % nx[gi]
-    ty = y0[gi] + torch.div(k, nx[gi], rounding_mode="floor")
-    cam = ids[gi] // n
-    tile = (cam * th + ty) * tw + tx
+    # each Gaussian's tile rows, then each row's tiles (no integer division: slow on CPUs)
+    row_g, ty_r = _ranges(y0, y1 - y0)
+    pair_r, tx = _ranges(x0.index_select(0, row_g), (x1 - x0).index_select(0, row_g))
+    flat = ids.index_select(0, row_g.index_select(0, pair_r))
+    ty = ty_r.index_select(0, pair_r)
+    tile = ty * tw + tx
+    if c > 1:
+        tile += torch.div(flat, n, rounding_mode="floor") * (th * tw)
+    return TilePairs(flat, tile, tx, ty, tw, th)
+
+
+def group_pairs(flat: Tensor, tile: Tensor, n_tiles: int, tw: int, th: int) -> TileBins:
+    """:class:`TileBins` of (Gaussian, tile) pairs given front to back (a stable sort by tile keeps
+    that order within each tile)."""
     tile_sorted, perm = torch.sort(tile, stable=True)
-    flat_ids = ids[gi[perm]]
-    tile_counts = torch.bincount(tile_sorted, minlength=c * th * tw)
+    flat_ids = flat.index_select(0, perm)
+    tile_counts = torch.bincount(tile_sorted, minlength=n_tiles)
     tile_starts = torch.cumsum(tile_counts, 0) - tile_counts
     return TileBins(flat_ids, tile_starts, tile_counts, tw, th)
 
@@ -412,7 +465,12 @@ class _RasterizeFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, opacities, colors, bins, cfg):  # type: ignore[override]
         with cpu_threads(cfg, colors.device):
-            acc, t_final = rasterize_forward(means2d, conics, opacities, colors, bins, cfg)
+            if cfg.fast:
+                from realm.render._fast_raster import rasterize_forward_fast
+
+                acc, t_final = rasterize_forward_fast(means2d, conics, opacities, colors, bins, cfg)
+            else:
+                acc, t_final = rasterize_forward(means2d, conics, opacities, colors, bins, cfg)
         ctx.save_for_backward(means2d, conics, opacities, colors, acc, t_final)
         ctx.bins, ctx.cfg = bins, cfg
         return acc, t_final
@@ -457,7 +515,12 @@ def rasterize(
     assert means2d.shape == (c, n, 2) and conics.shape == (c, n, 3), (means2d.shape, conics.shape)
     assert opacities.shape == (c, n) and radii.shape == (c, n, 2), (opacities.shape, radii.shape)
     ts = cfg.tile_size
-    bins = bin_gaussians(means2d, radii, depths, width, height, ts)
+    if cfg.fast:
+        from realm.render._fast_raster import bin_gaussians_culled
+
+        bins = bin_gaussians_culled(means2d, conics, opacities, radii, depths, width, height, ts)
+    else:
+        bins = bin_gaussians(means2d, radii, depths, width, height, ts)
     acc, t_final = _RasterizeFn.apply(
         means2d.reshape(c * n, 2),
         conics.reshape(c * n, 3),
