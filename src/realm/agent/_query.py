@@ -782,7 +782,8 @@ class QueryEngine:
         ranked = sorted(votes.values(), reverse=True)
         if len(ranked) < 2 and unseen == 0:
             return False
-        return ranked[0] - (ranked[1:] or [0])[0] - unseen < m
+        runner_up = ranked[1] if len(ranked) > 1 else 0
+        return ranked[0] - runner_up - unseen < m
 
     # ------------------------------------------------------------------ refinement
     def refine(
