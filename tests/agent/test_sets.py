@@ -35,8 +35,39 @@ def test_set_rule_keeps_ids_voted_in_enough_of_the_views_that_show_them():
     assert set_vote({1: 5, 2: 5, 3: 5}, {}, SetConfig(max_targets=2)).accepted == (1, 2)
 
 
+def test_a_view_shows_an_id_only_from_a_share_of_its_pixels():
+    from types import SimpleNamespace
+
+    from realm.agent._set_query import _tally, shown_pixels
+
+    def view(pixels: dict[int, int], named: tuple[int, ...] = ()) -> tuple[SimpleNamespace, np.ndarray]:
+        m = np.zeros(100 * 100, np.int32)  # (H, W) = (100, 100): 0.5 % is 50 pixels
+        start = 0
+        for i, n in pixels.items():
+            m[start : start + n] = i
+            start += n
+        boxes = [SimpleNamespace(target_id=i, score=0.9) for i in named]
+        return SimpleNamespace(ids=set(named), boxes=boxes), m.reshape(100, 100)
+
+    views = [view({5: 35, 6: 400}), view({5: 60, 6: 400}, named=(6,)), view({5: 20}, named=(5,))]
+    answers, maps = [a for a, _ in views], [m for _, m in views]
+    assert shown_pixels(maps[0], 30, 0.005) == 50 and shown_pixels(maps[0], 30, 0.0) == 30
+    votes, _, shown = _tally(answers, maps, 30, 0.005)
+    # id 5: 35 px (under 50: not shown), 60 px (shown), 20 px but named (shown)
+    assert shown[5] == 2 and votes[5] == 1 and shown[6] == 2 and votes[6] == 1
+    _, _, by_pixels = _tally(answers, maps, 30, 0.0)
+    assert by_pixels[5] == 3  # the pixel count alone: 35 >= 30 counts
+
+
 def test_set_config_and_modes_are_checked():
-    for bad in ({"vote_share": 0.0}, {"min_votes": 0}, {"verify_views": -1}, {"max_targets": 0}):
+    for bad in (
+        {"vote_share": 0.0},
+        {"min_votes": 0},
+        {"verify_views": -1},
+        {"max_targets": 0},
+        {"shown_share": 1.0},
+        {"shown_share": -0.1},
+    ):
         with pytest.raises(ConfigError):
             SetConfig(**bad)
     assert wants_many("all the mugs") and wants_many("the bowl and the spoon") and wants_many("Both cans")

@@ -239,7 +239,7 @@ class _SetRun:
                 pos = pos + more
                 views = cand.subset(pos)
         with q.timer.add("ours_vote"):
-            votes, scores, shown = _tally(answers, views.id_maps, cfg.min_id_pixels)
+            votes, scores, shown = _tally(answers, views.id_maps, cfg.min_id_pixels, sets.shown_share)
             vote = set_vote(votes, shown, sets)
         verify: list[SetViewAnswer] = []
         if vote.undecided and sets.verify_views > 0 and sets.verify_share <= 1.0:
@@ -351,7 +351,7 @@ class _SetRun:
         with q.timer.add("ours_verify_vote"):
             for c, a, m in zip(owner, answers, rv.id_maps, strict=True):
                 named = c in a.ids
-                if named or int((m == c).sum()) >= cfg.min_id_pixels:
+                if named or int((m == c).sum()) >= shown_pixels(m, cfg.min_id_pixels, self.sets.shown_share):
                     shown[c] += 1
                 if named:
                     votes[c] += 1
@@ -475,17 +475,24 @@ def _seeing(cand: RenderedViews, target: int, min_pixels: int, k: int | None) ->
     return src or ([cand.source[seen[0][1]]] if seen and k is None else [])
 
 
+def shown_pixels(id_map: np.ndarray, min_pixels: int, share: float) -> int:
+    """The pixel count from which ``id_map`` (H, W) counts as showing an id: ``min_pixels`` or ``share``
+    of its pixels, the larger."""
+    return max(int(min_pixels), int(np.ceil(share * id_map.size)))
+
+
 def _tally(
-    answers: list[SetViewAnswer], id_maps: list[np.ndarray], min_pixels: int
+    answers: list[SetViewAnswer], id_maps: list[np.ndarray], min_pixels: int, share: float = 0.0
 ) -> tuple[Counter[int], dict[int, float], Counter[int]]:
     """Votes (views naming each id), scores (sum of the best mask share per naming view) and shown
-    (views whose id map shows the id with >= ``min_pixels``, or that name it)."""
+    (views whose id map shows the id with >= :func:`shown_pixels`, or that name it)."""
     votes: Counter[int] = Counter()
     shown: Counter[int] = Counter()
     scores: dict[int, float] = {}
     for a, m in zip(answers, id_maps, strict=True):
         ids, counts = np.unique(m[m > 0], return_counts=True)
-        visible = {int(i) for i, c in zip(ids, counts, strict=True) if c >= min_pixels}
+        thr = shown_pixels(m, min_pixels, share)
+        visible = {int(i) for i, c in zip(ids, counts, strict=True) if c >= thr}
         for i in a.ids:
             votes[i] += 1
             scores[i] = scores.get(i, 0.0) + max(b.score for b in a.boxes if b.target_id == i)

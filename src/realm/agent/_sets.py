@@ -9,8 +9,8 @@ answer is a SET of ids (an id boxed twice counts once).
 
 **The set rule** (:func:`set_vote`). Over the global views asked (plus the fallback views, when no
 global view named any id), id ``i`` has ``votes[i]`` (views whose set holds it) and ``shown[i]``
-(views whose rendered id map shows it with at least ``QueryConfig.min_id_pixels`` pixels, or that voted
-for it). ``i`` is a target when
+(views whose rendered id map shows it with at least ``QueryConfig.min_id_pixels`` pixels and at least
+``SetConfig.shown_share`` of the view's pixels, or that voted for it). ``i`` is a target when
 
     votes[i] >= SetConfig.min_votes   and   votes[i] / shown[i] >= SetConfig.vote_share.
 
@@ -76,12 +76,19 @@ class SetConfig:
     """Verification close-ups per verified id."""
     max_targets: int = 8
     """At most this many targets (most votes first) are kept."""
+    shown_share: float = 0.001
+    """A view counts as showing an id (the rule's denominator) only when the id covers at least this
+    share of the view's pixels (and ``QueryConfig.min_id_pixels``): a grounder seldom names an object
+    smaller than that (0.1 % of a 1-Mpx image is about one 28-px patch of Qwen2.5-VL), so such a view is
+    no evidence against it (0: the pixel count alone)."""
 
     def __post_init__(self) -> None:
         for name in ("vote_share", "verify_share"):
             v = getattr(self, name)
             if not 0.0 < v <= 1.0 and not (name == "verify_share" and v > 1.0):
                 raise ConfigError(f"SetConfig.{name}={v!r}: must be in (0, 1]")
+        if not 0.0 <= self.shown_share < 1.0:
+            raise ConfigError(f"SetConfig.shown_share={self.shown_share!r}: must be in [0, 1)")
         for name in ("min_votes", "max_targets"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"SetConfig.{name}={getattr(self, name)!r}: must be >= 1")
