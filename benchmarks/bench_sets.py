@@ -122,6 +122,27 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def set_config(options: list[str]):
+    """``SetConfig()`` with ``KEY=VALUE`` overrides (each value typed like the field's default)."""
+    import dataclasses
+
+    from realm.agent import SetConfig
+    from realm.errors import ConfigError
+
+    base = SetConfig()
+    known = {f.name: type(getattr(base, f.name)) for f in dataclasses.fields(SetConfig)}
+    changes: dict[str, Any] = {}
+    for opt in options:
+        k, eq, v = (t.strip() for t in opt.partition("="))
+        if not eq or k not in known:
+            raise ConfigError(f"--set {opt!r}: must be KEY=VALUE with KEY one of {', '.join(sorted(known))}")
+        try:
+            changes[k] = known[k](v)
+        except ValueError as e:
+            raise ConfigError(f"--set {opt!r}: {v!r} is not a valid {known[k].__name__}") from e
+    return dataclasses.replace(base, **changes)
+
+
 def run_scene(name: str, cfg, out: Path, a: argparse.Namespace) -> dict[str, Any]:
     """Prepare scene ``name`` (scene + field, reused from OUT) and run its set queries at every p."""
     from realm._util import resolve_device
@@ -167,7 +188,7 @@ def run_scene(name: str, cfg, out: Path, a: argparse.Namespace) -> dict[str, Any
         spec = f"sim:p={p},absent_answer_rate={a.absent_answer_rate},seed={a.seed}"
         run_agent = agent.with_models(grounder=build_grounder(spec, ground_truth=truth))
         t0 = time.perf_counter()
-        run = evaluate_set_queries(run_agent, ds, queries, cfg=cfg.query)
+        run = evaluate_set_queries(run_agent, ds, queries, cfg=cfg.query, sets=a.sets)
         walls[p] = time.perf_counter() - t0
         print(f"scene {name} p={p}: {len(queries)} queries in {walls[p]:.0f} s", flush=True)
         for r in run.records:
@@ -202,7 +223,16 @@ def main() -> None:
     ap.add_argument("--train-views", type=int, default=0, help="training views per scene (0: the suite's)")
     ap.add_argument("--test-views", type=int, default=0, help="held-out views per scene (0: the suite's)")
     ap.add_argument("--steps", type=int, default=0, help="refinement steps per target (0: the suite's)")
+    ap.add_argument(
+        "--set",
+        dest="set_options",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a SetConfig field (repeatable), e.g. --set verify_views=6",
+    )
     a = ap.parse_args()
+    a.sets = set_config(a.set_options)
 
     import torch
 
@@ -225,7 +255,7 @@ def main() -> None:
     print(
         f"\nsuite {a.suite} ({cfg.preset} preset, {cfg.train_steps} field steps, {cfg.query.steps} refinement "
         f"steps); absent_answer_rate {a.absent_answer_rate}; seed {a.seed}; {where}; {wall:.0f} s in all; "
-        "SIMULATED models"
+        f"SIMULATED models; {a.sets}"
     )
     tables: dict[str, list[dict[str, Any]]] = {}
     for s in scenes:
@@ -240,7 +270,10 @@ def main() -> None:
         from realm._util import write_json_atomic
         from realm.bench._report import _finite
 
-        meta = {k: v for k, v in vars(a).items()}
+        import dataclasses
+
+        meta = {k: v for k, v in vars(a).items() if k != "sets"}
+        meta["set_config"] = dataclasses.asdict(a.sets)
         write_json_atomic(
             Path(a.json),
             _finite({"args": meta, "where": where, "wall_s": wall, "tables": tables, "scenes": scenes}),
