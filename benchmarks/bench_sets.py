@@ -267,10 +267,10 @@ def main() -> None:
         print(f"\nall scenes ({len(scenes)}; every query weighs the same)\n")
         print(markdown(tables["all scenes"]))
     if a.json:
+        import dataclasses
+
         from realm._util import write_json_atomic
         from realm.bench._report import _finite
-
-        import dataclasses
 
         meta = {k: v for k, v in vars(a).items() if k != "sets"}
         meta["set_config"] = dataclasses.asdict(a.sets)

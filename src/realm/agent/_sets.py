@@ -72,8 +72,10 @@ class SetConfig:
     """Ids below the rule with at least this share get verification close-ups (>= 1: never)."""
     verify_candidates: int = 4
     """At most this many ids (best share first) are verified."""
-    verify_views: int = 3
-    """Verification close-ups per verified id."""
+    verify_views: int = 6
+    """Verification close-ups per verified id (in one round: at most ``verify_candidates`` times this
+    many calls). An id near the rule's share needs this many more views before its share says which side
+    it is on (docs/BENCHMARKS.md: 3 close-ups left 12 % of present targets "not found" at p = 0.3)."""
     max_targets: int = 8
     """At most this many targets (most votes first) are kept."""
     shown_share: float = 0.001
