@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from functools import partial
 from typing import Any
@@ -18,7 +18,7 @@ from realm.agent._lmseg import LMSegResult
 from realm.agent._oracle import GroundTruthSource
 from realm.agent._pipeline import Answers, RoundOutcome, TailRule, ViewJob, run_round, vote_decided
 from realm.agent._prepare import StagePrep
-from realm.agent._refine import refine_mask
+from realm.agent._refine import RefineJob, refine_mask, refine_masks
 from realm.agent._robust import spatial_core
 from realm.agent._timing import ORACLE_KEY, StageTimer
 from realm.agent._views import (
@@ -808,6 +808,25 @@ class QueryEngine:
             cfg=cfg or self.cfg,
             backend=self.backend,
             target_id=target_id,
+            timings=timings,
+            clock=self._clock,
+        )
+
+    def refine_many(
+        self,
+        jobs: Sequence[RefineJob],
+        *,
+        timings: dict[str, float] | None = None,
+        cfg: QueryConfig | None = None,
+    ) -> list[np.ndarray]:
+        """:func:`realm.agent._refine.refine_masks` (several targets, one optimisation) on this engine's
+        scene and field."""
+        return refine_masks(
+            self.scene,
+            self.field,
+            jobs,
+            cfg=cfg or self.cfg,
+            backend=self.backend,
             timings=timings,
             clock=self._clock,
         )

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -12,7 +13,42 @@ from realm._io import resize_nearest
 from realm.agent._config import QueryConfig
 from realm.field import IdentityField
 from realm.render import project_means
+from realm.render._frozen import FrozenRaster
 from realm.scene import Cameras, GaussianScene
+
+
+@dataclass(frozen=True)
+class RefineJob:
+    """One target of :func:`refine_masks`: its coarse mask and its local views."""
+
+    coarse: np.ndarray
+    """(N,) bool coarse 3D mask."""
+    cams: Cameras
+    """The C local views."""
+    masks: list[np.ndarray]
+    """C (H, W) bool 2D masks of the target, one per view."""
+    regions: list[np.ndarray]
+    """C (H, W) bool rendered coarse regions (the crop windows hold mask | region)."""
+    target_id: int | None = None
+    """The target's field id (None: ``refine_confidence`` freezes nothing)."""
+
+
+@dataclass
+class _Problem:
+    """A job set up for the optimisation: its candidates, frozen renderer, targets and loss weights."""
+
+    cand: torch.Tensor  # (M,) long: Gaussians whose centre projects into a window
+    logit: torch.Tensor  # (M,) the optimised values (a leaf)
+    fr: FrozenRaster
+    target: torch.Tensor  # (C, ch, cw) float 2D masks
+    care: torch.Tensor  # (C, ch, cw) 0 on the ignored band around each mask, 1 elsewhere
+    norm: torch.Tensor  # () the care weights' sum
+    frozen: torch.Tensor  # (M,) bool: keep their coarse value
+    frozen_idx: torch.Tensor  # (F,) long: indices of ``frozen`` (once: boolean indexing syncs)
+
+    def loss(self) -> torch.Tensor:
+        pred = self.fr.render(torch.sigmoid(self.logit)[:, None])[..., 0]
+        return (self.care * (pred - self.target).abs()).sum() / self.norm
 
 
 def refine_mask(
@@ -37,21 +73,73 @@ def refine_mask(
     about (``QueryConfig.refine_confidence``, given ``target_id``): a few noisy 2D masks then only
     decide what the field left ambiguous.
     """
+    job = RefineJob(coarse, cams, masks, regions, target_id)
+    return refine_masks(scene, field, [job], cfg=cfg, backend=backend, timings=timings, clock=clock)[0]
+
+
+def refine_masks(
+    scene: GaussianScene,
+    field: IdentityField,
+    jobs: Sequence[RefineJob],
+    *,
+    cfg: QueryConfig,
+    backend: str = "auto",
+    timings: dict[str, float] | None = None,
+    clock: Callable[[], float] = time.perf_counter,
+) -> list[np.ndarray]:
+    """:func:`refine_mask` for several targets in ONE optimisation: one Adam over every target's values,
+    one backward per step through the sum of the targets' losses. A target's loss depends on its own
+    values alone and Adam is elementwise, so each result is the one :func:`refine_mask` gives for it
+    alone (``tests/agent/test_refine.py``); what is shared is the step loop (one backward, one
+    optimiser step: fewer launches on a GPU)."""
+    problems = [_setup(scene, field, j, cfg=cfg, backend=backend) for j in jobs]
+    live = [p for p in problems if p is not None]
+    t_steps = clock()
+    if live:
+        opt = torch.optim.Adam([p.logit for p in live], lr=cfg.refine_lr)
+        for _ in range(cfg.steps):
+            loss = torch.stack([p.loss() for p in live]).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            for p in live:
+                assert p.logit.grad is not None
+                p.logit.grad.index_fill_(0, p.frozen_idx, 0.0)
+            opt.step()
+    if timings is not None:  # the optimisation loop alone (the rest of ours_refine is set-up)
+        timings["refine_steps_only"] = clock() - t_steps
+    out = []
+    for j, prob in zip(jobs, problems, strict=True):
+        refined = j.coarse.copy()
+        if prob is not None:
+            keep = ~prob.frozen
+            values = (torch.sigmoid(prob.logit[keep]) > cfg.threshold).detach().cpu().numpy()
+            refined[prob.cand[keep].cpu().numpy()] = values
+        out.append(refined)
+    return out
+
+
+def _setup(
+    scene: GaussianScene, field: IdentityField, job: RefineJob, *, cfg: QueryConfig, backend: str
+) -> _Problem | None:
+    """Crop windows, candidates, frozen renderer and loss weights of ``job`` (None: nothing to
+    optimise; the coarse mask stays)."""
     dev = scene.device
+    cams = job.cams
     # rescale to the refinement resolution
     s = min(1.0, cfg.refine_max_side / float(max(int(cams.width.max()), int(cams.height.max()))))
     small = cams.scaled(s) if s < 1.0 else cams
     tm = [
-        resize_nearest(m, height=int(small.height[i]), width=int(small.width[i])) for i, m in enumerate(masks)
+        resize_nearest(m, height=int(small.height[i]), width=int(small.width[i]))
+        for i, m in enumerate(job.masks)
     ]
     tr = [
         resize_nearest(r, height=int(small.height[i]), width=int(small.width[i]))
-        for i, r in enumerate(regions)
+        for i, r in enumerate(job.regions)
     ]
     mg = cfg.candidate_margin_px
     window = _crop_windows(small, tm, tr, margin=mg)
     if window is None:
-        return coarse.copy()
+        return None
     crop_cams, targets = window
     ch, cw = targets[0].shape
     target = torch.as_tensor(np.stack(targets).astype(np.float32), device=dev)  # (C, ch, cw)
@@ -64,29 +152,21 @@ def refine_mask(
     ).any(0)
     cand = torch.nonzero(inside).squeeze(1)
     if len(cand) == 0 or cfg.steps <= 0:  # nothing to optimise: skip the weights/renders
-        return coarse.copy()
+        return None
     sub = scene.subset(cand)
-    base = torch.as_tensor(coarse, device=dev)[cand].float()
+    base = torch.as_tensor(job.coarse, device=dev)[cand].float()
     logit = ((base * 2 - 1) * cfg.init_logit).clone().requires_grad_(True)
-    opt = torch.optim.Adam([logit], lr=cfg.refine_lr)
     # geometry is frozen: the crops' sparse blend weights are computed once (by the reference
     # rasteriser on the CPU, from gsplat's per-pixel lists on CUDA); a step is one sparse product
-    from realm.render._frozen import FrozenRaster
-
     fr = FrozenRaster.build(sub, crop_cams, backend=backend, mode="weights")
     # only Gaussians that visibly contribute take part: Adam would move near-invisible ones
     # (tiny, noisy gradients) as far as visible ones
     frozen = fr.weight_mass() < cfg.min_refine_weight
-    if cfg.refine_confidence < 1.0 and target_id is not None:
+    if cfg.refine_confidence < 1.0 and job.target_id is not None:
         with torch.no_grad():
-            prob = field.classify(field.features[cand]).softmax(-1)[:, target_id - 1]
+            prob = field.classify(field.features[cand]).softmax(-1)[:, job.target_id - 1]
         frozen |= (prob >= cfg.refine_confidence) | (prob <= 1.0 - cfg.refine_confidence)
-    frozen_idx = torch.nonzero(frozen).squeeze(1)  # once: boolean indexing syncs every step
-    t_steps = clock()
-
-    def forward() -> torch.Tensor:
-        return fr.render(torch.sigmoid(logit)[:, None])[..., 0]
-
+    frozen_idx = torch.nonzero(frozen).squeeze(1)
     # L1 to the local 2D masks; background pixels in a band of refine_ignore_px around each mask
     # do not count: a mask a pixel too tight (as SAM's and the simulated segmenter's can be) would
     # otherwise switch off the object's edge Gaussians, while a mask a pixel too wide cannot switch
@@ -97,19 +177,7 @@ def refine_mask(
         grown = torch.nn.functional.max_pool2d(target[:, None], 2 * r_px + 1, 1, r_px)[:, 0]
         care = 1.0 - (grown - target)  # (C, ch, cw): 0 on the band, 1 elsewhere
     norm = care.sum().clamp_min(1.0)
-    for _ in range(cfg.steps):
-        loss = (care * (forward() - target).abs()).sum() / norm
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        assert logit.grad is not None
-        logit.grad.index_fill_(0, frozen_idx, 0.0)
-        opt.step()
-    if timings is not None:  # the optimisation loop alone (the rest of ours_refine is set-up)
-        timings["refine_steps_only"] = clock() - t_steps
-    refined = coarse.copy()
-    keep = ~frozen
-    refined[cand[keep].cpu().numpy()] = (torch.sigmoid(logit[keep]) > cfg.threshold).detach().cpu().numpy()
-    return refined
+    return _Problem(cand, logit, fr, target, care, norm, frozen, frozen_idx)
 
 
 def _crop_windows(

@@ -14,6 +14,7 @@ import numpy as np
 from realm.agent._config import QueryConfig
 from realm.agent._lmseg import LMSegResult, finish_lmseg, ground_views
 from realm.agent._query import QueryEngine, QueryResult, RenderedViews, _Query
+from realm.agent._refine import RefineJob
 from realm.agent._sets import SetConfig, set_vote
 from realm.agent._timing import ORACLE_KEY, StageTimer
 from realm.agent._views import top_by_distinct_ids
@@ -404,6 +405,7 @@ class _SetRun:
             if lviews is not None:
                 local = self._ask(lviews, "local", "ours_local_filter")
         targets = []
+        jobs: list[tuple[SetTarget, RefineJob]] = []
         for t in ids:
             label, why = _describe(answers, t)
             tgt = SetTarget(
@@ -419,18 +421,27 @@ class _SetRun:
                 if lviews is None or not mine.get(t):
                     tgt.message = "no local view sees the target; coarse mask kept"
                 else:
-                    self._refine_target(tgt, lviews, local, mine[t])
+                    job = self._refine_job(tgt, lviews, local, mine[t])
+                    if job is not None:
+                        jobs.append((tgt, job))
             targets.append(tgt)
+        if jobs:
+            q.stage("refinement")
+            with q.timer.add("ours_refine"):
+                refined = e.refine_many([j for _, j in jobs], timings=q.timer.seconds, cfg=cfg)
+            for (tgt, _), m in zip(jobs, refined, strict=True):
+                tgt.mask3d = m
         common["local_answers"] = [r for a in local for r in a.results()]
         common["local_views"] = sorted({v for t in targets for v in t.local_views})
         return targets
 
-    def _refine_target(
+    def _refine_job(
         self, tgt: SetTarget, lviews: RenderedViews, local: list[SetViewAnswer], positions: list[int]
-    ) -> None:
-        """Refine ``tgt.mask3d`` from its local views: per view, the box mask naming it, else the one
-        agreeing best with its rendered coarse region (IoU >= ``QueryConfig.min_local_iou``)."""
-        e, q, cfg, t = self.e, self.q, self.q.cfg, tgt.id
+    ) -> RefineJob | None:
+        """The refinement of ``tgt`` from its local views (None: no view kept; the coarse mask stays):
+        per view, the box mask naming it, else the one agreeing best with its rendered coarse region
+        (IoU >= ``QueryConfig.min_local_iou``). Sets ``tgt.local_views``."""
+        q, cfg, t = self.q, self.q.cfg, tgt.id
         keep, masks = [], []
         with q.timer.add("ours_local_filter"):
             for i in positions:
@@ -449,19 +460,15 @@ class _SetRun:
                     keep.append(i)
                     masks.append(best)
         if not keep:
-            return
-        q.stage("refinement")
-        with q.timer.add("ours_refine"):
-            tgt.mask3d = e.refine(
-                tgt.coarse_mask3d,
-                lviews.cameras[keep],
-                masks,
-                [lviews.id_maps[i] == t for i in keep],
-                timings=q.timer.seconds,
-                target_id=t,
-                cfg=cfg,
-            )
+            return None
         tgt.local_views = [lviews.cameras.names[i] for i in keep]
+        return RefineJob(
+            tgt.coarse_mask3d,
+            lviews.cameras[keep],
+            masks,
+            [lviews.id_maps[i] == t for i in keep],
+            target_id=t,
+        )
 
 
 # ------------------------------------------------------------------------------------------ helpers

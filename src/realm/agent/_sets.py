@@ -27,9 +27,10 @@ the rule, the result says not found (``found=False``, ``absent=True``) with the 
 
 **Per target**: coarse mask (the identity field's label), local stage (target-seeing candidate views
 and close-ups, asked ONCE for all targets with the multi-target prompt; each view's mask for a target
-is the box mask naming it, or the one agreeing best with its coarse region) and refinement, one
-optimisation per target in a loop (:func:`realm.agent._refine.refine_mask` crops each target's own
-windows; a batched optimisation would share nothing but the launch). The result carries the targets
+is the box mask naming it, or the one agreeing best with its coarse region) and refinement of every
+target in ONE batched optimisation (:func:`realm.agent._refine.refine_masks`: each target keeps its own
+crop windows, candidates and loss; one Adam and one backward per step over all of them, so each target
+gets exactly the mask it would get refined alone). The result carries the targets
 (:class:`realm.agent._set_query.SetTarget`) and their union (``mask3d``).
 """
 
