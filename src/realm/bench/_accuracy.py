@@ -592,11 +592,12 @@ class _Bar:
             from rich.progress import (
                 BarColumn,
                 MofNCompleteColumn,
-                Progress,
                 TextColumn,
                 TimeElapsedColumn,
                 TimeRemainingColumn,
             )
+
+            from realm._progress import Progress
 
             self.bar = Progress(
                 TextColumn("{task.description}"),

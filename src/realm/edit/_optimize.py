@@ -257,7 +257,7 @@ def optimize_style(
         wm = wmask[views]
         return (((out - goal[views]) ** 2) * wm).sum() / (wm.sum() * 3).clamp_min(1)
 
-    from rich.progress import Progress
+    from realm._progress import Progress
 
     with Progress(disable=not cfg.progress, transient=True) as bar:
         task = bar.add_task("restyling", total=cfg.steps)

@@ -696,7 +696,7 @@ def associate(
     assert len(masks) == len(cameras), (len(masks), len(cameras))
     it = range(len(cameras))
     if progress:
-        from rich.progress import track
+        from realm._progress import track
 
         it = track(it, description="association: visible surfaces")
     n = scene.num_gaussians

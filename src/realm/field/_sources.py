@@ -75,7 +75,7 @@ def load_masks(
         masks = []
         it: Iterable[int] = range(len(cameras))
         if progress:
-            from rich.progress import track
+            from realm._progress import track
 
             it = track(it, description="SAM automatic masks")
         for i in it:

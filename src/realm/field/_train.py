@@ -305,7 +305,9 @@ def _progress_bar(show: bool, steps: int, start: int) -> Iterator[Callable[[int,
     if not show:
         yield None
         return
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.progress import BarColumn, TextColumn, TimeRemainingColumn
+
+    from realm._progress import Progress
 
     prog = Progress(
         TextColumn("identity field"),

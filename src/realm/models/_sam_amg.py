@@ -379,7 +379,9 @@ def sam_instance_masks(
     """Mask source: for each ``(view name, (H, W, 3) uint8 image)`` its :class:`InstanceMasks`
     (ids arbitrary per view, ``associated=False``), lazily, with a rich progress bar."""
     from rich.errors import LiveError
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
+
+    from realm._progress import Progress
 
     if total is None and hasattr(images, "__len__"):
         total = len(images)  # type: ignore[arg-type]

@@ -380,7 +380,9 @@ class _Bar:
         self.progress = None
         if not enabled:
             return
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
+
+        from realm._progress import Progress
 
         self.progress = Progress(
             TextColumn("train"),
