@@ -123,24 +123,15 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 
 
 def set_config(options: list[str]):
-    """``SetConfig()`` with ``KEY=VALUE`` overrides (each value typed like the field's default)."""
-    import dataclasses
-
+    """``SetConfig()`` with the ``KEY=VALUE`` overrides of ``--set`` (typed like each field's default)."""
     from realm.agent import SetConfig
-    from realm.errors import ConfigError
+    from realm.models._spec import key_values
 
     base = SetConfig()
-    known = {f.name: type(getattr(base, f.name)) for f in dataclasses.fields(SetConfig)}
-    changes: dict[str, Any] = {}
-    for opt in options:
-        k, eq, v = (t.strip() for t in opt.partition("="))
-        if not eq or k not in known:
-            raise ConfigError(f"--set {opt!r}: must be KEY=VALUE with KEY one of {', '.join(sorted(known))}")
-        try:
-            changes[k] = known[k](v)
-        except ValueError as e:
-            raise ConfigError(f"--set {opt!r}: {v!r} is not a valid {known[k].__name__}") from e
-    return dataclasses.replace(base, **changes)
+    if not options:
+        return base
+    fields = {f.name: type(getattr(base, f.name)) for f in dataclasses.fields(SetConfig)}
+    return dataclasses.replace(base, **key_values(",".join(options), fields, "--set"))
 
 
 def run_scene(name: str, cfg, out: Path, a: argparse.Namespace) -> dict[str, Any]:
@@ -267,8 +258,6 @@ def main() -> None:
         print(f"\nall scenes ({len(scenes)}; every query weighs the same)\n")
         print(markdown(tables["all scenes"]))
     if a.json:
-        import dataclasses
-
         from realm._util import write_json_atomic
         from realm.bench._report import _finite
 

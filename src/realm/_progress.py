@@ -10,7 +10,7 @@ here (:func:`track` for a plain loop).
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator
 from typing import Any, TypeVar
 
 import rich.progress
@@ -58,7 +58,7 @@ class Progress(rich.progress.Progress):
 
 
 def track(
-    sequence: Iterable[T] | Sequence[T],
+    sequence: Iterable[T],
     *,
     description: str = "working",
     total: float | None = None,

@@ -74,3 +74,21 @@ def test_suite_switch_picks_the_accuracy_suites_scenes():
         2,
         5,
     )
+
+
+def test_set_options_override_set_config_fields_or_fail_in_one_line():
+    from realm.agent import SetConfig
+    from realm.errors import ConfigError
+
+    b = _bench_sets()
+    assert b.set_config([]) == SetConfig()
+    cfg = b.set_config(["verify_views=2", "shown_share=0"])
+    assert (cfg.verify_views, cfg.shown_share, cfg.vote_share) == (2, 0.0, SetConfig().vote_share)
+    for bad, why in (
+        (["verify_views=x"], "not a valid int"),
+        (["nope=1"], "unknown key 'nope'"),
+        (["verify_views"], "is not key=value"),
+        (["min_votes=1", "min_votes=2"], "given twice"),
+    ):
+        with pytest.raises(ConfigError, match=why):
+            b.set_config(bad)

@@ -18,7 +18,7 @@ from realm.agent._lmseg import LMSegResult
 from realm.agent._oracle import GroundTruthSource
 from realm.agent._pipeline import Answers, RoundOutcome, TailRule, ViewJob, run_round, vote_decided
 from realm.agent._prepare import StagePrep
-from realm.agent._refine import RefineJob, refine_mask, refine_masks
+from realm.agent._refine import RefineJob, refine_masks
 from realm.agent._robust import spatial_core
 from realm.agent._timing import ORACLE_KEY, StageTimer
 from realm.agent._views import (
@@ -798,19 +798,8 @@ class QueryEngine:
         cfg: QueryConfig | None = None,
     ) -> np.ndarray:
         """:func:`realm.agent._refine.refine_mask` on this engine's scene and field."""
-        return refine_mask(
-            self.scene,
-            self.field,
-            coarse,
-            cams,
-            masks,
-            regions,
-            cfg=cfg or self.cfg,
-            backend=self.backend,
-            target_id=target_id,
-            timings=timings,
-            clock=self._clock,
-        )
+        job = RefineJob(coarse, cams, masks, regions, target_id)
+        return self.refine_many([job], timings=timings, cfg=cfg)[0]
 
     def refine_many(
         self,

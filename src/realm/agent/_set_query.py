@@ -489,7 +489,7 @@ def shown_pixels(id_map: np.ndarray, min_pixels: int, share: float) -> int:
 
 
 def _tally(
-    answers: list[SetViewAnswer], id_maps: list[np.ndarray], min_pixels: int, share: float = 0.0
+    answers: list[SetViewAnswer], id_maps: list[np.ndarray], min_pixels: int, share: float
 ) -> tuple[Counter[int], dict[int, float], Counter[int]]:
     """Votes (views naming each id), scores (sum of the best mask share per naming view) and shown
     (views whose id map shows the id with >= :func:`shown_pixels`, or that name it)."""

@@ -76,7 +76,8 @@ class SetConfig:
     verify_views: int = 6
     """Verification close-ups per verified id (in one round: at most ``verify_candidates`` times this
     many calls). An id near the rule's share needs this many more views before its share says which side
-    it is on (docs/BENCHMARKS.md: 3 close-ups left 12 % of present targets "not found" at p = 0.3)."""
+    it is on (docs/BENCHMARKS.md, full suite at p = 0.3: target recall 87.9 % with 3 close-ups, 94.7 %
+    with 6)."""
     max_targets: int = 8
     """At most this many targets (most votes first) are kept."""
     shown_share: float = 0.001

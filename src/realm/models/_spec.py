@@ -12,7 +12,8 @@ exactly as written, so paths, model names and option values keep their case)::
     DIR                                     anything else: a folder (a SAM checkpoint for segmenters,
                                             a mask folder for mask sources)
 
-:func:`parse_spec` is the only parser; the builders (``realm.models.build_grounder``,
+:func:`parse_spec` is the only parser (and :func:`key_values` the only one of 'KEY=VALUE,...' options,
+here and wherever a command takes such options); the builders (``realm.models.build_grounder``,
 ``build_segmenter``, ``build_chat_client``, ``realm.field``'s mask sources) dispatch on its ``kind``.
 """
 
@@ -83,26 +84,30 @@ def sim_options(spec: str | ModelSpec, fields: dict[str, type], what: str) -> di
     ms = parse_spec(spec)
     if ms.kind != "sim":
         raise ConfigError(f"{what} spec {ms.text!r}: must be 'sim' or 'sim:key=value,...'")
-    out: dict[str, Any] = {}
     if not ms.target:
         if ":" in ms.text:
             raise ConfigError(f"{what} spec {ms.text!r}: nothing after ':' (e.g. 'sim:p=0.3,seed=1')")
-        return out
-    for part in ms.target.split(","):
+        return {}
+    return key_values(ms.target, fields, f"{what} spec {ms.text!r}")
+
+
+def key_values(text: str, fields: dict[str, type], where: str) -> dict[str, Any]:
+    """The typed options of ``text`` ('KEY=VALUE[,KEY=VALUE...]'; ``fields``: allowed key -> int, float
+    or str); :class:`ConfigError` starting with ``where`` and naming the bad part."""
+    out: dict[str, Any] = {}
+    for part in text.split(","):
         k, eq, v = (s.strip() for s in part.partition("="))
         if not eq or not k or not v:
-            raise ConfigError(f"{what} spec {ms.text!r}: {part.strip()!r} is not key=value")
+            raise ConfigError(f"{where}: {part.strip()!r} is not key=value")
         if k not in fields:
-            raise ConfigError(
-                f"{what} spec {ms.text!r}: unknown key {k!r} (known: {', '.join(sorted(fields))})"
-            )
+            raise ConfigError(f"{where}: unknown key {k!r} (known: {', '.join(sorted(fields))})")
         if k in out:
-            raise ConfigError(f"{what} spec {ms.text!r}: key {k!r} given twice")
-        out[k] = _typed(ms.text, what, k, v, fields[k])
+            raise ConfigError(f"{where}: key {k!r} given twice")
+        out[k] = _typed(where, k, v, fields[k])
     return out
 
 
-def _typed(spec: str, what: str, key: str, value: str, typ: type) -> Any:
+def _typed(where: str, key: str, value: str, typ: type) -> Any:
     try:
         if typ is int:
             fv = float(value)
@@ -113,4 +118,4 @@ def _typed(spec: str, what: str, key: str, value: str, typ: type) -> Any:
             return float(value)
         return value
     except ValueError as e:
-        raise ConfigError(f"{what} spec {spec!r}: {key}={value!r} is not a valid {typ.__name__}") from e
+        raise ConfigError(f"{where}: {key}={value!r} is not a valid {typ.__name__}") from e
