@@ -70,3 +70,19 @@ def orbit(
         height,
         names=[f"{prefix}{i:03d}" for i in range(k)],
     )
+
+
+def simulated_views():
+    """The spheres scene seen from 32 orbiting training and 5 held-out cameras: (scene, ids, train,
+    test, ground-truth id maps of both, SIMULATED masks of the training views)."""
+    from realm.agent import GroundTruthOracle
+    from realm.sim import simulate_instance_masks
+
+    scene, gid = spheres_scene()
+    train, test = orbit(32, 4.0, 0.0), orbit(5, 3.5, 0.3, prefix="t")
+    oracle = GroundTruthOracle(scene, torch.as_tensor(gid))
+    gt_train, gt_test = oracle.id_maps(train), oracle.id_maps(test)
+    masks = [
+        simulate_instance_masks(g, seed=0, view_key=n) for g, n in zip(gt_train, train.names, strict=True)
+    ]
+    return scene, gid, train, test, gt_train, gt_test, masks

@@ -5,9 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from _scenes import orbit, spheres_scene
+from _scenes import simulated_views
 
-from realm.agent import GroundTruthOracle
 from realm.errors import SceneFormatError
 from realm.field import (
     AssociationConfig,
@@ -21,18 +20,11 @@ from realm.field import (
 )
 from realm.field._association import surface_from_render, surface_from_weights
 from realm.render._weights import blend_weights
-from realm.sim import simulate_instance_masks
 
 
 @pytest.fixture(scope="module")
 def world():
-    scene, gid = spheres_scene()
-    train, test = orbit(32, 4.0, 0.0), orbit(5, 3.5, 0.3, prefix="t")
-    oracle = GroundTruthOracle(scene, torch.as_tensor(gid))
-    gt_train, gt_test = oracle.id_maps(train), oracle.id_maps(test)
-    masks = [
-        simulate_instance_masks(g, seed=0, view_key=n) for g, n in zip(gt_train, train.names, strict=True)
-    ]
+    scene, gid, train, test, gt_train, gt_test, masks = simulated_views()
     weights = blend_weights(scene, train)
     return scene, gid, train, test, gt_train, gt_test, masks, weights
 

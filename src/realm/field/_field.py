@@ -67,8 +67,12 @@ class IdentityField:
         return self.classify(self.features)
 
     def gaussian_labels(self) -> Tensor:
-        """(N,) int64 global id (1..K) of every Gaussian (argmax of its classified feature)."""
-        return self.gaussian_logits().argmax(-1) + 1
+        """(N,) int64 global id (1..K) of every Gaussian (argmax of its classified feature), 0 for a
+        Gaussian whose feature is zero (one a labels field leaves to no object)."""
+        if self.num_ids == 0:
+            return torch.zeros(self.num_gaussians, dtype=torch.int64, device=self.features.device)
+        lab = self.gaussian_logits().argmax(-1) + 1
+        return torch.where(self.features.abs().sum(-1) > 0, lab, torch.zeros_like(lab))
 
     def render_ids(
         self,
