@@ -13,14 +13,14 @@ objects and the painting's edges), which ``--reference base`` (one set of maps a
 1x scene, as the earlier sweeps) counts as a loss of the field. The held-out IoU against the 1x maps is
 reported in both cases ("IoU vs 1x GT"). Per density:
 association (``realm.field.associate``; ``--modes``: absolute and/or density-relative thresholds, the
-latter with ``--fill-votes`` / ``--view-unit``), training (``TrainConfig`` with ``--steps``), held-out
+latter with ``--fill-votes`` / ``--view-unit``), training (``FieldTrainConfig`` with ``--steps``), held-out
 best-match IoU per GT instance, the same IoU of the association's labels rendered without a field
 ("labels IoU": association losses apart from training losses), and the number of ids against the
 number of GT instances the training views show.
 
 Target (issue: real-scene statistics): IoU at 10x within 0.03 of 1x, ids within 10 % of the instances.
 
-The training's bank loss (``--bank-weight``: ``TrainConfig.bank_weight``) lets the field follow the
+The training's bank loss (``--bank-weight``: ``FieldTrainConfig.bank_weight``) lets the field follow the
 association's per-Gaussian ids where the id maps train it poorly (dense scenes; docs/BENCHMARKS.md).
 
 CPU (small preset, 1x/3x/10x; about 8 minutes per mode on a loaded 2-core machine, one thread):
@@ -84,7 +84,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--view-unit", type=float, default=0.0, help="relative mode: AssociationConfig.view_unit (default 0)"
     )
     ap.add_argument(
-        "--bank-weight", type=float, default=0.0, help="TrainConfig.bank_weight (default 0: id maps only)"
+        "--bank-weight",
+        type=float,
+        default=0.0,
+        help="FieldTrainConfig.bank_weight (default 0: id maps only)",
     )
     ap.add_argument(
         "--reference",
@@ -208,13 +211,13 @@ def run_density(
     ``big`` resampled to ``factor`` x its Gaussians; ``base_gt``: the 1x scene's (train id maps,
     held-out id maps, masks), used as they are with ``--reference base``."""
     from bench_field import _quality
-    from realm.field import TrainConfig, associate, best_match_iou, train_field
+    from realm.field import FieldTrainConfig, associate, best_match_iou, train_field
     from realm.field._train import training_cameras
 
     n = max(1, round(big.scene.num_gaussians * factor))
     scene = resample_gaussians(big.scene, n, seed=args.seed)
     dense = dataclasses.replace(big, scene=scene)
-    tcfg = TrainConfig(steps=args.steps, seed=args.seed, bank_weight=args.bank_weight)
+    tcfg = FieldTrainConfig(steps=args.steps, seed=args.seed, bank_weight=args.bank_weight)
     small = training_cameras(big.train, tcfg.max_side)
     gt_train, gt_test, masks = reference_maps(big, scene, base_gt, small, args)
     dev = scene.device
@@ -260,7 +263,7 @@ def run_density(
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from realm.field import TrainConfig
+    from realm.field import FieldTrainConfig
     from realm.field._train import training_cameras
 
     dev = resolve(args.device)
@@ -268,7 +271,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     big = base_scene(args, dev)
     gt_train = render_gt_maps(big.scene, big.train, batch=args.gt_batch, backend=args.backend)
     gt_test = render_gt_maps(big.scene, big.test, batch=args.gt_batch, backend=args.backend)
-    small = training_cameras(big.train, TrainConfig().max_side)
+    small = training_cameras(big.train, FieldTrainConfig().max_side)
     base_gt = (gt_train, gt_test, simulated_masks(big, gt_train, small, args.seed))
     rows = [run_density(big, f, base_gt, args, m) for m in args.modes for f in args.factors]
     return {

@@ -7,10 +7,10 @@ Stages timed (CUDA synchronised before every clock read), as ``realm field build
 
 * masks: ``realm.sim.simulate_instance_masks`` on every training view's GT map (an EVALUATION TOOL:
   SAM-like errors drawn from ground truth), resized to the training resolution;
-* blend weights (CPU only, when ``TrainConfig.renderer`` resolves to 'weights'): each view's sparse
+* blend weights (CPU only, when ``FieldTrainConfig.renderer`` resolves to 'weights'): each view's sparse
   blend weights, computed once and shared by association and training, as ``build_field`` does;
 * association: ``realm.field.associate`` (per-view masks -> global ids through the Gaussians);
-* training: ``realm.field.train_field`` with the default ``TrainConfig`` (``--steps`` / ``--max-side``
+* training: ``realm.field.train_field`` with the default ``FieldTrainConfig`` (``--steps`` / ``--max-side``
   override its ``steps`` / ``max_side``), no checkpoint file;
 * quality: rendered id maps on the held-out views vs ground truth (``realm.field.best_match_iou``, mean
   over GT instances, and over queryable objects only) and per-Gaussian ``label_purity``.
@@ -77,8 +77,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--gaussians", type=int, default=None, help="Gaussians in the scene (default 500000)")
     ap.add_argument("--views", type=int, default=None, help="training views (default 150)")
     ap.add_argument("--test-views", type=int, default=None, help="held-out views (default 12)")
-    ap.add_argument("--steps", type=int, default=None, help="training steps (default: TrainConfig().steps)")
-    ap.add_argument("--max-side", type=int, default=None, help="training render size (default: TrainConfig)")
+    ap.add_argument(
+        "--steps", type=int, default=None, help="training steps (default: FieldTrainConfig().steps)"
+    )
+    ap.add_argument(
+        "--max-side", type=int, default=None, help="training render size (default: FieldTrainConfig)"
+    )
     ap.add_argument("--width", type=int, default=None, help="native image width (default 320)")
     ap.add_argument("--height", type=int, default=None, help="native image height (default 240)")
     ap.add_argument("--preset", default=None, help="realm.sim preset (default 'default')")
@@ -117,9 +121,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         if getattr(args, k) is None:
             setattr(args, k, v)
     if args.max_side is None:
-        from realm.field import TrainConfig
+        from realm.field import FieldTrainConfig
 
-        args.max_side = 64 if args.quick else TrainConfig().max_side
+        args.max_side = 64 if args.quick else FieldTrainConfig().max_side
     return args
 
 
@@ -128,7 +132,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from realm._io import resize_nearest
     from realm.field import (
         AssociationConfig,
-        TrainConfig,
+        FieldTrainConfig,
         associate,
         best_match_iou,
         compact_ids,
@@ -156,7 +160,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         gt_train = render_gt_maps(scene, big.train, batch=args.gt_batch, backend=args.backend)
         gt_test = render_gt_maps(scene, big.test, batch=args.gt_batch, backend=args.backend)
 
-    tcfg = dataclasses.replace(TrainConfig(), max_side=args.max_side)
+    tcfg = dataclasses.replace(FieldTrainConfig(), max_side=args.max_side)
     if args.steps is not None:
         tcfg = dataclasses.replace(tcfg, steps=args.steps)
     small = training_cameras(big.train, tcfg.max_side)
@@ -168,7 +172,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             )
             for i, g in enumerate(gt_train)
         ]
-    # as build_field does: on the CPU (TrainConfig.renderer 'auto') the views' sparse blend weights are
+    # as build_field does: on the CPU (FieldTrainConfig.renderer 'auto') the views' sparse blend weights are
     # computed once and shared by association and training; on CUDA association takes the per-mask
     # weight masses from gsplat backward passes and training uses FrozenRaster
     renderer = getattr(tcfg, "renderer", "render")
@@ -282,7 +286,7 @@ def print_report(r: dict[str, Any]) -> None:
     print(
         f"native {r['native_resolution'][0]}x{r['native_resolution'][1]}, training renders "
         f"{r['train_resolution'][0]}x{r['train_resolution'][1]}, {r['train_config']['steps']} steps x "
-        f"{r['train_config']['views_per_step']} views (TrainConfig defaults otherwise)"
+        f"{r['train_config']['views_per_step']} views (FieldTrainConfig defaults otherwise)"
     )
     if r["masks"] == "sim":
         print("masks are SIMULATED from ground truth (realm.sim, an evaluation tool), not SAM")

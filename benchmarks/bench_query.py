@@ -12,7 +12,7 @@ Scene: realm.sim's procedural room resampled to ``--gaussians`` (benchmarks/_big
 training cameras (the K-means pool). Identity field (``--field``):
 
 * ``gt`` (default): built directly from ground truth, no training: Gaussian i's feature is
-  ``E[id_i - 1] + noise`` with E (K, 16) seeded random unit vectors (16 = TrainConfig().feature_dim, so
+  ``E[id_i - 1] + noise`` with E (K, 16) seeded random unit vectors (16 = FieldTrainConfig().feature_dim, so
   renders cost what a trained field's do), noise N(0, ``--gt-noise``^2) per channel, classifier weight
   ``--gt-scale * E``, bias 0;
 * ``train``: ``realm.field.train_field`` for ``--train-steps`` steps on ground-truth id maps of the
@@ -165,10 +165,10 @@ class TimedOracle:
 
 def gt_field(big: BigScene, *, noise: float, scale: float, seed: int) -> Any:
     """An IdentityField made from ground truth (see the module docstring), no training."""
-    from realm.field import IdentityField, TrainConfig
+    from realm.field import FieldTrainConfig, IdentityField
 
     k = len(big.instances)
-    d = TrainConfig().feature_dim
+    d = FieldTrainConfig().feature_dim
     gen = torch.Generator(device="cpu").manual_seed(seed)
     emb = torch.randn(k, d, generator=gen)
     emb = emb / emb.norm(dim=1, keepdim=True)
@@ -185,10 +185,10 @@ def gt_field(big: BigScene, *, noise: float, scale: float, seed: int) -> Any:
 
 def trained_field(big: BigScene, *, steps: int, backend: str, seed: int) -> Any:
     """train_field on ground-truth id maps of the training views (already associated)."""
-    from realm.field import TrainConfig, compact_ids, train_field
+    from realm.field import FieldTrainConfig, compact_ids, train_field
     from realm.field._train import training_cameras
 
-    cfg = dataclasses.replace(TrainConfig(), steps=steps, seed=seed)
+    cfg = dataclasses.replace(FieldTrainConfig(), steps=steps, seed=seed)
     small = training_cameras(big.train, cfg.max_side)
     maps = render_gt_maps(big.scene, small, backend=backend)
     maps, k, mapping = compact_ids(maps)

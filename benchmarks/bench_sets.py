@@ -137,11 +137,12 @@ def set_config(options: list[str]):
 def run_scene(name: str, cfg, out: Path, a: argparse.Namespace) -> dict[str, Any]:
     """Prepare scene ``name`` (scene + field, reused from OUT) and run its set queries at every p."""
     from realm._util import resolve_device
-    from realm.agent import Agent, ground_truth_oracle, read_ground_truth
+    from realm.agent import Agent
     from realm.bench._accuracy import CachedOracle, field_to_gt, load_dataset, prepare_scene
     from realm.eval._runner import evaluate_set_queries
     from realm.models import build_grounder
     from realm.scene import load_scene
+    from realm.sim import ground_truth_oracle, read_ground_truth
 
     t0 = time.perf_counter()
     info = prepare_scene(name, cfg, out, device=a.device, backend=a.backend, log=print)

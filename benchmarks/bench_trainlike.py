@@ -103,7 +103,7 @@ def run_track(name: str, root: Path, args: argparse.Namespace, mode: str) -> dic
     from realm.agent import Agent
     from realm.eval import read_dataset
     from realm.eval._runner import evaluate
-    from realm.field import AssociationConfig, TrainConfig
+    from realm.field import AssociationConfig, FieldTrainConfig
     from realm.field._build import build_field
 
     field_dir = args.out / f"field_{name}_{mode}"
@@ -113,7 +113,7 @@ def run_track(name: str, root: Path, args: argparse.Namespace, mode: str) -> dic
             root,
             f"sim:seed={args.seed}",
             field_dir,
-            train=TrainConfig(steps=args.steps, seed=args.seed),
+            train=FieldTrainConfig(steps=args.steps, seed=args.seed),
             assoc=AssociationConfig(density_relative=mode == "relative"),
             device=args.device,
             backend=args.backend,

@@ -2,24 +2,50 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
-from realm.field._field import IdentityField
+from realm.errors import ConfigError
+from realm.field import AssociationConfig, FieldTrainConfig, IdentityField
 from realm.scene import LoadedScene
 
 
 def build_field(
-    scene: str | Path | LoadedScene, *, out: str | Path, masks: str = "sim", **options: Any
+    scene: str | Path | LoadedScene,
+    *,
+    masks: str | None = None,
+    out: str | Path,
+    assoc: AssociationConfig = AssociationConfig(),
+    train: FieldTrainConfig = FieldTrainConfig(),
+    device: str = "auto",
+    backend: str = "auto",
+    resume: bool = False,
+    progress: bool = True,
+    log: Callable[[str], object] = print,
 ) -> IdentityField:
     """Build, save to ``out`` and return the identity field of ``scene`` (a path or
-    :func:`realm.load_scene`'s result) from the 2D masks ``masks``: ``'sim[:seed=S]'`` (SIMULATED masks,
-    an evaluation tool reading a synthetic scene's ground truth), ``'sam:DIR'`` (SAM automatic masks) or
-    a folder of masks. ``options``: ``assoc`` (:class:`realm.field.AssociationConfig`), ``train``
-    (:class:`realm.field.TrainConfig`), ``device``, ``backend``, ``resume``, ``progress``, ``log``.
-    The provenance (mask source, timings, held-out quality) is in ``field.provenance``."""
+    :func:`realm.load_scene`'s result) from the 2D masks ``masks`` (required): ``'sam:DIR'`` (SAM
+    automatic masks), a folder of masks, or a kind a plugin registered (``'sim[:seed=S]'``: SIMULATED
+    masks, an evaluation tool reading a synthetic scene's ground truth). ``assoc`` and ``train``
+    configure the association and the training; ``resume`` continues an interrupted build from its
+    checkpoint; ``log`` receives one line per step. The provenance (mask source, timings, held-out
+    quality) is in ``field.provenance``."""
     from realm.field._build import build_field as _build
+    from realm.models import model_choices
 
-    report = _build(scene, masks, out, **options)
+    if masks is None:
+        raise ConfigError(f"realm.build_field needs masks= ({model_choices('masks')})")
+    report = _build(
+        scene,
+        masks,
+        out,
+        assoc=assoc,
+        train=train,
+        device=device,
+        backend=backend,
+        resume=resume,
+        progress=progress,
+        log=log,
+    )
     assert report.field is not None
     return report.field

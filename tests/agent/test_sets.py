@@ -88,7 +88,15 @@ def agent(world):
 
     _, scene, field, _ = world
     cfg = QueryConfig(n_cluster=8, n_global=6, render_max_side=96, local_scale=1.0, n_closeups=1, steps=5)
-    return Agent(scene, field, grounder="sim:p=0,malformed_rate=0", cfg=cfg, device="cpu", backend="torch")
+    return Agent(
+        scene,
+        field,
+        grounder="sim:p=0,malformed_rate=0",
+        segmenter="sim",
+        cfg=cfg,
+        device="cpu",
+        backend="torch",
+    )
 
 
 def _truth_of(world, agent, ids: list[int]) -> set[str]:
@@ -174,6 +182,7 @@ def test_query_and_edit_take_every_target(world, capsys):
         query=q["text"],
         field=field,
         mllm="sim:p=0,malformed_rate=0",
+        sam="sim",
         query_options={"device": "cpu", "backend": "torch", "cfg": fast},
         targets="many",
     )

@@ -181,14 +181,14 @@ def test_density_reference_is_the_dense_scenes_own_truth() -> None:
     views (its own ground truth), while the 1x scene's maps, which the resampling's moved boundaries no
     longer fit, score it below 1; ``--reference base`` keeps the 1x maps and masks."""
     bench = _load("bench_density")
-    from realm.field import Association, TrainConfig
+    from realm.field import Association, FieldTrainConfig
     from realm.field._train import training_cameras
 
     args = bench.parse_args(["--views", "3", "--test-views", "2", "--threads", "1"])
     big = bench.base_scene(args, torch.device("cpu"))
     gt_train = bench.render_gt_maps(big.scene, big.train)
     gt_test = bench.render_gt_maps(big.scene, big.test)
-    small = training_cameras(big.train, TrainConfig().max_side)
+    small = training_cameras(big.train, FieldTrainConfig().max_side)
     base_gt = (gt_train, gt_test, bench.simulated_masks(big, gt_train, small, args.seed))
     dense = bench.resample_gaussians(big.scene, 3 * big.scene.num_gaussians, seed=0)
     own = bench.reference_maps(big, dense, base_gt, small, args)

@@ -70,9 +70,10 @@ def test_each_scene_scores_its_set_queries_and_the_table_averages_them(set_run):
 
 
 def test_dataset_set_scores_equal_the_single_scene_path_and_a_rerun_reuses_them(set_run):
-    from realm.agent import Agent, read_ground_truth
+    from realm.agent import Agent
     from realm.eval._datasets import read_dataset
     from realm.eval._runner import evaluate_set_queries
+    from realm.sim import read_ground_truth
 
     listing, out, kw, run = set_run
     spec = kw["spec"]

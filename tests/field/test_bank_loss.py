@@ -1,4 +1,4 @@
-"""The identity field's bank loss (``TrainConfig.bank_weight``): the association's per-Gaussian ids
+"""The identity field's bank loss (``FieldTrainConfig.bank_weight``): the association's per-Gaussian ids
 train each Gaussian's own feature, besides the id maps."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import torch
 from _scenes import orbit, spheres_scene
 
 from realm.agent import GroundTruthOracle
-from realm.field import TrainConfig, train_field
+from realm.field import FieldTrainConfig, train_field
 from realm.render._weights import blend_weights
 
 
@@ -27,16 +27,16 @@ def test_bank_loss_teaches_the_ids_the_id_maps_do_not():
     bank = {1: np.nonzero(gid == 1)[0], 2: spheres}
     kw = dict(steps=60, reg_weight=0.0, reg_every=1, seed=0)
 
-    def labels(cfg: TrainConfig, bank_arg) -> np.ndarray:
+    def labels(cfg: FieldTrainConfig, bank_arg) -> np.ndarray:
         f = train_field(scene, cams, maps, 2, cfg=cfg, progress=False, weights=w, bank=bank_arg)
         return f.gaussian_labels().numpy()
 
-    off = labels(TrainConfig(**kw), bank)
-    on = labels(TrainConfig(bank_weight=1.0, **kw), bank)
+    off = labels(FieldTrainConfig(**kw), bank)
+    on = labels(FieldTrainConfig(bank_weight=1.0, **kw), bank)
     assert (off[spheres] == 2).mean() < 0.1  # the id maps alone never teach id 2
     assert (on[spheres] == 2).mean() > 0.95 and (on[gid == 1] == 1).mean() > 0.95
     # no bank given, or weight 0: the same field as without the loss, bit for bit
-    assert np.array_equal(labels(TrainConfig(bank_weight=1.0, **kw), None), off)
-    f0 = train_field(scene, cams, maps, 2, cfg=TrainConfig(**kw), progress=False, weights=w, bank=bank)
-    f1 = train_field(scene, cams, maps, 2, cfg=TrainConfig(**kw), progress=False, weights=w)
+    assert np.array_equal(labels(FieldTrainConfig(bank_weight=1.0, **kw), None), off)
+    f0 = train_field(scene, cams, maps, 2, cfg=FieldTrainConfig(**kw), progress=False, weights=w, bank=bank)
+    f1 = train_field(scene, cams, maps, 2, cfg=FieldTrainConfig(**kw), progress=False, weights=w)
     assert torch.equal(f0.features, f1.features)

@@ -11,8 +11,8 @@ from realm.agent import GroundTruthOracle
 from realm.errors import SceneFormatError
 from realm.field import (
     AssociationConfig,
+    FieldTrainConfig,
     IdentityField,
-    TrainConfig,
     associate,
     best_match_iou,
     compact_ids,
@@ -104,7 +104,13 @@ def test_trained_field_matches_ground_truth_on_held_out_views(world, tmp_path):
     scene, gid, train, test, _, gt_test, masks, weights = world
     a = associate(scene, train, masks, weights=weights)
     field = train_field(
-        scene, train, a.id_maps, a.num_objects, cfg=TrainConfig(steps=400), progress=False, weights=weights
+        scene,
+        train,
+        a.id_maps,
+        a.num_objects,
+        cfg=FieldTrainConfig(steps=400),
+        progress=False,
+        weights=weights,
     )
     pred = field.render_ids(scene, test, backend="torch").numpy()
     per = best_match_iou(list(pred), list(gt_test))
@@ -122,7 +128,7 @@ def test_trained_field_matches_ground_truth_on_held_out_views(world, tmp_path):
 def test_training_is_deterministic_and_resumable(world, tmp_path):
     scene, _, train, _, _, _, masks, weights = world
     ids, k, _ = compact_ids(masks[:6])
-    cfg = TrainConfig(steps=20, checkpoint_every=10, seed=3)
+    cfg = FieldTrainConfig(steps=20, checkpoint_every=10, seed=3)
     a = train_field(scene, train[list(range(6))], ids, k, cfg=cfg, progress=False, weights=weights[:6])
     b = train_field(scene, train[list(range(6))], ids, k, cfg=cfg, progress=False, weights=weights[:6])
     assert torch.equal(a.features, b.features)
@@ -132,7 +138,7 @@ def test_training_is_deterministic_and_resumable(world, tmp_path):
         train[list(range(6))],
         ids,
         k,
-        cfg=TrainConfig(steps=10, checkpoint_every=10, seed=3),
+        cfg=FieldTrainConfig(steps=10, checkpoint_every=10, seed=3),
         progress=False,
         weights=weights[:6],
         checkpoint=ck,
@@ -157,7 +163,7 @@ def test_training_is_bitwise_reproducible_on_several_threads(world):
     neighbour regulariser's gather must not accumulate its gradient in a thread-dependent order)."""
     scene, _, train, _, _, _, masks, weights = world
     ids, k, _ = compact_ids(masks[:4])
-    cfg = TrainConfig(steps=12, seed=5, reg_every=1, reg_samples=8192)
+    cfg = FieldTrainConfig(steps=12, seed=5, reg_every=1, reg_samples=8192)
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:

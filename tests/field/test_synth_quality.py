@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from realm.agent import GroundTruthOracle
-from realm.field import TrainConfig, associate, best_match_iou, train_field
+from realm.field import FieldTrainConfig, associate, best_match_iou, train_field
 from realm.render._weights import blend_weights
 
 sim = pytest.importorskip("realm.sim")
@@ -31,7 +31,7 @@ def test_field_from_simulated_masks_reaches_085_held_out_best_match_iou():
     a = associate(scene, train, masks, weights=weights)
     assert a.num_objects >= 14, a.num_objects  # 16 instances; the smallest may never show in a mask
     field = train_field(
-        scene, train, a.id_maps, a.num_objects, cfg=TrainConfig(), weights=weights, progress=False
+        scene, train, a.id_maps, a.num_objects, cfg=FieldTrainConfig(), weights=weights, progress=False
     )
     pred = field.render_ids(scene, test, backend="torch").numpy()
     per = best_match_iou(list(pred), list(gt_test))

@@ -136,7 +136,7 @@ def test_edit_remove_everything_then_rerun_and_interrupt(tmp_path, monkeypatch):
 # ------------------------------------------------------------------------------- query and field build
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
-    from realm.field import TrainConfig
+    from realm.field import FieldTrainConfig
     from realm.field._build import build_field
     from realm.sim import SynthConfig, generate_scene, write_scene
 
@@ -149,7 +149,7 @@ def synth(tmp_path_factory):
         root / "scene",
         "sim:seed=0",
         root / "field",
-        train=TrainConfig(steps=5, max_side=48, seed=0),
+        train=FieldTrainConfig(steps=5, max_side=48, seed=0),
         device="cpu",
         backend="torch",
         progress=False,
@@ -168,7 +168,9 @@ def test_query_rerun_and_interrupt_leave_whole_sets(synth, monkeypatch):
     root, sentence = synth
     out = root / "q"
     # a found result (its mask: the first ids' Gaussians) written by the real engine, as `realm query` does
-    s = Agent(root / "scene", root / "field", grounder="sim:p=0", device="cpu", backend="torch")
+    s = Agent(
+        root / "scene", root / "field", grounder="sim:p=0", segmenter="sim", device="cpu", backend="torch"
+    )
     r = s.query(sentence)
     mask = np.zeros(s.engine.scene.num_gaussians, bool)
     mask[: len(mask) // 3] = True

@@ -13,11 +13,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from realm.agent import Agent, GroundTruthOracle, read_ground_truth
-from realm.field import TrainConfig
+from realm.agent import Agent, GroundTruthOracle
+from realm.field import FieldTrainConfig
 from realm.field._build import build_field
 from realm.scene import load_scene, read_ply
-from realm.sim import SynthConfig, generate_scene, trained_track_config, write_scene, write_trained_track
+from realm.sim import (
+    SynthConfig,
+    generate_scene,
+    read_ground_truth,
+    trained_track_config,
+    write_scene,
+    write_trained_track,
+)
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +64,7 @@ def test_trained_scene_keeps_the_source_ground_truth(track) -> None:
     gt = read_ground_truth(out)
     assert gt.gaussian_ids.shape == (scene.gaussians.num_gaussians,)
     # the simulated models see the source scene's id maps: the trained scene's agent renders gt_source/
-    agent = Agent(out, _field(out), device="cpu", backend="torch")
+    agent = Agent(out, _field(out), grounder="sim", segmenter="sim", device="cpu", backend="torch")
     cams = agent.cameras[[0, 1]]
     want = GroundTruthOracle(read_ply(src / "point_cloud.ply"), np.load(src / "gaussian_ids.npy")).id_maps(
         cams
@@ -73,7 +80,7 @@ def _field(out: Path) -> Path:
             out,
             "sim:seed=0",
             field,
-            train=TrainConfig(steps=60, seed=0),
+            train=FieldTrainConfig(steps=60, seed=0),
             device="cpu",
             backend="torch",
             progress=False,
@@ -87,7 +94,7 @@ def test_trained_track_end_to_end_one_query_scored(track) -> None:
     from realm.eval._runner import evaluate
 
     _, out = track
-    agent = Agent(out, _field(out), grounder="sim:p=0,seed=0", device="cpu", backend="torch")
+    agent = Agent(out, _field(out), grounder="sim:p=0,seed=0", segmenter="sim", device="cpu", backend="torch")
     ds = read_dataset(out)
     from PIL import Image
 

@@ -5,38 +5,17 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from realm._util import resolve_device
 from realm.agent._config import QueryConfig
-from realm.agent._oracle import GroundTruthSource, ground_truth_oracle
+from realm.agent._oracle import GroundTruthSource
 from realm.agent._query import QueryEngine, QueryResult
 from realm.agent._set_query import run_set_query
 from realm.agent._sets import TARGET_MODES, SetConfig, TargetMode, wants_many
 from realm.errors import ConfigError
 from realm.field import IdentityField
-from realm.models._spec import is_simulated
-from realm.models._types import BoxSegmenter, Grounder
+from realm.models import BoxSegmenter, Grounder, is_simulated, model_choices, scene_ground_truth
 from realm.scene import Cameras, GaussianScene, LoadedScene
-
-if TYPE_CHECKING:
-    from realm.sim import GroundTruth
-
-GROUND_TRUTH_FILES = ("instances.json", "prompts.json", "gaussian_ids.npy", "split.json")
-"""What a synthetic scene folder holds for simulated models (``realm.sim.write_scene``)."""
-
-
-def read_ground_truth(root: str | Path) -> GroundTruth:
-    """The ground truth of the synthetic scene at ``root``; :class:`ConfigError` naming what is absent."""
-    from realm.sim import load_ground_truth
-
-    root = Path(root)
-    missing = [n for n in GROUND_TRUTH_FILES if not (root / n).is_file()]
-    if missing:
-        raise ConfigError(
-            f"simulated models need a synthetic scene's ground truth, and {root} lacks {', '.join(missing)}"
-        )
-    return load_ground_truth(root)
 
 
 class Agent:
@@ -47,19 +26,20 @@ class Agent:
             ``split.json`` when the folder has one).
         field: an identity field folder (``realm field build`` / :func:`realm.build_field`) or a loaded
             :class:`IdentityField`.
-        grounder: a model spec (``'sim[:p=..,seed=..]'``, ``http(s)://HOST[:PORT][/PATH][#MODEL]``,
-            ``'qwen:DIR'``; see :mod:`realm.models._spec`) or a grounder object.
-        segmenter: a spec (``'sim[:..]'``, ``'sam:DIR'`` or a SAM folder) or a segmenter object; None:
-            ``'sim'`` with a simulated grounder (a real grounder needs a real segmenter or 'sim').
+        grounder: a model spec (``http(s)://HOST[:PORT][/PATH][#MODEL]``, ``'qwen:DIR'``, or a kind a
+            plugin registered, e.g. the simulated ``'sim[:p=..,seed=..]'``; see
+            :mod:`realm.models._spec`) or a grounder object. Required.
+        segmenter: a spec (``'sam:DIR'``, a SAM folder, or a plugin's kind such as ``'sim[:..]'``) or a
+            segmenter object. Required.
         cfg: the default :class:`QueryConfig` (a query's own ``cfg=`` applies to it alone).
         sets: the default set rule of multi-target queries (``query(..., targets="many")``).
-        ground_truth: the ground-truth id maps simulated models read (evaluation only). None: rendered
-            from the synthetic scene's files when a model is simulated.
+        ground_truth: the ground-truth id maps simulated models read (evaluation only). None: from the
+            registered ground-truth provider when a model is simulated.
         model, api_key_env: model name and API-key variable of an HTTP grounder.
         device, backend: torch device and renderer backend.
 
-    SIMULATED models (``'sim'``) are evaluation tools that read ground truth (``realm.sim``); real
-    models never see it.
+    SIMULATED models (``'sim'``) are evaluation tools that read ground truth (a plugin above the core);
+    real models never see it.
     """
 
     def __init__(
@@ -67,7 +47,7 @@ class Agent:
         scene: str | Path | LoadedScene,
         field: str | Path | IdentityField,
         *,
-        grounder: str | Grounder = "sim",
+        grounder: str | Grounder | None = None,
         segmenter: str | BoxSegmenter | None = None,
         cfg: QueryConfig = QueryConfig(),
         sets: SetConfig = SetConfig(),
@@ -77,9 +57,11 @@ class Agent:
         device: str = "auto",
         backend: str = "auto",
     ):
-        from realm.field._build import split_cameras
-        from realm.models._factory import build_grounder, build_segmenter
+        from realm.field import split_cameras
+        from realm.models import build_grounder, build_segmenter
 
+        if grounder is None or segmenter is None:
+            raise _missing_models(grounder, segmenter)
         loaded = _loaded(scene)
         if loaded.gaussians is None:
             raise ConfigError(f"{loaded.root}: no 3DGS PLY found; queries need a trained 3DGS scene")
@@ -92,29 +74,20 @@ class Agent:
         self.root = Path(loaded.root)
         """The scene folder."""
         train, self.test_cameras = split_cameras(loaded.cameras, self.root)
-        if segmenter is None:
-            if not is_simulated(grounder):
-                raise ConfigError(
-                    "a real grounder needs a segmenter: pass --sam MODEL_DIR (a SAM or SAM2 folder)"
-                )
-            segmenter = "sim"
-        self.simulated = is_simulated(grounder) or is_simulated(segmenter)
-        """True when a 2D model is SIMULATED (an evaluation tool reading ground truth)."""
-        truth = None
-        if self.simulated and (
-            (isinstance(grounder, str) and is_simulated(grounder)) or ground_truth is None
-        ):
-            truth = read_ground_truth(self.root)
-            if ground_truth is None:
-                ground_truth = ground_truth_oracle(self.root, gaussians, truth.gaussian_ids, backend=backend)
         self.grounder: Grounder = (
-            build_grounder(grounder, model=model, api_key_env=api_key_env, ground_truth=truth)
+            build_grounder(grounder, model=model, api_key_env=api_key_env, scene_root=self.root)
             if isinstance(grounder, str)
             else grounder
         )
         self.segmenter: BoxSegmenter = (
-            build_segmenter(segmenter, device=str(dev)) if isinstance(segmenter, str) else segmenter
+            build_segmenter(segmenter, device=str(dev), scene_root=self.root)
+            if isinstance(segmenter, str)
+            else segmenter
         )
+        self.simulated = is_simulated(self.grounder) or is_simulated(self.segmenter)
+        """True when a 2D model is SIMULATED (an evaluation tool reading ground truth)."""
+        if self.simulated and ground_truth is None:
+            ground_truth = scene_ground_truth(self.root, gaussians, backend=backend)
         self.sets = sets
         """The default set rule of multi-target queries."""
         self.engine = QueryEngine(
@@ -175,6 +148,16 @@ class Agent:
         other.segmenter = segmenter or self.segmenter
         other.simulated = is_simulated(other.grounder) or is_simulated(other.segmenter)
         return other
+
+
+def _missing_models(grounder: object, segmenter: object) -> ConfigError:
+    """The one-line error naming the choices of the models not given."""
+    missing = []
+    if grounder is None:
+        missing.append(f"grounder= ({model_choices('grounder')}, or a Grounder object)")
+    if segmenter is None:
+        missing.append(f"segmenter= ({model_choices('segmenter')}, or a BoxSegmenter object)")
+    return ConfigError("realm.Agent needs its 2D models: pass " + " and ".join(missing))
 
 
 def _loaded(scene: str | Path | LoadedScene) -> LoadedScene:

@@ -70,7 +70,7 @@ class QueryConfig:
     """Gaussians whose identity-field probability of being (or not being) the target is at least this
     keep their coarse value; only the ambiguous rest (mostly where two objects meet) is refined. 1.0:
     every Gaussian that visibly contributes is refined, as the paper; that lets a few noisy 2D masks
-    undo what the field learnt from every training view (on realm.sim's room it lowered the mIoU)."""
+    undo what the field learnt from every training view (on the synthetic room it lowered the mIoU)."""
     threshold: float = 0.5
     """Refined per-Gaussian mask values above this are in the 3D mask."""
     min_refine_weight: float = 0.5

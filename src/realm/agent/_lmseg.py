@@ -11,8 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from realm.models._accounting import record_call
-from realm.models._types import BoxSegmenter, Grounder, Grounding, ViewContext, box_iou_xyxy
+from realm.models import BoxSegmenter, Grounder, Grounding, ViewContext, box_iou_xyxy, record_call
 
 
 @dataclass

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -60,20 +59,3 @@ class GroundTruthOracle:
         ids = self._ids.to(best.device)[best] if k else torch.zeros_like(best)
         ids[out.alpha[..., 0] < self.min_alpha] = 0
         return ids.cpu().numpy().astype(np.int32)
-
-
-def ground_truth_oracle(
-    root: str | Path, scene: GaussianScene, gaussian_ids: torch.Tensor | np.ndarray, *, backend: str = "auto"
-) -> GroundTruthOracle:
-    """The oracle of the simulated models for the scene folder ``root``: it renders the folder's
-    ``gt_source/`` (the source surfel scene of a trained-like or trained scene,
-    :func:`realm.sim.ground_truth_source`) when there is one, else ``scene`` with its per-Gaussian
-    ground-truth ids ``gaussian_ids`` (N,)."""
-    from realm.scene import read_ply
-    from realm.sim import ground_truth_source
-
-    src = ground_truth_source(root)
-    if src is None:
-        return GroundTruthOracle(scene, torch.as_tensor(gaussian_ids), backend=backend)
-    ids = torch.as_tensor(np.load(src / "gaussian_ids.npy").astype(np.int64))
-    return GroundTruthOracle(read_ply(src / "point_cloud.ply").to(scene.device), ids, backend=backend)

@@ -40,8 +40,7 @@ import numpy as np
 
 from realm.agent._lmseg import LMSegResult, finish_lmseg
 from realm.errors import ConfigError
-from realm.models._accounting import book_stage, record_call
-from realm.models._types import BoxSegmenter, Grounder, Grounding, ViewContext
+from realm.models import BoxSegmenter, Grounder, Grounding, ViewContext, book_stage, record_call
 
 
 @dataclass

@@ -29,8 +29,7 @@ from realm.agent._views import (
     top_by_distinct_ids,
 )
 from realm.field import IdentityField
-from realm.models._accounting import QueryAccounting
-from realm.models._types import BoxSegmenter, Grounder, ViewContext
+from realm.models import BoxSegmenter, Grounder, QueryAccounting, ViewContext
 from realm.scene import Cameras, GaussianScene
 
 

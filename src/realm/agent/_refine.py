@@ -12,8 +12,7 @@ import torch
 from realm._io import resize_nearest
 from realm.agent._config import QueryConfig
 from realm.field import IdentityField
-from realm.render import project_means
-from realm.render._frozen import FrozenRaster
+from realm.render import FrozenRaster, project_means
 from realm.scene import Cameras, GaussianScene
 
 

@@ -18,7 +18,7 @@ from realm.agent._refine import RefineJob
 from realm.agent._sets import SetConfig, set_vote
 from realm.agent._timing import ORACLE_KEY, StageTimer
 from realm.agent._views import top_by_distinct_ids
-from realm.models._types import BoxSegmenter, Grounder, Grounding, MultiGrounding, ViewContext
+from realm.models import BoxSegmenter, Grounder, Grounding, MultiGrounding, ViewContext
 from realm.scene import Cameras
 
 # ------------------------------------------------------------------------------------------ per view

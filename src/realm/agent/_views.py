@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from realm._util import rng
-from realm.scene import Cameras
-from realm.scene._cameras import look_at
+from realm.scene import Cameras, look_at
 
 
 def pose_features(cameras: Cameras, *, direction_weight: float = 1.0) -> np.ndarray:

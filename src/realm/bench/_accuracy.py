@@ -33,7 +33,7 @@ import torch
 from realm._util import file_sha256, resolve_device, write_json_atomic
 from realm.bench._config import SCENES, AccuracyConfig, Plan, RunSpec, plan, split_track
 from realm.errors import ConfigError, RealmError
-from realm.exec._executor import Executor, InProcessExecutor, Task
+from realm.exec import Executor, InProcessExecutor, Task
 
 SIMULATED_NOTE = (
     "All 2D models are SIMULATED (realm.sim): evaluation tools that read the synthetic scenes' ground "
@@ -289,9 +289,9 @@ def _mask_spec(cfg: AccuracyConfig) -> str:
 
 
 def _train_config(cfg: AccuracyConfig):
-    from realm.field import TrainConfig
+    from realm.field import FieldTrainConfig
 
-    return TrainConfig(steps=cfg.train_steps, max_side=cfg.train_max_side, seed=cfg.seed)
+    return FieldTrainConfig(steps=cfg.train_steps, max_side=cfg.train_max_side, seed=cfg.seed)
 
 
 def _field_matches(field_dir: Path, record: dict[str, Any]) -> bool:
@@ -661,10 +661,11 @@ def _run_scene(
     """Prepare scene ``name`` of ``cfg`` and run (or reuse from OUT/runs/) each of its runs in this
     process; ``progress``: the bar's (scenes, queries) tasks. Returns the scene's share of the suite
     (timings 'scenes' and 'queries')."""
-    from realm.agent import Agent, ground_truth_oracle, read_ground_truth
+    from realm.agent import Agent
     from realm.eval._runner import evaluate
     from realm.models import build_grounder
     from realm.scene import load_scene
+    from realm.sim import ground_truth_oracle, read_ground_truth
 
     tally = _Tally({}, {r.key: {} for r in the_plan.runs})
     scenes, per_run, reused, timings = tally.scenes, tally.per_run, tally.reused, tally.timings

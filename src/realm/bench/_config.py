@@ -6,7 +6,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from realm.agent._config import QueryConfig
+from realm.agent import QueryConfig
 from realm.errors import ConfigError
 
 

@@ -153,7 +153,7 @@ def _plots(result, out: Path) -> dict[str, str]:
 def _query_line(cfg) -> str:
     import dataclasses
 
-    from realm.agent._config import QueryConfig
+    from realm.agent import QueryConfig
 
     paper = QueryConfig()
     diff = [

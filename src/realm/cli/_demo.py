@@ -45,12 +45,19 @@ def demo(
     import torch
     from rich.console import Console
 
-    from realm.agent import Agent, QueryConfig, read_ground_truth
+    from realm.agent import Agent, QueryConfig
     from realm.agent._output import write_query_outputs
     from realm.edit import recolour, remove, write_edit
-    from realm.field import TrainConfig
+    from realm.field import FieldTrainConfig
     from realm.field._build import build_field
-    from realm.sim import SynthConfig, generate_scene, trained_track_config, write_scene, write_trained_track
+    from realm.sim import (
+        SynthConfig,
+        generate_scene,
+        read_ground_truth,
+        trained_track_config,
+        write_scene,
+        write_trained_track,
+    )
 
     con = Console()
     out = Path(out)
@@ -89,7 +96,7 @@ def demo(
         scene_dir,
         f"sim:seed={seed}",
         out / "field",
-        train=TrainConfig(steps=steps, seed=seed),
+        train=FieldTrainConfig(steps=steps, seed=seed),
         device=device,
         backend=backend,
         log=lambda s: con.print("      " + s),
@@ -101,6 +108,7 @@ def demo(
         scene_dir,
         out / "field",
         grounder=f"sim:p={p},seed={seed}",
+        segmenter="sim",
         cfg=QueryConfig(seed=seed),
         device=device,
         backend=backend,

@@ -63,17 +63,24 @@ def _load(path: Path, device: str) -> tuple[GaussianScene, Cameras, dict[str, An
     return loaded.gaussians.to(resolve_device(device)), loaded.cameras, inputs
 
 
+def _segmenter(mllm: str, sam: str | None) -> str:
+    from realm.sim import segmenter_for
+
+    return segmenter_for(mllm, sam)
+
+
 def _run(path: Path, target: TargetArgs, out_args: OutputArgs, out: Path, edit_fn) -> int:
     from realm.edit import resolve_target, write_edit
 
     scene, cameras, inputs = _load(path, out_args.device)
+    mllm = target.mllm or "sim"
     tgt = resolve_target(
         path,
         mask=target.mask,
         query=target.query,
         field=target.field,
-        mllm=target.mllm,
-        sam=target.sam,
+        mllm=mllm,
+        sam=_segmenter(mllm, target.sam) if target.query is not None else target.sam,
         scene=scene,
         query_options={"device": out_args.device, "backend": out_args.backend},
         targets=target.targets,

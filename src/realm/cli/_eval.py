@@ -10,7 +10,7 @@ import tyro
 from realm.agent._config import QueryConfig
 from realm.agent._sets import SetConfig
 from realm.exec import ExecConfig
-from realm.field._config import AssociationConfig, TrainConfig
+from realm.field._config import AssociationConfig, FieldTrainConfig
 
 
 def eval_cmd(
@@ -32,7 +32,7 @@ def eval_cmd(
     backend: str = "auto",
     masks: str = "sim",
     assoc: AssociationConfig = AssociationConfig(),
-    train: TrainConfig = TrainConfig(),
+    train: FieldTrainConfig = FieldTrainConfig(),
     ex: Annotated[ExecConfig, tyro.conf.OmitArgPrefixes] = ExecConfig(),
 ) -> int:
     """Run every query of the dataset at PATH (LERF-Mask or 3D-OVS layout, or a realm synthetic scene),
@@ -108,8 +108,8 @@ def eval_cmd(
         run = evaluate(s, ds, kinds=kinds, on_query=on_query)
         set_run = None
         if set_queries:
-            from realm.agent import read_ground_truth
             from realm.eval._runner import evaluate_set_queries
+            from realm.sim import read_ground_truth
 
             sq = read_ground_truth(path).set_queries
             if not sq:

@@ -8,7 +8,7 @@ from typing import Annotated
 import tyro
 
 from realm.exec import ExecConfig
-from realm.field._config import AssociationConfig, TrainConfig
+from realm.field._config import AssociationConfig, FieldTrainConfig
 
 
 def build(
@@ -18,7 +18,7 @@ def build(
     masks: str = "sim",
     out: Path = Path("field"),
     assoc: AssociationConfig = AssociationConfig(),
-    train: TrainConfig = TrainConfig(),
+    train: FieldTrainConfig = FieldTrainConfig(),
     device: str = "auto",
     backend: str = "auto",
     resume: bool = False,

@@ -102,12 +102,13 @@ def open_agent(
     """``realm.Agent`` from the command-line options shared by query, eval and lmseg (``--mllm`` is the
     grounder spec, ``--sam`` the segmenter spec); says on the console ``con`` when a model is SIMULATED."""
     from realm.agent import Agent
+    from realm.sim import segmenter_for
 
     agent = Agent(
         path,
         field,
         grounder=mllm,
-        segmenter=sam,
+        segmenter=segmenter_for(mllm, sam),
         model=model,
         api_key_env=api_key_env,
         cfg=cfg,

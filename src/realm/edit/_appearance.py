@@ -309,13 +309,13 @@ def make_recolour_parser(mllm: str | None, *, api_key_env: str = "OPENAI_API_KEY
     """``None``/``"builtin"``/``"sim[:...]"`` -> the builtin rules; an ``http(s)://...[#MODEL]`` spec ->
     the MLLM parser over the models' OpenAI-compatible client (:func:`realm.models.build_chat_client`:
     its timeouts, retries and secret handling), falling back to the rules on bad replies."""
-    from realm.models._spec import parse_spec
+    from realm.models import parse_spec
 
     ms = parse_spec(mllm or "builtin")
     if ms.kind in ("builtin", "sim"):
         return BuiltinRecolourParser()
     if ms.kind == "http":
-        from realm.models._factory import build_chat_client
+        from realm.models import build_chat_client
 
         return MLLMRecolourParser(build_chat_client(ms, api_key_env=api_key_env))
     raise ConfigError(
@@ -337,7 +337,7 @@ def _as_ask(client: Any) -> Callable[[str], str]:
 
 
 def _spec_from_reply(reply: Any) -> RecolourSpec:
-    from realm.models._parse import json_objects
+    from realm.models import json_objects
 
     text = reply if isinstance(reply, str) else getattr(reply, "text", str(reply))
     objects = json_objects(text)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from realm.scene._gaussians import SH_C0
+from realm.scene import SH_C0
 
 # sRGB (linear) -> XYZ, D65 white (IEC 61966-2-1)
 _RGB_TO_XYZ = (

@@ -14,8 +14,8 @@ import torch
 from torch import Tensor
 
 from realm.errors import ConfigError
-from realm.render._projection import quat_to_rotmat as quat_to_matrix
-from realm.render._sh import sh_basis
+from realm.render import quat_to_rotmat as quat_to_matrix
+from realm.render import sh_basis
 
 # ---------------------------------------------------------------------------------------------- quaternions
 

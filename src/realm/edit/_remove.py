@@ -86,7 +86,7 @@ def _hull_points(scene: GaussianScene, mask: Tensor, cfg: CleanupConfig) -> np.n
     means = scene.means.detach().cpu().double().numpy()
     m = mask.cpu().numpy()
     if cfg.spatial_core:
-        from realm.agent._robust import spatial_core
+        from realm.agent import spatial_core
 
         core = spatial_core(means, m)
         m = core if core.any() else m

@@ -69,7 +69,7 @@ def _as_bool_mask(array: Any, num_gaussians: int, *, what: str) -> tuple[np.ndar
 def validate_mask(mask: Any, num_gaussians: int) -> Tensor:
     """An in-memory mask ((N,) bool or 0/1 array or tensor, or a query's result: its ``mask3d``) ->
     (N,) bool CPU tensor; ConfigError if it does not fit."""
-    from realm.agent._query import QueryResult
+    from realm.agent import QueryResult
 
     if isinstance(mask, QueryResult):
         mask = mask.mask3d

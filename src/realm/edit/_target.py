@@ -81,7 +81,7 @@ def resolve_target(
     sentence).
 
     Query mode asks ``realm.Agent(scene_path, field, grounder=mllm, segmenter=sam, **query_options)``
-    (``mllm`` None: 'sim'; ``sam`` None: 'sim' with a simulated grounder) and takes the result's
+    (both required: the Agent's one-line error names the choices) and takes the result's
     ``mask3d``. ``scene`` (already loaded) gives N; otherwise the scene is loaded. ``targets``: the
     query's mode (``Agent.query(..., targets=)``); with "many" the mask is the union of every target.
     """
@@ -105,9 +105,7 @@ def resolve_target(
         raise ConfigError("query mode needs an identity field (--field FIELD, from `realm field build`)")
     from realm.agent import Agent
 
-    agent = Agent(
-        scene_path, field, grounder="sim" if mllm is None else mllm, segmenter=sam, **(query_options or {})
-    )
+    agent = Agent(scene_path, field, grounder=mllm, segmenter=sam, **(query_options or {}))
     result = agent.query(query, targets=targets)  # type: ignore[arg-type]
     m = validate_mask(result, n)
     if not bool(m.any()):

@@ -16,8 +16,7 @@ from realm.eval._metrics import EvalTable, MetricConfig, ViewScore, aggregate, s
 from realm.eval._sets import SetQueryTable, SetScoreConfig, aggregate_set_queries
 
 if TYPE_CHECKING:
-    from realm.agent import Agent, QueryConfig
-    from realm.agent._sets import SetConfig
+    from realm.agent import Agent, QueryConfig, SetConfig
 
 
 @dataclass

@@ -48,7 +48,7 @@ class DatasetScene:
 
 
 def _looks_like_scene(folder: Path) -> bool:
-    from realm.scene._load import find_cameras, find_gaussian_ply
+    from realm.scene import find_cameras, find_gaussian_ply
 
     if any((folder / n).exists() for n in ("test_mask", "segmentations", "poses_bounds.npy")):
         return True
@@ -106,16 +106,16 @@ class FieldSpec:
     assoc: Any = None
     """AssociationConfig (None: its defaults)."""
     train: Any = None
-    """TrainConfig (None: its defaults)."""
+    """FieldTrainConfig (None: its defaults)."""
 
     def configs(self):
-        from realm.field import AssociationConfig, TrainConfig
+        from realm.field import AssociationConfig, FieldTrainConfig
 
-        return self.assoc or AssociationConfig(), self.train or TrainConfig()
+        return self.assoc or AssociationConfig(), self.train or FieldTrainConfig()
 
 
 def _scene_sha(scene_dir: Path) -> str:
-    from realm.scene._load import find_gaussian_ply
+    from realm.scene import find_gaussian_ply
 
     ply = find_gaussian_ply(scene_dir)
     if ply is None:
@@ -201,12 +201,12 @@ class EvalSpec:
     """SetConfig of the set queries (None: its defaults)."""
 
     def query_config(self):
-        from realm.agent._config import QueryConfig
+        from realm.agent import QueryConfig
 
         return self.query or QueryConfig()
 
     def set_config(self):
-        from realm.agent._sets import SetConfig
+        from realm.agent import SetConfig
 
         return self.sets or SetConfig()
 
@@ -223,8 +223,9 @@ def eval_task(
     """One scene of ``realm eval DATASET`` on one worker: build its identity field when ``field_dir`` is
     None, then run and score every query; return the evaluation (and any new field's files) as data."""
     from realm.agent import Agent
-    from realm.eval._datasets import read_dataset
+    from realm.eval import read_dataset
     from realm.eval._runner import evaluate
+    from realm.sim import segmenter_for
 
     ds = read_dataset(scene_dir)  # first: a scene with bad annotations fails before its field is built
     with tempfile.TemporaryDirectory(prefix="realm-eval-") as tmp:
@@ -236,7 +237,7 @@ def eval_task(
             scene_dir,
             field_dir,
             grounder=spec.mllm,
-            segmenter=spec.sam,
+            segmenter=segmenter_for(spec.mllm, spec.sam),
             model=spec.model,
             api_key_env=spec.api_key_env,
             cfg=spec.query_config(),
@@ -256,9 +257,9 @@ def eval_task(
 
 def _set_queries(agent, ds, scene_dir: str, spec: EvalSpec):
     """The scene's set queries (``queries.json``) run and scored (:func:`realm.eval.evaluate_set_queries`)."""
-    from realm.agent import read_ground_truth
     from realm.errors import ConfigError
     from realm.eval._runner import evaluate_set_queries
+    from realm.sim import read_ground_truth
 
     queries = read_ground_truth(scene_dir).set_queries
     if not queries:

@@ -17,7 +17,7 @@ from realm._limits import load_npy
 from realm._util import file_sha256, json_dumps, resolve_device
 from realm.errors import ConfigError
 from realm.field._association import associate, compact_ids
-from realm.field._config import AssociationConfig, TrainConfig
+from realm.field._config import AssociationConfig, FieldTrainConfig
 from realm.field._field import IdentityField, best_match_iou, label_purity
 from realm.field._sources import load_masks
 from realm.field._train import train_field, training_cameras
@@ -112,7 +112,7 @@ def build_field(
     out: str | Path,
     *,
     assoc: AssociationConfig = AssociationConfig(),
-    train: TrainConfig = TrainConfig(),
+    train: FieldTrainConfig = FieldTrainConfig(),
     device: str = "auto",
     backend: str = "auto",
     resume: bool = False,

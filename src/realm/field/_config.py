@@ -40,7 +40,7 @@ class AssociationConfig:
     """(``density_relative``) Masks whose visible Gaussians are fewer than this many mask pixels' worth are ignored (too small to
     associate). Every Gaussian count of the association is given in these units, mask pixels' worth:
     the count times the scene's density unit, the median over views of visible (labelled) Gaussians per
-    mask pixel (about 0.14 for ``realm.sim``'s surfel rooms at 1x, so 60 pixels' worth is about 8
+    mask pixel (about 0.14 for the synthetic surfel rooms at 1x, so 60 pixels' worth is about 8
     Gaussians there, and 80 at 10x density)."""
     min_core_views: int = 10
     """Gaussians seen in fewer views than this take no part in the linking graph (their labels are too
@@ -53,7 +53,7 @@ class AssociationConfig:
     (the small room's table: a median of 21 views at 1x, 13 at 10x), and fixed view counts would leave
     most of a dense scene out of the linking graph."""
     view_exponent: float = 0.25
-    """(``density_relative``) See ``view_unit``: measured on ``realm.sim``'s small room resampled to 10x
+    """(``density_relative``) See ``view_unit``: measured on the synthetic small room resampled to 10x
     (unit 0.2 -> 1.5, labelled views per Gaussian down by about 0.6 = 7.6 ** -0.25). The unit at 1x
     differs between scenes (0.2 for the small room, 0.9 for a plane of spheres seen from afar), so
     ``view_unit`` is a calibration of one scene, off by default."""
@@ -122,7 +122,7 @@ class AssociationConfig:
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class FieldTrainConfig:
     """Training of per-Gaussian identity features and the linear classifier (geometry frozen)."""
 
     renderer: Literal["auto", "weights", "frozen", "render"] = "auto"

@@ -133,7 +133,7 @@ class IdentityField:
         meta_path, tensor_path = path / "field.json", path / "tensors.pt"
         if not meta_path.is_file() or not tensor_path.is_file():
             raise SceneFormatError(path, "not an identity field (expected field.json and tensors.pt)")
-        from realm.scene._transforms import read_json
+        from realm._limits import read_json
 
         meta = read_json(meta_path)
         if not isinstance(meta, dict):

@@ -1,10 +1,9 @@
 """Mask sources: per training view an instance mask set (ids arbitrary per view unless associated).
 
-Specs (``realm field build --masks``):
+Specs (``realm field build --masks``), looked up in the model registry (role "masks",
+:mod:`realm.models._registry`), where this module registers the two below and plugins add theirs (the
+simulated masks of synthetic scenes, ``sim[:seed=S,...]``, an evaluation tool):
 
-* ``sim`` or ``sim:seed=S``: simulated SAM-like masks from a synthetic scene's ground truth
-  (``gt_ids/<view>.png``) under the documented error model of :mod:`realm.sim` (an evaluation tool);
-  any ``SimMaskConfig`` field may be set too (``sim:seed=0,min_region_px=8,boundary_px_max=1``);
 * ``sam:MODEL_DIR``: SAM automatic mask generation (transformers) on the training images;
 * ``DIR``: masks on disk, matched to views by file stem:
   ``DIR/<stem>.png`` grey-level id maps (Gaussian Grouping's ``object_mask/``, already associated
@@ -23,7 +22,15 @@ import numpy as np
 from realm._io import read_id_map, view_stem
 from realm._limits import read_image, read_json
 from realm.errors import ConfigError, SceneFormatError
-from realm.models._types import InstanceMasks
+from realm.models import (
+    BuildContext,
+    InstanceMasks,
+    ModelSpec,
+    model_choices,
+    parse_spec,
+    register_model,
+    registration,
+)
 from realm.scene import Cameras
 
 
@@ -41,55 +48,46 @@ def load_masks(
     spec: str, root: Path, cameras: Cameras, *, progress: bool = True, device: str = "auto"
 ) -> MaskSet:
     """Open the mask source ``spec`` for ``cameras`` of the scene at ``root``."""
-    from realm.models._spec import parse_spec, sim_options
-
-    names = list(cameras.names)
     ms = parse_spec(spec)
-    if ms.kind == "sim":
-        import dataclasses
+    reg = registration("masks", ms.kind)
+    if reg is None:
+        raise ConfigError(f"--masks {spec!r}: expected {model_choices('masks')}")
+    ctx = BuildContext(device=device, scene_root=root, cameras=cameras, progress=progress)
+    return reg.builder(ms, ctx)
 
-        from realm.sim import SimMaskConfig, SimulatedMaskSource
 
-        known = {f.name: type(f.default) for f in dataclasses.fields(SimMaskConfig)}
-        opts = sim_options(ms, {"seed": int, **known}, "mask source")
-        seed = int(opts.pop("seed", 0))
-        gt_dir = root / "gt_ids"
-        if not gt_dir.is_dir():
-            raise ConfigError(
-                f"--masks sim needs ground truth, and {gt_dir} does not exist (only synthetic scenes have it)"
+def _sam_masks(ms: ModelSpec, ctx: BuildContext) -> MaskSet:
+    """SAM automatic masks of every training image."""
+    from realm.models import SamAutomaticMaskGenerator, SamBoxSegmenter
+
+    cameras = ctx.cameras
+    names = list(cameras.names)
+    model_dir = ms.target
+    seg = SamBoxSegmenter(model_dir, device=ctx.device)
+    amg = SamAutomaticMaskGenerator(seg)
+    masks = []
+    it: Iterable[int] = range(len(cameras))
+    if ctx.progress:
+        from realm._progress import track
+
+        it = track(it, description="SAM automatic masks")
+    for i in it:
+        image_path = cameras.image_paths[i]
+        if image_path is None or not Path(image_path).is_file():
+            raise SceneFormatError(
+                image_path or names[i], "training image missing (SAM masks need the images)"
             )
-        maps = {}
-        for n in names:
-            p = gt_dir / f"{view_stem(n)}.png"
-            if not p.is_file():
-                raise SceneFormatError(p, "ground-truth id map missing for this training view")
-            maps[n] = lambda p=p: read_id_map(p)
-        src = SimulatedMaskSource(maps, seed=seed, cfg=SimMaskConfig(**opts))
-        return MaskSet(list(src), False, src.name)
-    if ms.kind == "sam":
-        from realm.models import SamAutomaticMaskGenerator, SamBoxSegmenter
+        img = read_image(image_path, "RGB")
+        masks.append(InstanceMasks(view=names[i], ids=amg.generate_id_map(img), associated=False))
+    return MaskSet(masks, False, f"sam:{Path(model_dir).name}")
 
-        model_dir = ms.target
-        seg = SamBoxSegmenter(model_dir, device=device)
-        amg = SamAutomaticMaskGenerator(seg)
-        masks = []
-        it: Iterable[int] = range(len(cameras))
-        if progress:
-            from realm._progress import track
 
-            it = track(it, description="SAM automatic masks")
-        for i in it:
-            image_path = cameras.image_paths[i]
-            if image_path is None or not Path(image_path).is_file():
-                raise SceneFormatError(
-                    image_path or names[i], "training image missing (SAM masks need the images)"
-                )
-            img = read_image(image_path, "RGB")
-            masks.append(InstanceMasks(view=names[i], ids=amg.generate_id_map(img), associated=False))
-        return MaskSet(masks, False, f"sam:{Path(model_dir).name}")
+def _folder_masks(ms: ModelSpec, ctx: BuildContext) -> MaskSet:
+    """Masks on disk (see the module docstring)."""
+    names = list(ctx.cameras.names)
     d = Path(ms.target)
-    if ms.kind != "path" or not d.is_dir():
-        raise ConfigError(f"--masks {spec!r}: expected 'sim', 'sam:MODEL_DIR' or a folder of masks")
+    if not d.is_dir():
+        raise ConfigError(f"--masks {ms.text!r}: expected {model_choices('masks')}")
     associated = True
     meta = d / "masks.json"
     if meta.is_file():
@@ -122,3 +120,7 @@ def load_masks(
             )
     any_unassoc = any(not m.associated for m in masks)
     return MaskSet(masks, not any_unassoc, f"dir:{d.name}")
+
+
+register_model("masks", "sam", _sam_masks, syntax="sam:MODEL_DIR")
+register_model("masks", "path", _folder_masks, syntax="a folder of masks")

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from realm._io import resize_nearest
 from realm._util import atomic_path
 from realm.errors import ConfigError, SceneFormatError
-from realm.field._config import TrainConfig
+from realm.field._config import FieldTrainConfig
 from realm.field._field import IdentityField
 from realm.scene import Cameras, GaussianScene
 
@@ -49,7 +49,7 @@ def train_field(
     id_maps: Sequence[np.ndarray],
     num_ids: int,
     *,
-    cfg: TrainConfig = TrainConfig(),
+    cfg: FieldTrainConfig = FieldTrainConfig(),
     backend: str = "auto",
     checkpoint: str | Path | None = None,
     resume: bool = False,
@@ -168,7 +168,9 @@ class _FieldModel:
     opt: torch.optim.Adam
 
     @staticmethod
-    def init(n: int, num_ids: int, cfg: TrainConfig, gen: torch.Generator, dev: torch.device) -> _FieldModel:
+    def init(
+        n: int, num_ids: int, cfg: FieldTrainConfig, gen: torch.Generator, dev: torch.device
+    ) -> _FieldModel:
         """Seeded start: small random features, a scaled random classifier with zero bias."""
         features = (torch.randn(n, cfg.feature_dim, generator=gen) * 0.1).to(dev).requires_grad_(True)
         classifier = torch.nn.Linear(cfg.feature_dim, num_ids)
@@ -191,7 +193,9 @@ class _FeatureMaps:
     """The (H, W, D) feature map of a training view: a sparse product of its blend weights
     ('weights'), gsplat's rasterisation set up once per view ('frozen'), or a full render."""
 
-    def __init__(self, scene: GaussianScene, cams: Cameras, cfg: TrainConfig, backend: str, weights: Any):
+    def __init__(
+        self, scene: GaussianScene, cams: Cameras, cfg: FieldTrainConfig, backend: str, weights: Any
+    ):
         self.scene, self.cams, self.backend = scene, cams, backend
         dev = scene.device
         self.mode = (
@@ -232,7 +236,7 @@ class _Neighbours:
     """(N, k) bool: neighbours beyond ``reg_max_distance`` (their KL is not counted), or None."""
 
     @staticmethod
-    def of(scene: GaussianScene, cfg: TrainConfig) -> _Neighbours:
+    def of(scene: GaussianScene, cfg: FieldTrainConfig) -> _Neighbours:
         knn = torch.as_tensor(knn_indices(scene.means.detach().cpu().numpy(), cfg.reg_k), device=scene.device)
         far = None
         if cfg.reg_max_distance > 0 and knn.numel():

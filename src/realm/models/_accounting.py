@@ -10,8 +10,8 @@ follow ``asyncio`` tasks and ``asyncio.to_thread``; code that hands work to a th
 submit ``contextvars.copy_context().run`` (as :meth:`OpenAIGrounder.ground` does).
 
 Adapters that record their own calls say so with a class attribute ``records_calls = True``
-(:class:`~realm.models.OpenAIGrounder`, :class:`~realm.models.SamBoxSegmenter`,
-:class:`~realm.sim.LatencySegmenter`, :class:`~realm.sim.ServedSimGrounder`); for any other model the
+(:class:`~realm.models.OpenAIGrounder`, :class:`~realm.models.SamBoxSegmenter`, and the latency
+wrappers of the simulation plugin); for any other model the
 caller records the call itself with :func:`record_call`.
 
 Rounds are derived from the calls' times, not declared: each MLLM call covers ``[issued_s, done_s]``

@@ -1,14 +1,15 @@
-"""Builders of every 2D model from one spec string (grammar: :mod:`realm.models._spec`).
+"""Builders of every 2D model from one spec string (grammar: :mod:`realm.models._spec`), through the
+registry (:mod:`realm.models._registry`: spec kind -> builder), where realm's own adapters register here:
 
 - :func:`build_grounder`: ``http(s)://HOST[:PORT][/PATH][#MODEL]`` (OpenAIGrounder; the model is MODEL
   after '#', else ``model=``, else the one model the server lists at GET /models), ``qwen:DIR`` (local
-  Qwen2.5-VL), ``sim[:KEY=VALUE,...]`` (SIMULATED grounder; needs the scene's ground truth).
-- :func:`build_segmenter`: ``sam:DIR`` or a SAM / SAM 2 folder (SamBoxSegmenter), ``sim[:KEY=VALUE,...]``
-  (SIMULATED segmenter).
+  Qwen2.5-VL), or a kind a plugin registered.
+- :func:`build_segmenter`: ``sam:DIR`` or a SAM / SAM 2 folder (SamBoxSegmenter), or a plugin's kind.
 - :func:`build_chat_client`: ``http(s)://...[#MODEL]``: the OpenAI-compatible client (the same one that
   grounds) for text prompts.
 
-Extra keyword options go to the backend. Anything else is a :class:`ConfigError` naming the spec.
+Extra keyword options go to the backend. Anything else is a :class:`ConfigError` naming the spec and
+the kinds that are registered.
 """
 
 from __future__ import annotations
@@ -19,16 +20,27 @@ from typing import TYPE_CHECKING, Any
 from realm.errors import ConfigError, ModelError
 from realm.models import _http
 from realm.models._frames import BoxFrame, parse_frame
+from realm.models._registry import BuildContext, Role, register_model, registration
+from realm.models._registry import model_choices as _choices
 from realm.models._spec import ModelSpec, parse_spec
 from realm.models._types import BoxSegmenter, Grounder
 
 if TYPE_CHECKING:
     from realm.models._openai import OpenAIGrounder
-    from realm.sim import GroundTruth
 
 DISCOVER_TIMEOUT_S = 10.0
 """Limit of the whole GET /models call that finds the served model when none is named (seconds; the
 body is capped at realm.models._http.MAX_BODY_BYTES)."""
+
+
+def build_model(role: Role, spec: str | ModelSpec, ctx: BuildContext, **options: Any) -> Any:
+    """The model of ``role`` that ``spec`` names, from the builder registered for its kind;
+    :class:`ConfigError` naming the spec and the accepted forms when no builder is."""
+    ms = parse_spec(spec)
+    reg = registration(role, ms.kind)
+    if reg is None:
+        raise ConfigError(f"unknown {role} spec {ms.text!r}: expected {_choices(role)}")
+    return reg.builder(ms, ctx, **options)
 
 
 def build_grounder(
@@ -37,62 +49,54 @@ def build_grounder(
     model: str | None = None,
     api_key_env: str = "OPENAI_API_KEY",
     frame: BoxFrame | str | None = None,
-    ground_truth: GroundTruth | None = None,
+    scene_root: Any = None,
     **options: Any,
 ) -> Grounder:
-    """The grounder ``spec`` names (see the module docstring). ``ground_truth``: the synthetic scene's
-    (instances and prompts), which a simulated grounder is bound to (``instances=`` and ``prompts=``
-    may be given instead); real grounders never see it."""
-    ms = parse_spec(spec)
-    if ms.kind == "http":
-        return _openai_client(ms, model=model, api_key_env=api_key_env, frame=frame, **options)
-    if ms.kind == "qwen":
-        if not ms.target:
-            raise ConfigError(
-                f"grounder spec {ms.text!r}: 'qwen:' needs a model directory, e.g. qwen:/models/Qwen2.5-VL-7B"
-            )
-        if frame is not None and parse_frame(frame) is not BoxFrame.QWEN25:
-            raise ConfigError(
-                f"grounder spec {ms.text!r}: a local Qwen2.5-VL answers in the qwen2.5 frame, not {frame!r}"
-            )
-        from realm.models._qwen_local import QwenVLGrounder
-
-        return QwenVLGrounder(ms.target, **options)
-    if ms.kind == "sim":
-        from realm.sim import make_simulated_grounder
-
-        if ground_truth is not None:
-            options = {
-                "instances": ground_truth.instances,
-                "prompts": ground_truth.prompts,
-                "set_queries": ground_truth.set_queries,
-                **options,
-            }
-        if "instances" not in options or "prompts" not in options:
-            raise ConfigError(
-                f"grounder spec {ms.text!r}: a simulated grounder needs a synthetic scene's ground truth "
-                "(ground_truth=, or instances= and prompts=)"
-            )
-        return make_simulated_grounder(ms.text, **options)
-    raise ConfigError(
-        f"unknown grounder spec {ms.text!r}: expected http(s)://HOST[:PORT][/PATH][#MODEL], qwen:DIR or sim[:KEY=VALUE,...]"
-    )
+    """The grounder ``spec`` names (see the module docstring). ``scene_root``: the scene folder a
+    model bound to one scene reads (simulated grounders: its ground truth); real grounders ignore it.
+    Other keyword options go to the model's builder."""
+    ctx = BuildContext(model=model, api_key_env=api_key_env, frame=frame, scene_root=scene_root)
+    return build_model("grounder", spec, ctx, **options)
 
 
-def build_segmenter(spec: str | ModelSpec, *, device: str = "cpu", **options: Any) -> BoxSegmenter:
-    """The box segmenter ``spec`` names: ``sam:DIR`` or a SAM / SAM 2 folder, or ``sim[:KEY=VALUE,...]``."""
-    ms = parse_spec(spec)
-    if ms.kind == "sim":
-        from realm.sim import make_simulated_segmenter
+def build_segmenter(
+    spec: str | ModelSpec, *, device: str = "cpu", scene_root: Any = None, **options: Any
+) -> BoxSegmenter:
+    """The box segmenter ``spec`` names: ``sam:DIR`` or a SAM / SAM 2 folder, or a plugin's kind."""
+    return build_model("segmenter", spec, BuildContext(device=device, scene_root=scene_root), **options)
 
-        return make_simulated_segmenter(ms.text, **options)
-    if ms.kind in ("sam", "path") and ms.target:
-        from realm.models._sam import SamBoxSegmenter
 
-        return SamBoxSegmenter(ms.target, device=device, **options)
-    raise ConfigError(
-        f"unknown segmenter spec {ms.text!r}: expected sim[:KEY=VALUE,...], sam:DIR or a SAM folder"
-    )
+def _http_grounder(ms: ModelSpec, ctx: BuildContext, **options: Any) -> Grounder:
+    return _openai_client(ms, model=ctx.model, api_key_env=ctx.api_key_env, frame=ctx.frame, **options)
+
+
+def _qwen_grounder(ms: ModelSpec, ctx: BuildContext, **options: Any) -> Grounder:
+    if not ms.target:
+        raise ConfigError(
+            f"grounder spec {ms.text!r}: 'qwen:' needs a model directory, e.g. qwen:/models/Qwen2.5-VL-7B"
+        )
+    if ctx.frame is not None and parse_frame(ctx.frame) is not BoxFrame.QWEN25:
+        raise ConfigError(
+            f"grounder spec {ms.text!r}: a local Qwen2.5-VL answers in the qwen2.5 frame, not {ctx.frame!r}"
+        )
+    from realm.models._qwen_local import QwenVLGrounder
+
+    return QwenVLGrounder(ms.target, **options)
+
+
+def _sam_segmenter(ms: ModelSpec, ctx: BuildContext, **options: Any) -> BoxSegmenter:
+    if not ms.target:
+        raise ConfigError(f"segmenter spec {ms.text!r}: 'sam:' needs a model directory, e.g. sam:/models/sam")
+    from realm.models._sam import SamBoxSegmenter
+
+    return SamBoxSegmenter(ms.target, device=ctx.device, **options)
+
+
+# realm's own adapters; a new one is one more line here (or a plugin's register_model call)
+register_model("grounder", "http", _http_grounder, syntax="http(s)://HOST[:PORT][/PATH][#MODEL]")
+register_model("grounder", "qwen", _qwen_grounder, syntax="qwen:DIR")
+register_model("segmenter", "sam", _sam_segmenter, syntax="sam:DIR")
+register_model("segmenter", "path", _sam_segmenter, syntax="a SAM folder")
 
 
 def build_chat_client(

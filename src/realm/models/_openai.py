@@ -249,6 +249,8 @@ class OpenAIGrounder:
     ``max_pixels``, ``temperature``, ``use_json_schema``, ``concurrency``, ...).
     """
 
+    simulated = False
+    """A real model (it never reads ground truth)."""
     records_calls = True
     """Each answered view is recorded into the active QueryAccounting (see realm.models._accounting)."""
 

@@ -166,6 +166,9 @@ class QwenVLGrounder:
     answers are ``found=False`` with ``error`` set and ``raw_text`` kept.
     """
 
+    simulated = False
+    """A real model (it never reads ground truth)."""
+
     def __init__(
         self,
         model_dir: str | Path,

@@ -70,6 +70,9 @@ class SamBoxSegmenter:
     removed, thresholded at ``mask_threshold``). Boxes are XYXY continuous pixels of the original image.
     """
 
+    simulated = False
+    """A real model (it never reads ground truth)."""
+
     def __init__(
         self,
         model_dir: str | Path,

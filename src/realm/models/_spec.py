@@ -3,30 +3,32 @@
 Grammar (the part before the first ``:`` or ``://`` is matched case-insensitively; the rest is kept
 exactly as written, so paths, model names and option values keep their case)::
 
-    sim | sim:KEY=VALUE[,KEY=VALUE...]      SIMULATED model reading a synthetic scene's ground truth
-                                            (an evaluation tool, ``realm.sim``), e.g. "sim:p=0.3,seed=1"
     http(s)://HOST[:PORT][/PATH][#MODEL]    OpenAI-compatible chat-completions server
     qwen:DIR                                local Qwen2.5-VL transformers checkpoint
     sam:DIR                                 local SAM / SAM 2 transformers checkpoint
+    KIND | KIND:REST                        any other kind a plugin registered
+                                            (:mod:`realm.models._registry`), e.g. the simulated
+                                            models' 'sim:p=0.3,seed=1' (evaluation tools)
     builtin                                 the rule-based text parser of the edit commands (no model)
     DIR                                     anything else: a folder (a SAM checkpoint for segmenters,
                                             a mask folder for mask sources)
 
 :func:`parse_spec` is the only parser (and :func:`key_values` the only one of 'KEY=VALUE,...' options,
 here and wherever a command takes such options); the builders (``realm.models.build_grounder``,
-``build_segmenter``, ``build_chat_client``, ``realm.field``'s mask sources) dispatch on its ``kind``.
+``build_segmenter``, ``build_chat_client``, ``realm.field``'s mask sources) look its ``kind`` up in the
+registry.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 from realm.errors import ConfigError
+from realm.models import _registry
 
-SpecKind = Literal["sim", "http", "qwen", "sam", "builtin", "path"]
-
-_PREFIXES: tuple[tuple[str, SpecKind], ...] = (("qwen:", "qwen"), ("sam:", "sam"), ("sim:", "sim"))
+SpecKind = str
+"""'http', 'path', 'builtin', or a registered kind ('qwen', 'sam', a plugin's)."""
 
 
 @dataclass(frozen=True)
@@ -45,8 +47,8 @@ class ModelSpec:
 
     @property
     def simulated(self) -> bool:
-        """True for 'sim' specs (evaluation tools reading ground truth)."""
-        return self.kind == "sim"
+        """True when the kind is registered as an evaluation tool reading ground truth."""
+        return _registry.simulated_kind(self.kind)
 
 
 def parse_spec(spec: str | ModelSpec) -> ModelSpec:
@@ -58,35 +60,37 @@ def parse_spec(spec: str | ModelSpec) -> ModelSpec:
     if low.startswith(("http://", "https://")):
         url, _, fragment = text.partition("#")
         return ModelSpec("http", url, fragment.strip(), text)
-    if low == "sim":
-        return ModelSpec("sim", "", "", text)
     if low == "builtin":
         return ModelSpec("builtin", "", "", text)
-    for prefix, kind in _PREFIXES:
-        if low.startswith(prefix):
-            return ModelSpec(kind, text[len(prefix) :].strip(), "", text)
+    word, colon, rest = low.partition(":")
+    # a one-letter word is a drive letter ('C:\\...'), not a kind
+    if len(word) > 1 and word.isidentifier() and word not in _registry.BUILTIN_KINDS:
+        if _registry.bare_kind(word) if not colon else _registry.is_kind(word):
+            return ModelSpec(word, text[len(word) + len(colon) :].strip(), "", text)
     return ModelSpec("path", text, "", text)
 
 
 def is_simulated(spec_or_model: Any) -> bool:
     """True when ``spec_or_model`` (a spec string, a :class:`ModelSpec`, or a model object) is a
-    SIMULATED model: an evaluation tool of ``realm.sim`` that reads ground truth."""
+    SIMULATED model: an evaluation tool that reads ground truth (a spec of a kind registered as one, or
+    a model whose ``simulated`` attribute says so; wrappers forward their inner model's)."""
     if isinstance(spec_or_model, str | ModelSpec):
         return parse_spec(spec_or_model).simulated
-    from realm.sim import SimulatedGrounder, SimulatedSegmenter
-
-    return isinstance(spec_or_model, SimulatedGrounder | SimulatedSegmenter)
+    return bool(getattr(spec_or_model, "simulated", False))
 
 
-def sim_options(spec: str | ModelSpec, fields: dict[str, type], what: str) -> dict[str, Any]:
-    """The typed ``KEY=VALUE`` options of a 'sim' spec (``fields``: allowed key -> int, float or str);
-    :class:`ConfigError` naming the bad part."""
+def spec_options(
+    spec: str | ModelSpec, fields: dict[str, type], what: str, *, kind: str | None = None
+) -> dict[str, Any]:
+    """The typed ``KEY=VALUE`` options after the prefix of ``KIND[:KEY=VALUE,...]`` (``fields``: allowed
+    key -> int, float or str; ``kind``: the kind the spec must have); :class:`ConfigError` naming the
+    bad part."""
     ms = parse_spec(spec)
-    if ms.kind != "sim":
-        raise ConfigError(f"{what} spec {ms.text!r}: must be 'sim' or 'sim:key=value,...'")
+    if kind is not None and ms.kind != kind:
+        raise ConfigError(f"{what} spec {ms.text!r}: must be '{kind}' or '{kind}:key=value,...'")
     if not ms.target:
         if ":" in ms.text:
-            raise ConfigError(f"{what} spec {ms.text!r}: nothing after ':' (e.g. 'sim:p=0.3,seed=1')")
+            raise ConfigError(f"{what} spec {ms.text!r}: nothing after ':' (e.g. '{ms.kind}:key=value')")
         return {}
     return key_values(ms.target, fields, f"{what} spec {ms.text!r}")
 

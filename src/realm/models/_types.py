@@ -53,7 +53,7 @@ class Grounding:
 class ViewContext:
     """Ground truth of the exact view a model is asked about (a training view or a novel render).
 
-    Only simulated models (evaluation tools, ``realm.sim``) read it; real models accept and ignore it.
+    Only simulated models (evaluation tools) read it; real models accept and ignore it.
     Compared and hashed by identity (it holds an array).
     """
 
@@ -76,6 +76,8 @@ class Grounder(Protocol):
     """Anything that boxes the object a query means in an image."""
 
     name: str
+    simulated: bool
+    """True for evaluation tools that read ground truth (wrappers forward their inner model's)."""
 
     def ground(self, image: np.ndarray, query: str, *, context: ViewContext | None = None) -> Grounding:
         """image: (H, W, 3) uint8 RGB; ``context``: the view's ground truth (read by simulated models only).
@@ -125,6 +127,8 @@ class BoxSegmenter(Protocol):
     """Anything that turns a box prompt into a mask (SAM-like)."""
 
     name: str
+    simulated: bool
+    """True for evaluation tools that read ground truth (wrappers forward their inner model's)."""
 
     def segment(
         self,

@@ -16,13 +16,21 @@ Helpers for other modules:
 """
 
 from realm.render._api import RenderOutput, available_backends, common_size, project_means, render
+from realm.render._api import resolve_backend as resolve_backend
 from realm.render._colormap import colorize_depth, colorize_features, colorize_ids
+from realm.render._frozen import FrozenRaster as FrozenRaster
 from realm.render._maps import render_id_map
 from realm.render._projection import Projection, project_gaussians, quat_to_rotmat
 from realm.render._rasterize import RasterConfig
+from realm.render._rasterize import cpu_threads as cpu_threads
 from realm.render._sh import eval_sh, sh_to_rgb
+from realm.render._sh import sh_basis as sh_basis
 
 __all__ = [
+    "FrozenRaster",
+    "sh_basis",
+    "cpu_threads",
+    "resolve_backend",
     "Projection",
     "RasterConfig",
     "RenderOutput",

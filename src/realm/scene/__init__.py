@@ -18,15 +18,27 @@ I/O: :func:`load_scene` for a scene path; :func:`read_ply` / :func:`write_ply` (
 """
 
 from realm.scene._cameras import Cameras
+from realm.scene._cameras import look_at as look_at
 from realm.scene._colmap import ColmapCamera, ColmapImage, ColmapModel, read_colmap, write_colmap
+from realm.scene._colmap import qvec_to_rotmat as qvec_to_rotmat
+from realm.scene._colmap import rotmat_to_qvec as rotmat_to_qvec
+from realm.scene._gaussians import SH_C0 as SH_C0
 from realm.scene._gaussians import GaussianScene, sh_degree_from_k
 from realm.scene._inria import read_inria_cameras, write_inria_cameras
 from realm.scene._load import LoadedScene, load_scene, match_image_sizes, missing_images
+from realm.scene._load import find_cameras as find_cameras
+from realm.scene._load import find_gaussian_ply as find_gaussian_ply
 from realm.scene._ply import read_ply, read_ply_points, write_ply
 from realm.scene._points import PointCloud
 from realm.scene._transforms import read_transforms, write_transforms
 
 __all__ = [
+    "look_at",
+    "SH_C0",
+    "find_cameras",
+    "find_gaussian_ply",
+    "qvec_to_rotmat",
+    "rotmat_to_qvec",
     "Cameras",
     "ColmapCamera",
     "ColmapImage",

@@ -10,6 +10,7 @@ segmenter and mask source are EVALUATION TOOLS, not models: they read a view's g
 from realm.sim._gt import GroundTruth as GroundTruth
 from realm.sim._gt import Instance as Instance
 from realm.sim._gt import load_ground_truth as load_ground_truth
+from realm.sim._gt import one_hot as one_hot
 from realm.sim._latency import LatencySegmenter as LatencySegmenter
 from realm.sim._masks import SimMaskConfig as SimMaskConfig
 from realm.sim._masks import SimulatedMaskSource as SimulatedMaskSource
@@ -21,6 +22,10 @@ from realm.sim._models import SimulatedSegmenter as SimulatedSegmenter
 from realm.sim._models import SimView as SimView
 from realm.sim._models import make_simulated_grounder as make_simulated_grounder
 from realm.sim._models import make_simulated_segmenter as make_simulated_segmenter
+from realm.sim._plugin import ground_truth_oracle as ground_truth_oracle
+from realm.sim._plugin import read_ground_truth as read_ground_truth
+from realm.sim._plugin import register as register
+from realm.sim._plugin import segmenter_for as segmenter_for
 from realm.sim._preview import write_contact_sheet as write_contact_sheet
 from realm.sim._prompts import make_set_queries as make_set_queries
 from realm.sim._scene_gen import PRESETS as PRESETS
@@ -40,3 +45,5 @@ from realm.sim._trainlike import TrainLikeConfig as TrainLikeConfig
 from realm.sim._trainlike import ground_truth_source as ground_truth_source
 from realm.sim._trainlike import trainlike_scene as trainlike_scene
 from realm.sim._trainlike import write_trainlike_scene as write_trainlike_scene
+
+register()  # the 'sim' kind of realm.models' registry (also the entry point realm.models: sim)

@@ -13,8 +13,7 @@ import time
 from typing import Any
 
 from realm.errors import ConfigError
-from realm.models._accounting import record_call
-from realm.models._types import BoxMask, BoxXYXY
+from realm.models import BoxMask, BoxXYXY, record_call
 from realm.sim._masks import seeded_rng
 
 
@@ -38,6 +37,8 @@ class LatencySegmenter:
         self.jitter = float(jitter)
         self.seed = int(seed)
         self.name = f"{inner.name}+latency={self.latency_s * 1000:g}ms"
+        self.simulated = bool(getattr(inner, "simulated", False))
+        """Forwarded from ``inner``."""
 
     def segment(self, image: Any, box_xyxy: BoxXYXY, *, image_key: str | None = None, **kw: Any) -> BoxMask:
         t0 = time.perf_counter()

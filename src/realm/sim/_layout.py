@@ -15,8 +15,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from realm.errors import ConfigError
-from realm.scene import Cameras
-from realm.scene._cameras import look_at
+from realm.scene import Cameras, look_at
 from realm.sim import _textures as tx
 from realm.sim._catalog import Part
 from realm.sim._shapes import box, rect

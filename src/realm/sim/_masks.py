@@ -28,7 +28,7 @@ from scipy import ndimage
 
 from realm._util import rng
 from realm.errors import ConfigError
-from realm.models._types import InstanceMasks
+from realm.models import InstanceMasks
 
 
 @dataclass(frozen=True)

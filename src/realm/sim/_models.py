@@ -22,8 +22,7 @@ import numpy as np
 from scipy import ndimage
 
 from realm.errors import ConfigError, ModelError
-from realm.models._spec import sim_options
-from realm.models._types import BoxMask, BoxXYXY, Grounding, MultiGrounding, ViewContext, box_iou_xyxy
+from realm.models import BoxMask, BoxXYXY, Grounding, MultiGrounding, ViewContext, box_iou_xyxy, spec_options
 from realm.sim._masks import disc, seeded_rng
 
 NEEDS_GT_ERROR = "simulated model needs ground truth"
@@ -137,7 +136,7 @@ def format_reply(
     ``{"found": true, "bbox_2d": [x1, y1, x2, y2], "label": ..., "category": ..., "explanation": ...}``
     with integer pixels, or ``{"found": false, "bbox_2d": null, "label": "", "category": "", ...}``.
     """
-    from realm.models._prompt import box_key
+    from realm.models import box_key
 
     box = [int(v) for v in box_xyxy] if (found and box_xyxy is not None) else None
     obj: dict[str, Any] = {
@@ -169,7 +168,7 @@ def format_multi_reply(items: Sequence[tuple[Sequence[int], str, str, str]], exp
     """The reply the multi-target prompt asks for (``realm.models._prompt.multi_grounding_system_prompt``),
     frame "pixels": ``{"objects": [{"bbox_2d": [x1, y1, x2, y2], "label", "category", "explanation"}, ...],
     "explanation": ...}``; items are (integer box, label, category, explanation)."""
-    from realm.models._prompt import box_key
+    from realm.models import box_key
 
     objects = [
         {box_key(FRAME): [int(v) for v in box], "label": label, "category": category, "explanation": why}
@@ -203,6 +202,9 @@ class SimulatedGrounder:
     prompts are accepted too when unambiguous).
     p: probability of answering a DIFFERENT visible object when the target is visible.
     """
+
+    simulated = True
+    """An evaluation tool reading ground truth."""
 
     def __init__(
         self,
@@ -373,7 +375,7 @@ class SimulatedGrounder:
         if u_malformed < cfg.malformed_rate:
             raw, malformed = _malform(raw, kind_u=u_mal_kind, cut_u=u_mal_cut)
 
-        from realm.models._parse import parse_grounding
+        from realm.models import parse_grounding
 
         parsed = parse_grounding(raw, frame=FRAME, orig_wh=(W, H), input_wh=(W, H))
         extra = {
@@ -462,7 +464,7 @@ class SimulatedGrounder:
         if u_malformed < cfg.malformed_rate:
             raw, malformed = _malform(raw, kind_u=u_mal_kind, cut_u=u_mal_cut)
 
-        from realm.models._parse import parse_multi_grounding
+        from realm.models import parse_multi_grounding
 
         parsed = parse_multi_grounding(raw, frame=FRAME, orig_wh=(W, H), input_wh=(W, H))
         extra = {
@@ -607,6 +609,9 @@ class SimulatedSegmenter:
     calling without ``context=`` raises :class:`ModelError`.
     """
 
+    simulated = True
+    """An evaluation tool reading ground truth."""
+
     def __init__(self, *, seed: int = 0, cfg: SimSegmenterConfig = SimSegmenterConfig()):
         self.seed = int(seed)
         self.cfg = cfg
@@ -728,7 +733,7 @@ def make_simulated_grounder(
     queries (``GroundTruth.set_queries``) for :meth:`SimulatedGrounder.ground_multi`.
     """
     fields = {"p": float, "seed": int, **_scalar_fields(SimGrounderConfig)}
-    kv = sim_options(spec, fields, "grounder")
+    kv = spec_options(spec, fields, "grounder", kind="sim")
     p = kv.pop("p", 0.3)
     seed = kv.pop("seed", 0)
     cfg = dataclasses.replace(cfg, **kv) if kv else cfg
@@ -740,7 +745,7 @@ def make_simulated_segmenter(
 ) -> SimulatedSegmenter:
     """Build a :class:`SimulatedSegmenter` from ``"sim"``, ``"sim:seed=1"``, ``"sim:leak_rate=0.1,pick=majority"``."""
     fields = {"seed": int, **_scalar_fields(SimSegmenterConfig)}
-    kv = sim_options(spec, fields, "segmenter")
+    kv = spec_options(spec, fields, "segmenter", kind="sim")
     seed = kv.pop("seed", 0)
     cfg = dataclasses.replace(cfg, **kv) if kv else cfg
     return SimulatedSegmenter(seed=seed, cfg=cfg)

@@ -62,7 +62,7 @@ from typing import Any
 import numpy as np
 
 from realm.errors import ConfigError, ModelError
-from realm.models._frames import (
+from realm.models import (
     QWEN_MAX_PIXELS,
     QWEN_MIN_PIXELS,
     BoxFrame,
@@ -289,7 +289,7 @@ def format_answer(
     frame: BoxFrame, values: Sequence[float] | None, label: str, category: str, why: str
 ) -> str:
     """The one JSON object the grounding prompt asks for, with the box already in ``frame``'s values."""
-    from realm.models._prompt import box_key
+    from realm.models import box_key
 
     if values is not None:
         box: list[float] | None = (
@@ -681,6 +681,8 @@ class ServedSimGrounder:
 
     records_calls = True
     """``inner`` (an OpenAIGrounder) records each call into the active QueryAccounting."""
+    simulated = True
+    """The answers come from the simulated grounder (an evaluation tool), whatever the transport."""
 
     def __init__(self, inner: Any, server_url: str):
         import httpx

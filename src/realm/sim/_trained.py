@@ -13,7 +13,7 @@ with the synthetic scene's exact ground truth beside it.
 It is an ordinary scene path (``realm field build``, ``realm query``, ``realm eval``,
 ``realm bench accuracy``). The test masks are the source scene's 2D files; the SIMULATED models'
 ground-truth id maps for any camera (global views, close-ups) are rendered from ``gt_source/``
-(:func:`realm.agent.ground_truth_oracle`), the layout of :func:`realm.sim.write_trainlike_scene` too.
+(:func:`realm.sim.ground_truth_oracle`), the layout of :func:`realm.sim.write_trainlike_scene` too.
 ``gaussian_ids.npy`` (nearest source Gaussian) serves only what needs a per-Gaussian label of the trained
 scene (the 3D IoU of a query, matching field ids to instances).
 """

@@ -109,7 +109,7 @@ def _children(scene: GaussianScene, cfg: TrainLikeConfig, g: np.random.Generator
         * torch.tensor(np.sqrt(np.maximum(0.0, 1.0 - size**2)), dtype=torch.float32)[:, None]
     )
     noise = torch.tensor(g.normal(size=(t, 3)), dtype=torch.float32)
-    from realm.render._projection import quat_to_rotmat
+    from realm.render import quat_to_rotmat
 
     offset = torch.einsum("tij,tj->ti", quat_to_rotmat(sub.quats), noise * off_std)
     op = sub.opacities.numpy().copy()

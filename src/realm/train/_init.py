@@ -10,8 +10,7 @@ from torch import Tensor
 
 from realm._util import rng
 from realm.errors import ConfigError
-from realm.scene import Cameras, PointCloud
-from realm.scene._gaussians import SH_C0
+from realm.scene import SH_C0, Cameras, PointCloud
 
 _SCENE_SCALE_MARGIN = 1.1
 """Scene scale = this times the largest distance of a camera centre from their mean (gsplat's)."""

@@ -66,8 +66,9 @@ def open_agent(
     grounder and segmenter specs; ``options`` (model, api_key_env, cfg, device, backend) go to
     :class:`realm.Agent`."""
     from realm.agent import Agent
+    from realm.sim import segmenter_for
 
-    return Agent(path, field, grounder=mllm, segmenter=sam, **options)
+    return Agent(path, field, grounder=mllm, segmenter=segmenter_for(mllm, sam), **options)
 
 
 def ask(
@@ -76,7 +77,7 @@ def ask(
     """Run ``query`` through the global-to-local agent opened by :func:`open_agent`; ``targets`` is
     :meth:`realm.Agent.query`'s: 'one', 'many' (every object the sentence names, or not found) or
     'auto'."""
-    from realm.agent._set_query import SetQueryResult
+    from realm.agent import SetQueryResult
 
     t0 = time.perf_counter()
     r = agent.query(query, on_stage=on_stage, targets=targets)
@@ -140,7 +141,7 @@ def ground_truth_field(scene_dir: str | Path, out: str | Path) -> Path:
     import torch
 
     from realm.field import IdentityField
-    from realm.sim._gt import one_hot
+    from realm.sim import one_hot
 
     gt = torch.from_numpy(np.load(Path(scene_dir) / "gaussian_ids.npy").astype(np.int64))
     k = int(gt.max())

@@ -19,8 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from realm.scene import Cameras, GaussianScene
-from realm.scene._colmap import qvec_to_rotmat, rotmat_to_qvec
+from realm.scene import Cameras, GaussianScene, qvec_to_rotmat, rotmat_to_qvec
 
 RenderMode = Literal["rgb", "selection", "depth", "identity"]
 RENDER_MODES: dict[str, RenderMode] = {
@@ -179,7 +178,7 @@ def segment_map(
     """(H, W) int64 segment id under each pixel (0 = none): the identity field's classified rendered
     features when a field is given, else the winning id of per-Gaussian ``segments``; None without
     either."""
-    from realm.render._rasterize import cpu_threads
+    from realm.render import cpu_threads
 
     with cpu_threads(cfg.raster(), scene.device):
         return _segment_map(scene, camera, segments, field_features, field, cfg)
@@ -234,7 +233,7 @@ def render_frame(
     """
     import time
 
-    from realm.render._rasterize import cpu_threads
+    from realm.render import cpu_threads
 
     t0 = time.perf_counter()
     with cpu_threads(cfg.raster(), scene.device):

@@ -219,7 +219,7 @@ class Viewer:
         self._agent: Any = None
         self._agent_lock = threading.Lock()
         self._moving_cache: tuple | None = None
-        from realm.render._api import resolve_backend
+        from realm.render import resolve_backend
 
         self._thin_moving = resolve_backend(cfg.render.backend, self.device) == "torch"
         """Moving frames draw fewer Gaussians with the PyTorch backend only (gsplat draws them all fast)."""
