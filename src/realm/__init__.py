@@ -1,12 +1,20 @@
 """realm: open-world 3D reasoning segmentation and editing on 3D Gaussian Splatting scenes.
 
-The public surface is small and re-exported here; everything else lives in private ``_modules``::
+The public surface is small and re-exported here (``__all__``; README.md, "Python"); everything else
+lives in private ``_modules``. On a synthetic scene ``room`` (``realm synth room``) with the SIMULATED
+models (evaluation tools reading its ground truth; real ones are ``grounder="http://HOST:PORT/v1#MODEL"``
+and ``segmenter="sam:DIR"``, masks ``"sam:DIR"``)::
+
+    import realm
+    from realm.field import FieldTrainConfig
 
     scene = realm.load_scene("room")
-    field = realm.build_field(scene, masks="sim", out="room_field")
+    field = realm.build_field(scene, masks="sim", out="room_field", train=FieldTrainConfig(steps=200))
     agent = realm.Agent(scene, field, grounder="sim:p=0.1", segmenter="sim")
-    result = agent.query("the red mug")
-    edited = realm.edit.remove(scene, result)
+    result = agent.query("the green apple")
+    edited = realm.edit.remove(agent.scene, result)
+
+(run as written by ``tests/cli/test_readme_python.py``).
 """
 
 from __future__ import annotations

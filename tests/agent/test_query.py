@@ -169,6 +169,8 @@ def test_ablation_switches_run(world):
 
 
 def test_verification_resolves_a_tied_vote(world):
+    from realm.agent._single import undecided
+
     """A 1-1 tie between the right id and a wrong one: close-ups around both candidates are asked
     again, and their answers (a close-up of the wrong ball shows the right one only when it is near,
     one of the right ball shows it large) make the right id win."""
@@ -182,21 +184,22 @@ def test_verification_resolves_a_tied_vote(world):
     right = int(np.bincount(labels[gid == 4]).argmax())  # the field's id of the blue ball
     wrong = int(np.bincount(labels[gid == 7]).argmax())  # ... and of the cyan one
     votes, scores = Counter({right: 1, wrong: 1}), {right: 0.5, wrong: 1.0}  # the wrong id wins the tie
-    assert eng._undecided(votes)
-    from realm.agent._query import _Query
+    assert undecided(votes, eng.cfg)
+    from realm.agent._query import QueryRun, no_stage
+    from realm.agent._single import verify_stage
     from realm.agent._timing import StageTimer
 
-    q = _Query("the blue ball", eng.cfg, grounder, seg, lambda s: None, StageTimer(eng._clock))
-    answers = eng._verify_stage(q, votes, scores, eng.candidate_views())
+    q = QueryRun("the blue ball", eng.cfg, grounder, seg, no_stage, StageTimer(eng.clock))
+    answers = verify_stage(eng, q, votes, scores, eng.candidate_views())
     t = q.timer.seconds
     assert len(answers) == 2 * eng.cfg.verify_views
     assert len({a.view for a in answers}) == len(answers)  # unique names: independent simulated errors
     assert votes[right] >= 1 + eng.cfg.verify_views and votes[right] > votes[wrong], votes
     assert t["mllm_verify"] >= 0 and "ours_verify_views" in t
     # a clear vote, or a single candidate, is not verified
-    assert not eng._undecided(Counter({right: 1}))
-    assert not eng._undecided(Counter({right: 3, wrong: 1}))
-    assert not _engine(world, verify_margin=0)._undecided(Counter({right: 1, wrong: 1}))
+    assert not undecided(Counter({right: 1}), eng.cfg)
+    assert not undecided(Counter({right: 3, wrong: 1}), eng.cfg)
+    assert not undecided(Counter({right: 1, wrong: 1}), _engine(world, verify_margin=0).cfg)
 
 
 def test_fallback_views_find_what_no_global_view_grounds(world):

@@ -212,3 +212,42 @@ def test_eval_scores_every_explicit_query(world, capsys):
     # the LERF-Mask protocol: per object over its views, then over objects
     assert d["miou"] == pytest.approx(np.mean([o["miou"] for o in d["objects"]]))
     assert 0.0 < d["miou"] <= 1.0 and 0.0 < d["mbiou"] <= 1.0
+
+
+def _docstring_block() -> str:
+    import realm
+
+    doc = realm.__doc__ or ""
+    body = doc[doc.index("::\n") + 3 :].split("\n\n(run as written")[0]
+    return "\n".join(line[4:] for line in body.splitlines())
+
+
+def test_package_docstring_example_runs_as_written(readme_run):
+    """The example of ``realm.__doc__`` on a copy of the README's synthetic scene."""
+    import os
+    import shutil
+
+    where, _ = readme_run
+    here = where / "docstring"
+    shutil.copytree(where / "room", here / "room")
+    cwd = os.getcwd()
+    os.chdir(here)
+    try:
+        ns: dict = {}
+        exec(compile(_docstring_block(), "realm.__doc__", "exec"), ns)  # noqa: S102
+    finally:
+        os.chdir(cwd)
+    assert ns["result"].found and ns["edited"].scene.num_gaussians < ns["agent"].scene.num_gaussians
+
+
+def test_readme_contributing_and_all_agree_on_the_front_door():
+    import realm
+
+    names = set(realm.__all__) - {"__version__"}
+    readme = README.read_text()
+    para = readme[readme.index("The front door is `realm.__all__`") :].split("\n\n")[0]
+    contributing = (README.parent / "CONTRIBUTING.md").read_text()
+    row = next(line for line in contributing.splitlines() if line.startswith("| a new public name"))
+    for text in (para, row):
+        assert set(re.findall(r"`realm\.(\w+)`", text)) - {"__all__"} == names, text
+    assert all(hasattr(realm, n) for n in names)

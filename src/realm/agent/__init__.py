@@ -2,7 +2,7 @@
 
 from realm.agent._agent import Agent
 from realm.agent._config import QueryConfig
-from realm.agent._lmseg import LMSegResult, ground_views, id_under_mask, lmseg
+from realm.agent._lmseg import LMSegResult, id_under_mask, lmseg
 from realm.agent._oracle import GroundTruthOracle, GroundTruthSource
 from realm.agent._query import QueryEngine, QueryResult
 from realm.agent._robust import spatial_core as spatial_core
@@ -18,7 +18,6 @@ __all__ = [
     "QueryConfig",
     "QueryEngine",
     "QueryResult",
-    "ground_views",
     "id_under_mask",
     "lmseg",
     "SetConfig",

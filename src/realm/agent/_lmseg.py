@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
-import dataclasses
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -89,59 +87,6 @@ def id_under_mask(
     return int(ids[k]), float(counts[k] / total)
 
 
-async def _ground_all(
-    grounder: Grounder,
-    images: Sequence[np.ndarray],
-    query: str,
-    contexts: Sequence[ViewContext | None],
-    concurrency: int,
-) -> list[Grounding]:
-    sem = asyncio.Semaphore(max(1, concurrency))
-    native = getattr(grounder, "aground", None)
-
-    async def one(img: np.ndarray, context: ViewContext | None) -> Grounding:
-        # the view's ground truth goes to the model only when there is one (simulated models)
-        kw = {} if context is None else {"context": context}
-        async with sem:
-            t0 = time.perf_counter()
-            if native is not None:
-                g = await native(img, query, **kw)
-            else:
-                g = await asyncio.to_thread(grounder.ground, img, query, **kw)
-            if not g.latency_s:
-                g = dataclasses.replace(g, latency_s=time.perf_counter() - t0)
-            return g
-
-    return list(await asyncio.gather(*(one(im, c) for im, c in zip(images, contexts, strict=True))))
-
-
-def ground_views(
-    grounder: Grounder,
-    images: Sequence[np.ndarray],
-    query: str,
-    *,
-    contexts: Sequence[ViewContext | None] | None = None,
-    concurrency: int = 8,
-) -> tuple[list[Grounding], float]:
-    """Ground ``query`` in every image in parallel (``contexts``: each view's ground truth, for
-    simulated models); returns the answers and the wall-clock seconds."""
-    t0 = time.perf_counter()
-    ctx = list(contexts) if contexts is not None else [None] * len(images)
-    try:
-        asyncio.get_running_loop()
-        running = True
-    except RuntimeError:
-        running = False
-    if running:  # called from inside an event loop (e.g. a notebook): run in a worker thread
-        import concurrent.futures
-
-        with concurrent.futures.ThreadPoolExecutor(1) as ex:
-            out = ex.submit(asyncio.run, _ground_all(grounder, images, query, ctx, concurrency)).result()
-    else:
-        out = asyncio.run(_ground_all(grounder, images, query, ctx, concurrency))
-    return out, time.perf_counter() - t0
-
-
 def finish_lmseg(
     view: str,
     image: np.ndarray,
@@ -186,5 +131,7 @@ def lmseg(
     image: (H, W, 3) uint8 render; id_map: (H, W) int rendered instance ids (0 = none); ``context``:
     the view's ground truth, for simulated models.
     """
-    (g,), _ = ground_views(grounder, [image], query, contexts=[context], concurrency=1)
-    return finish_lmseg(view, image, id_map, g, segmenter, context=context)
+    from realm.agent._round import RoundLimits, ViewJob, run_round
+
+    job = ViewJob(view, image, id_map, context)
+    return run_round(grounder, segmenter, query, [job], RoundLimits(concurrency=1)).answers[0]

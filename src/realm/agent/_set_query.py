@@ -3,7 +3,6 @@ verification, one local round for every target, refinement per target (a loop), 
 
 from __future__ import annotations
 
-import asyncio
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -12,105 +11,22 @@ from typing import Any
 import numpy as np
 
 from realm.agent._config import QueryConfig
-from realm.agent._lmseg import LMSegResult, finish_lmseg, ground_views
-from realm.agent._query import QueryEngine, QueryResult, RenderedViews, _Query
+from realm.agent._query import QueryEngine, QueryResult, QueryRun, RenderedViews, no_stage
 from realm.agent._refine import RefineJob
+from realm.agent._round import SetViewAnswer, Stage, ViewJob
 from realm.agent._sets import SetConfig, set_vote
 from realm.agent._timing import ORACLE_KEY, StageTimer
-from realm.agent._views import top_by_distinct_ids
-from realm.models import BoxSegmenter, Grounder, Grounding, MultiGrounding, ViewContext
+from realm.models import BoxSegmenter, Grounder
 from realm.scene import Cameras
 
-# ------------------------------------------------------------------------------------------ per view
 
+class MultiRound(Stage):
+    """A round of set queries: the multi-target prompt, no early end (every view's answer counts)."""
 
-@dataclass
-class SetViewAnswer:
-    """One view's multi-target answer: the grounding and one :class:`LMSegResult` per box."""
+    multi = True
 
-    view: str
-    grounding: MultiGrounding
-    boxes: list[LMSegResult] = field(default_factory=list)
-    """Box -> mask -> id of each box (in the grounder's order)."""
-
-    @property
-    def ids(self) -> set[int]:
-        """The instance ids this view names (each once)."""
-        return {b.target_id for b in self.boxes if b.target_id is not None}
-
-    def results(self) -> list[LMSegResult]:
-        """Its boxes as LMSeg results (one not-found result carrying the explanation when there is none)."""
-        if self.boxes:
-            return self.boxes
-        return [LMSegResult(view=self.view, grounding=self.grounding.first())]
-
-
-class _MultiAsSingle:
-    """Presents a grounder's multi-target call under ``aground`` so that :func:`ground_views` (its
-    concurrency, event-loop handling and timing) asks the multi-target prompt; answers are
-    :class:`MultiGrounding`. A grounder without ``ground_multi`` answers one box at most."""
-
-    def __init__(self, grounder: Grounder):
-        self.g = grounder
-        self.name = grounder.name
-
-    async def aground(self, image: np.ndarray, query: str, **kw: Any) -> MultiGrounding:
-        native = getattr(self.g, "aground_multi", None)
-        if native is not None:
-            return await native(image, query, **kw)
-        sync = getattr(self.g, "ground_multi", None)
-        if sync is not None:
-            return await asyncio.to_thread(sync, image, query, **kw)
-        return MultiGrounding.from_grounding(await asyncio.to_thread(self.g.ground, image, query, **kw))
-
-
-def _box_grounding(m: MultiGrounding, k: int) -> Grounding:
-    """Box ``k`` of ``m`` as a single-object answer (the latency is booked on the first box only)."""
-    one = MultiGrounding(
-        (m.boxes[k],),
-        explanation=m.explanation,
-        raw_text=m.raw_text,
-        latency_s=m.latency_s if k == 0 else 0.0,
-        extra=m.extra,
-    )
-    return one.first()
-
-
-def ground_views_multi(
-    grounder: Grounder,
-    images: list[np.ndarray],
-    query: str,
-    *,
-    contexts: list[ViewContext | None] | None = None,
-    concurrency: int = 8,
-) -> tuple[list[MultiGrounding], float]:
-    """:func:`realm.agent._lmseg.ground_views` with the multi-target prompt: every view's
-    :class:`MultiGrounding` and the wall-clock seconds."""
-    out, wall = ground_views(
-        _MultiAsSingle(grounder),  # type: ignore[arg-type]
-        images,
-        query,
-        contexts=contexts,
-        concurrency=concurrency,
-    )
-    return [g if isinstance(g, MultiGrounding) else MultiGrounding.from_grounding(g) for g in out], wall
-
-
-def finish_multi_lmseg(
-    view: str,
-    image: np.ndarray,
-    id_map: np.ndarray,
-    grounding: MultiGrounding,
-    segmenter: BoxSegmenter,
-    *,
-    context: ViewContext | None = None,
-) -> SetViewAnswer:
-    """Box -> mask -> id for every box of one view's multi-target answer."""
-    boxes = [
-        finish_lmseg(view, image, id_map, _box_grounding(grounding, k), segmenter, context=context)
-        for k in range(len(grounding.boxes))
-    ]
-    return SetViewAnswer(view, grounding, boxes)
+    def __init__(self, jobs: list[ViewJob]):
+        super().__init__(jobs)
 
 
 # ------------------------------------------------------------------------------------------ the result
@@ -204,41 +120,34 @@ def run_set_query(
     on_stage: Callable[[str], None] | None = None,
 ) -> SetQueryResult:
     """Ground a query about zero, one or several objects on ``engine`` (see the module notes)."""
-    q = _Query(
-        query, cfg or engine.cfg, grounder, segmenter, on_stage or (lambda _: None), StageTimer(engine._clock)
+    q = QueryRun(
+        query, cfg or engine.cfg, grounder, segmenter, on_stage or no_stage, StageTimer(engine.clock)
     )
-    t_all = engine._clock()
+    t_all = engine.clock()
     result = _SetRun(engine, q, sets).run()
-    q.timer.finish(engine._clock() - t_all)
+    q.timer.finish(engine.clock() - t_all)
     return result
+
+
+@dataclass
+class _LocalRound:
+    """The one local round of every target: its views, their answers and each target's positions."""
+
+    views: RenderedViews | None = None
+    answers: list[SetViewAnswer] = field(default_factory=list)
+    mine: dict[int, list[int]] = field(default_factory=dict)
+    """Target id -> positions (into ``views``) of its local views."""
 
 
 class _SetRun:
     """The stages of one set query on an engine (its caches, renders, close-ups and refinement)."""
 
-    def __init__(self, engine: QueryEngine, q: _Query, sets: SetConfig):
+    def __init__(self, engine: QueryEngine, q: QueryRun, sets: SetConfig):
         self.e, self.q, self.sets = engine, q, sets
 
     def run(self) -> SetQueryResult:
         e, q, cfg, sets = self.e, self.q, self.q.cfg, self.sets
-        n = e.scene.num_gaussians
-        q.stage("global views")
-        with q.timer.add("ours_global_views", exclude=ORACLE_KEY):
-            cand = e.candidate_views(cfg)
-            order = (
-                top_by_distinct_ids(cand.id_maps, len(cand.images), min_pixels=cfg.min_id_pixels)
-                if cfg.topk_ids
-                else list(range(len(cand.images)))
-            )
-            pos = order[: cfg.n_global]
-        answers = self._ask(cand.subset(pos), "global", "ours_vote")
-        views = cand.subset(pos)
-        if not any(a.ids for a in answers) and cfg.fallback_views > 0:
-            more = order[cfg.n_global : cfg.n_global + cfg.fallback_views]
-            if more:
-                answers += self._ask(cand.subset(more), "fallback", "ours_vote")
-                pos = pos + more
-                views = cand.subset(pos)
+        cand, answers, views = self._global()
         with q.timer.add("ours_vote"):
             votes, scores, shown = _tally(answers, views.id_maps, cfg.min_id_pixels, sets.shown_share)
             vote = set_vote(votes, shown, sets)
@@ -260,6 +169,7 @@ class _SetRun:
             vote_scores=scores,
             shown=dict(shown),
         )
+        n = e.scene.num_gaussians
         if not vote.accepted:
             empty = np.zeros(n, bool)
             why = _absent_explanation(answers, votes, shown)
@@ -290,33 +200,27 @@ class _SetRun:
         )
 
     # -------------------------------------------------------------------------- stages
+    def _global(self) -> tuple[RenderedViews, list[SetViewAnswer], RenderedViews]:
+        """The global views (the engine's order) and, when none named anything, the fallback views."""
+        e, q, cfg = self.e, self.q, self.q.cfg
+        q.stage("global views")
+        with q.timer.add("ours_global_views", exclude=ORACLE_KEY):
+            cand = e.candidate_views(cfg)
+            pos = e.view_order(cfg, cand)[: cfg.n_global]
+        answers = self._ask(cand.subset(pos), "global", "ours_vote")
+        if not any(a.ids for a in answers) and cfg.fallback_views > 0:
+            more = e.fallback_positions(cfg, cand, pos)
+            if more:
+                answers += self._ask(cand.subset(more), "fallback", "ours_vote")
+                pos = pos + more
+        return cand, answers, cand.subset(pos)
+
     def _ask(self, rv: RenderedViews, key: str, ids_key: str) -> list[SetViewAnswer]:
-        """Multi-target LMSeg on ``rv`` ('mllm_{key}', 'sam_{key}', the rest to ``ids_key``)."""
+        """One multi-target round on ``rv`` ('mllm_{key}', 'sam_{key}', the intersection to ``ids_key``)."""
         e, q = self.e, self.q
         with q.timer.add(f"ours_{key}_views" if key != "global" else "ours_global_views", exclude=ORACLE_KEY):
-            contexts = e.view_contexts(rv, q.timer)
-        q.stage(f"{key} grounding (MLLM)")
-        groundings, wall = ground_views_multi(
-            q.grounder, rv.images, q.text, contexts=contexts, concurrency=q.cfg.concurrency
-        )
-        q.timer.book(f"mllm_{key}", wall)
-        q.stage(f"{key} masks")
-        t1 = e._clock()
-        out = [
-            finish_multi_lmseg(
-                rv.cameras.names[i],
-                rv.images[i],
-                rv.id_maps[i],
-                groundings[i],
-                q.segmenter,
-                context=contexts[i],
-            )
-            for i in range(len(rv.images))
-        ]
-        sam = sum(b.timings.get("sam", 0.0) for a in out for b in a.boxes)
-        q.timer.book(f"sam_{key}", sam)
-        q.timer.book(ids_key, e._clock() - t1 - sam)
-        return out
+            jobs = e.jobs(rv, e.view_contexts(rv, q.timer))
+        return e.ask(q, MultiRound(jobs), key, ids_key=ids_key, tail=None).answers
 
     def _verify(
         self,
@@ -332,22 +236,15 @@ class _SetRun:
         with q.timer.add("ours_verify_views", exclude=ORACLE_KEY):
             cams, owner = [], []
             for c in ids:
-                close = e._closeups_around(
-                    (e.labels == c).cpu().numpy(),
-                    _seeing(cand, c, cfg.min_id_pixels, None),
-                    self.sets.verify_views,
-                    cfg,
-                )
+                seeing = _seeing(cand, c, cfg.min_id_pixels, None)
+                close = e.closeups_around((e.labels == c).cpu().numpy(), seeing, self.sets.verify_views, cfg)
                 if close is not None:
                     close.names = [f"setverify_id{c}_{nm}" for nm in close.names]
                     cams.append(close)
                     owner += [c] * len(close)
-            if not cams:
-                return []
-            vc = Cameras.concat(cams)
-            if cfg.local_scale != 1.0:
-                vc = vc.scaled(cfg.local_scale)
-            rv = e.render_views(vc, [-1] * len(vc), cfg=cfg)
+            rv = e.render_local_scale(cams, [], cfg)
+        if rv is None:
+            return []
         answers = self._ask(rv, "verify", "ours_verify_vote")
         with q.timer.add("ours_verify_vote"):
             for c, a, m in zip(owner, answers, rv.id_maps, strict=True):
@@ -358,6 +255,38 @@ class _SetRun:
                     votes[c] += 1
                     scores[c] = scores.get(c, 0.0) + max(b.score for b in a.boxes if b.target_id == c)
         return answers
+
+    def _local_round(
+        self, cand: RenderedViews, ids: tuple[int, ...], coarse: dict[int, np.ndarray]
+    ) -> _LocalRound:
+        """ONE local round for every target: the candidates seeing each (each rendered once) and its
+        close-ups."""
+        e, q, cfg = self.e, self.q, self.q.cfg
+        out = _LocalRound()
+        q.stage("local views")
+        with q.timer.add("ours_local_views", exclude=ORACLE_KEY):
+            src_all: list[int] = []  # training-camera indices, each rendered once
+            close_cams: list[Cameras] = []
+            per: dict[int, tuple[list[int], int, int]] = {}
+            for t in ids:
+                src = _seeing(cand, t, cfg.min_id_pixels, cfg.max_local_views)
+                close = e.closeups_around(coarse[t], src, cfg.n_closeups, cfg) if coarse[t].any() else None
+                for s in src:
+                    if s not in src_all:
+                        src_all.append(s)
+                start = sum(len(c) for c in close_cams)
+                if close is not None:
+                    close.names = [f"set_id{t}_{nm}" for nm in close.names]
+                    close_cams.append(close)
+                per[t] = (src, start, start + (len(close) if close is not None else 0))
+            parts = ([e.cameras[src_all]] if src_all else []) + close_cams
+            out.views = e.render_local_scale(parts, src_all, cfg)
+            if out.views is not None:
+                for t, (src, c0, c1) in per.items():
+                    out.mine[t] = [src_all.index(s) for s in src] + [len(src_all) + j for j in range(c0, c1)]
+        if out.views is not None:
+            out.answers = self._ask(out.views, "local", "ours_local_filter")
+        return out
 
     def _targets(
         self,
@@ -372,38 +301,7 @@ class _SetRun:
         e, q, cfg = self.e, self.q, self.q.cfg
         with q.timer.add("ours_coarse"):
             coarse = {t: (e.labels == t).cpu().numpy() for t in ids}
-        local: list[SetViewAnswer] = []
-        lviews: RenderedViews | None = None
-        mine: dict[int, list[int]] = {}
-        if cfg.use_local:
-            q.stage("local views")
-            with q.timer.add("ours_local_views", exclude=ORACLE_KEY):
-                src_all: list[int] = []  # training-camera indices, each rendered once
-                close_cams: list[Cameras] = []
-                per: dict[int, tuple[list[int], int, int]] = {}
-                for t in ids:
-                    src = _seeing(cand, t, cfg.min_id_pixels, cfg.max_local_views)
-                    close = (
-                        e._closeups_around(coarse[t], src, cfg.n_closeups, cfg) if coarse[t].any() else None
-                    )
-                    for s in src:
-                        if s not in src_all:
-                            src_all.append(s)
-                    start = sum(len(c) for c in close_cams)
-                    if close is not None:
-                        close.names = [f"set_id{t}_{nm}" for nm in close.names]
-                        close_cams.append(close)
-                    per[t] = (src, start, start + (len(close) if close is not None else 0))
-                parts = ([e.cameras[src_all]] if src_all else []) + close_cams
-                if parts:
-                    lcams = Cameras.concat(parts)
-                    if cfg.local_scale != 1.0:
-                        lcams = lcams.scaled(cfg.local_scale)
-                    lviews = e.render_views(lcams, src_all + [-1] * (len(lcams) - len(src_all)), cfg=cfg)
-                    for t, (src, c0, c1) in per.items():
-                        mine[t] = [src_all.index(s) for s in src] + [len(src_all) + j for j in range(c0, c1)]
-            if lviews is not None:
-                local = self._ask(lviews, "local", "ours_local_filter")
+        local = self._local_round(cand, ids, coarse) if cfg.use_local else _LocalRound()
         targets = []
         jobs: list[tuple[SetTarget, RefineJob]] = []
         for t in ids:
@@ -418,10 +316,10 @@ class _SetRun:
                 explanation=why,
             )
             if cfg.use_local and coarse[t].any():
-                if lviews is None or not mine.get(t):
+                if local.views is None or not local.mine.get(t):
                     tgt.message = "no local view sees the target; coarse mask kept"
                 else:
-                    job = self._refine_job(tgt, lviews, local, mine[t])
+                    job = self._refine_job(tgt, local.views, local.answers, local.mine[t])
                     if job is not None:
                         jobs.append((tgt, job))
             targets.append(tgt)
@@ -431,7 +329,7 @@ class _SetRun:
                 refined = e.refine_many([j for _, j in jobs], timings=q.timer.seconds, cfg=cfg)
             for (tgt, _), m in zip(jobs, refined, strict=True):
                 tgt.mask3d = m
-        common["local_answers"] = [r for a in local for r in a.results()]
+        common["local_answers"] = [r for a in local.answers for r in a.results()]
         common["local_views"] = sorted({v for t in targets for v in t.local_views})
         return targets
 

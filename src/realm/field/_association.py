@@ -184,22 +184,6 @@ def surface_from_render(
     return SurfaceSample(gaussians=idx.cpu().numpy(), labels=label_best[idx].cpu().numpy().astype(np.int32))
 
 
-def view_order(cameras: Cameras) -> list[int]:
-    """Greedy nearest-neighbour chain over camera centres (consecutive views overlap)."""
-    c = cameras.centers
-    n = len(c)
-    if n == 0:
-        return []
-    left = set(range(1, n))
-    order = [0]
-    while left:
-        last = c[order[-1]]
-        nxt = min(left, key=lambda j: float(np.sum((c[j] - last) ** 2)))
-        order.append(nxt)
-        left.remove(nxt)
-    return order
-
-
 @dataclass(frozen=True)
 class Counts:
     """The association's size thresholds as Gaussian counts: the ``AssociationConfig`` ``*_gaussians``

@@ -327,10 +327,3 @@ def _progress_bar(show: bool, steps: int, start: int) -> Iterator[Callable[[int,
         yield lambda completed, loss: prog.update(task, completed=completed, loss=loss)
     finally:
         prog.stop()
-
-
-def gaussian_id_table(field: IdentityField) -> list[dict]:
-    """Per global id: the number of Gaussians labelled with it."""
-    labels = field.gaussian_labels().cpu().numpy()
-    counts = np.bincount(labels, minlength=field.num_ids + 1)
-    return [{"id": k, "gaussians": int(counts[k])} for k in range(1, field.num_ids + 1)]

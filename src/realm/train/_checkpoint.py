@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,7 @@ def save_checkpoint(
     *,
     step: int,
     params: torch.nn.ParameterDict,
-    optimizers: dict[str, torch.optim.Optimizer],
+    optimizers: Mapping[str, torch.optim.Optimizer],
     strategy_state: dict[str, Any],
     extra: dict[str, Any],
 ) -> Path:

@@ -112,7 +112,9 @@ def load_capture(
         cam = cams[i]
         w, h = int(cam.width[0]), int(cam.height[0])
         tw, th = max(1, round(w / data_factor)), max(1, round(h / data_factor))
-        img = read_rgb(Path(cams.image_paths[i]), w, h, background, draft=(tw, th))
+        image_path = cams.image_paths[i]
+        assert image_path is not None, f"camera {cams.names[i]!r} has no image"
+        img = read_rgb(Path(image_path), w, h, background, draft=(tw, th))
         if img.shape[:2] != (th, tw):
             img = _resize(img, tw, th)
         img, cam, changed = undistorter(img, cam.resized_to(tw, th))
@@ -152,6 +154,7 @@ def read_rgb(
     that is still at least that big (the image may come back smaller than its camera, same aspect)."""
     from PIL import Image, ImageOps
 
+    im: Image.Image
     try:
         im = Image.open(path)
         if draft is not None and im.format == "JPEG" and im.getexif().get(_EXIF_ORIENTATION, 1) == 1:
@@ -233,8 +236,8 @@ class _Undistorter:
             fy=newK[1, 1],
             cx=newK[0, 2],
             cy=newK[1, 2],
-            width=w,
-            height=h,
+            width=np.asarray(w),
+            height=np.asarray(h),
             distortion=[{"model": "PINHOLE"}],
             image_paths=cam.image_paths,
             names=cam.names,

@@ -109,6 +109,7 @@ class _Renderer:
             "n_cameras": 1,
             "gaussian_ids": None,
         }
+        assert out.colors is not None
         return out.colors[0], info
 
 
@@ -249,7 +250,7 @@ def train_scene(
         f"{cfg.steps} steps on {dev} ({'gsplat' if dev.type == 'cuda' else 'torch renderer'})"
     )
     bar = _Bar(progress, cfg.steps, start)
-    order, order_epoch = None, -1
+    order, order_epoch = np.empty(0, np.int64), -1
     t0 = time.perf_counter()
     try:
         for step in range(start, cfg.steps):

@@ -109,7 +109,7 @@ def write_contact_sheet(path: Path, rows: list[tuple[np.ndarray, np.ndarray]], t
 
     if not rows:
         return
-    tiles = []
+    tiles: list[list[Image.Image]] = []
     for render, photo in rows:
         h, w = render.shape[:2]
         th = max(1, round(h * tile_width / w))
@@ -120,10 +120,10 @@ def write_contact_sheet(path: Path, rows: list[tuple[np.ndarray, np.ndarray]], t
     height = sum(p[0].height for p in tiles)
     sheet = Image.new("RGB", (2 * tile_width, height))
     y = 0
-    for render, photo in tiles:
-        sheet.paste(render, (0, y))
-        sheet.paste(photo, (tile_width, y))
-        y += render.height
+    for left, right in tiles:
+        sheet.paste(left, (0, y))
+        sheet.paste(right, (tile_width, y))
+        y += left.height
     with atomic_path(path) as tmp:
         sheet.save(tmp, format="PNG")
 

@@ -64,12 +64,21 @@ def make_strategy(cfg: TrainConfig, device: torch.device) -> Any:
     )
 
 
+def _is_mcmc(strategy: Any) -> bool:
+    """True for gsplat's MCMCStrategy (by type; gsplat is imported only when a strategy is not realm's)."""
+    if isinstance(strategy, SimpleDensifier):
+        return False
+    from gsplat.strategy import MCMCStrategy
+
+    return isinstance(strategy, MCMCStrategy)
+
+
 def initial_state(strategy: Any, params: Any, optimizers: dict, scene_scale: float) -> dict[str, Any]:
     """The strategy's running state (tensors on the parameters' device), after gsplat's sanity check."""
     if isinstance(strategy, SimpleDensifier):
         return strategy.initialize_state(scene_scale=scene_scale)
     strategy.check_sanity(params, optimizers)
-    if type(strategy).__name__ == "MCMCStrategy":
+    if _is_mcmc(strategy):
         state = strategy.initialize_state()
     else:
         state = strategy.initialize_state(scene_scale=scene_scale)
@@ -81,7 +90,7 @@ def strategy_post_backward(
     strategy: Any, params: Any, optimizers: dict, state: dict, step: int, info: dict, lr: float
 ):
     """Call ``strategy.step_post_backward`` with the arguments its kind takes."""
-    if isinstance(strategy, SimpleDensifier) or type(strategy).__name__ == "MCMCStrategy":
+    if isinstance(strategy, SimpleDensifier) or _is_mcmc(strategy):
         strategy.step_post_backward(params, optimizers, state, step, info, lr=lr)
     else:
         strategy.step_post_backward(params, optimizers, state, step, info, packed=False)

@@ -38,7 +38,7 @@ class Gui:
     def __init__(self, viewer: Any):
         self.viewer = viewer
         self.server = viewer.server
-        self.answer = None
+        self.answer: Any = None
         self.query_busy = threading.Event()
         self.frustums: list[Any] = []
         gui = self.server.gui

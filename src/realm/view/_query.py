@@ -80,7 +80,7 @@ def ask(
     from realm.agent import SetQueryResult
 
     t0 = time.perf_counter()
-    r = agent.query(query, on_stage=on_stage, targets=targets)
+    r = agent.query(query, on_stage=on_stage, targets=targets)  # type: ignore[arg-type]  # checked there
     if isinstance(r, SetQueryResult):
         return _set_answer(agent, query, r, time.perf_counter() - t0)
     label = explanation = ""

@@ -122,12 +122,12 @@ def camera_from_view(
     f = 0.5 * height / math.tan(0.5 * fov_y)
     return Cameras(
         world_to_cam=np.linalg.inv(c2w)[None],
-        fx=f,
-        fy=f,
-        cx=0.5 * width,
-        cy=0.5 * height,
-        width=width,
-        height=height,
+        fx=np.asarray(f),
+        fy=np.asarray(f),
+        cx=np.asarray(0.5 * width),
+        cy=np.asarray(0.5 * height),
+        width=np.asarray(width),
+        height=np.asarray(height),
         names=["viewer"],
     )
 
@@ -197,6 +197,7 @@ def _segment_map(scene, camera, segments, field_features, field, cfg) -> np.ndar
             backend=cfg.backend,
             raster=cfg.raster(),
         )
+        assert out.features is not None
         ids = field.classify(out.features[0]).argmax(-1) + 1
         ids[out.alpha[0, ..., 0] < cfg.min_alpha] = 0
         return ids.cpu().numpy()

@@ -129,7 +129,8 @@ class ClientRenderer(threading.Thread):
                 continue
             try:
                 w, h = frame_size(view[3] / view[4], side)
-                frame = self.viewer.draw(camera_from_view(*view[:3], w, h), self.mode, moving=moving)
+                cam = camera_from_view(view[0], view[1], view[2], w, h)
+                frame = self.viewer.draw(cam, self.mode, moving=moving)
                 self.client.scene.set_background_image(
                     frame.image, format="jpeg", jpeg_quality=self.cfg.jpeg_quality
                 )
@@ -208,7 +209,7 @@ class Viewer:
         self.state = ViewerState(
             self.scene, segments, parser=make_recolour_parser(parser_spec, api_key_env=api_key_env)
         )
-        self.agent_specs = None
+        self.agent_specs: dict[str, Any] | None = None
         if field is not None and mllm is not None:
             self.agent_specs = dict(
                 path=path, field=field, mllm=mllm, model=model, sam=sam, api_key_env=api_key_env,

@@ -122,7 +122,8 @@ class ViewerState:
     def preview_recolour(self, rgb: tuple[float, float, float]) -> None:
         if len(rgb) != 3 or not all(0.0 <= float(c) <= 1.0 for c in rgb):
             raise ConfigError(f"recolour colour {tuple(rgb)} is not three values in [0, 1]")
-        self._push(PendingEdit("recolour", self._require_selection(), rgb=tuple(float(c) for c in rgb)))
+        r, g, b = (float(c) for c in rgb)
+        self._push(PendingEdit("recolour", self._require_selection(), rgb=(r, g, b)))
 
     def preview_style(self, instruction: str) -> None:
         if not instruction.strip():

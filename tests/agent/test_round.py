@@ -1,4 +1,4 @@
-"""One MLLM round as a pipeline (realm.agent._pipeline): replies finished as they arrive, decided tails
+"""One MLLM round as a pipeline (realm.agent._round): replies finished as they arrive, decided tails
 dropped, per-call timeouts and round deadlines, accounting of every call."""
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 import torch
 
-from realm.agent._pipeline import TailRule, ViewJob, run_round, vote_decided
+from realm.agent._round import RoundLimits, Stage, TailRule, ViewJob, vote_decided
+from realm.agent._round import run_round as _run_round
 from realm.errors import ConfigError
 from realm.models._accounting import QueryAccounting, call_rounds, current_stage
 from realm.models._types import BoxMask, Grounding
@@ -50,6 +51,24 @@ class BoxSegmenter:
         m = np.zeros((H, W), bool)
         m[y0:y1, x0:x1] = True
         return BoxMask(mask=m, score=1.0)
+
+
+class _Hooks(Stage):
+    """A stage whose hooks are the test's functions."""
+
+    def __init__(self, jobs, decide=None, extend=None):
+        super().__init__(jobs)
+        self._decide, self._extend = decide, extend
+
+    def decided(self, answers, outstanding):
+        return bool(self._decide and self._decide(answers, outstanding))
+
+    def extend(self, answers, outstanding):
+        return (self._extend(answers, outstanding) or []) if self._extend else []
+
+
+def run_round(grounder, segmenter, query, jobs, *, decide=None, extend=None, **limits):
+    return _run_round(grounder, segmenter, query, _Hooks(jobs, decide, extend), RoundLimits(**limits))
 
 
 class _Ctx:
@@ -250,7 +269,7 @@ def test_tail_rule_in_a_query_and_the_result_unchanged_with_it_off():
     assert g.slowed == 1 and local_only.accounting["mllm_round_s"][0] >= 1.5
     lead = max(base.votes.values())
     cfg = dataclasses.replace(eng.cfg, verify_margin=2)
-    assert not eng._undecided(Counter({3: lead}), cfg) and eng._undecided(Counter({3: 2}), cfg, unseen=1)
-    assert eng._undecided(Counter({3: 4, 1: 1}), cfg, unseen=2) and not eng._undecided(
-        Counter({3: 4, 1: 1}), cfg
-    )
+    from realm.agent._single import undecided
+
+    assert not undecided(Counter({3: lead}), cfg) and undecided(Counter({3: 2}), cfg, unseen=1)
+    assert undecided(Counter({3: 4, 1: 1}), cfg, unseen=2) and not undecided(Counter({3: 4, 1: 1}), cfg)
