@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from realm._runs import TaskBar, load_result, save_result
 from realm._util import file_sha256, resolve_device, write_json_atomic
 from realm.bench._config import SCENES, AccuracyConfig, Plan, RunSpec, plan, split_track
 from realm.errors import ConfigError, RealmError
@@ -519,14 +520,10 @@ def _run_path(out: Path, scene: str, key: str) -> Path:
 
 def load_saved_run(path: Path, fingerprint: dict) -> SceneRun | None:
     """The saved result at ``path`` when its fingerprint equals ``fingerprint``, else None."""
-    if not path.is_file():
-        return None
+    d = load_result(path, fingerprint)
     try:
-        d = json.loads(path.read_text())
-        if d.get("fingerprint") != fingerprint:
-            return None
-        return SceneRun(**d["result"])
-    except (OSError, json.JSONDecodeError, TypeError, KeyError):
+        return SceneRun(**d["result"]) if d is not None else None
+    except (TypeError, KeyError):
         return None
 
 
@@ -580,60 +577,6 @@ def combine(spec: RunSpec, per_scene: dict[str, SceneRun]) -> RunResult:
     )
 
 
-class _Bar:
-    """rich progress (two tasks: scenes, queries) or nothing; ``log`` prints above the bar."""
-
-    def __init__(self, enabled: bool, console):
-        self.enabled, self.console = enabled, console
-        self.bar = None
-
-    def __enter__(self) -> _Bar:
-        if self.enabled:
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
-
-            from realm._progress import Progress
-
-            self.bar = Progress(
-                TextColumn("{task.description}"),
-                BarColumn(),
-                MofNCompleteColumn(),
-                TimeElapsedColumn(),
-                TimeRemainingColumn(),
-                console=self.console,
-            )
-            self.bar.__enter__()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self.bar is not None:
-            self.bar.__exit__(*exc)
-
-    def add(self, description: str, total: int | None) -> int:
-        return self.bar.add_task(description, total=total) if self.bar is not None else 0
-
-    def update(self, task: int, **kw) -> None:
-        if self.bar is not None:
-            self.bar.update(task, **kw)
-
-    def grow(self, task: int, n: int) -> None:
-        """Add ``n`` to the task's total."""
-        if self.bar is not None:
-            self.bar.update(task, total=(self.bar.tasks[task].total or 0) + n)
-
-    def completed(self, task: int) -> float:
-        return self.bar.tasks[task].completed if self.bar is not None else 0.0
-
-    def log(self, msg: str) -> None:
-        if self.console is not None:
-            self.console.print(msg, highlight=False, markup=False)
-
-
 @dataclass
 class _Tally:
     """What running the scenes fills in, in this process or collected from worker processes."""
@@ -652,7 +595,7 @@ def _run_scene(
     out: Path,
     the_plan: Plan,
     env: dict[str, Any],
-    bar: _Bar,
+    bar: TaskBar,
     progress: tuple[int, int],
     *,
     device: str,
@@ -748,7 +691,7 @@ def _run_scene(
             name_to_gt=name_to_gt,
             correct_iou=cfg.correct_iou,
         )
-        write_json_atomic(path, {"fingerprint": fp, "result": asdict(res)})
+        save_result(path, fp, {"result": asdict(res)})
         per_run[spec.key][name] = res
         bar.update(t_q, completed=base + res.n_queries)
         bar.log(
@@ -765,7 +708,7 @@ def scene_task(
 ) -> _Tally:
     """Scene ``name``'s share of the suite as an executor task on a worker (e.g. a Ray task): no
     progress bar; its scene, field and runs are cached under OUT, which the worker must see."""
-    bar = _Bar(False, None)
+    bar = TaskBar(False, None)
     return _run_scene(cfg, name, Path(out), plan(cfg), env, bar, (0, 0), device=device, backend=backend)
 
 
@@ -774,7 +717,7 @@ def _run_scenes(
     out: Path,
     the_plan: Plan,
     env: dict[str, Any],
-    bar: _Bar,
+    bar: TaskBar,
     executor: Executor,
     *,
     device: str,
@@ -858,7 +801,7 @@ def run_accuracy(
     the_plan = plan(cfg)
     env = environment_info(dev, backend)
     executor = executor or InProcessExecutor()
-    with _Bar(progress, console) as bar:
+    with TaskBar(progress, console) as bar:
         bar.log(f"realm bench accuracy -> {out}")
         bar.log(SIMULATED_NOTE)
         tally = _run_scenes(cfg, out, the_plan, env, bar, executor, device=device, backend=backend)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from realm._runs import finite
 from realm._util import write_bytes_atomic, write_json_atomic
 from realm.bench._config import TableRow, split_track
 
@@ -283,17 +284,6 @@ def write_report(result, out: str | Path) -> Path:
     plots = _plots(result, out)
     d = result.to_json()
     d["plots"] = plots
-    write_json_atomic(out / "results.json", _finite(d))
+    write_json_atomic(out / "results.json", finite(d))
     write_bytes_atomic(out / "report.md", render_markdown(result, plots).encode())
     return out / "report.md"
-
-
-def _finite(obj):
-    """NaN / inf -> None so that results.json is strict JSON."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
-    return obj

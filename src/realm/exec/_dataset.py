@@ -24,8 +24,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from realm._runs import TaskBar, finite, load_result
 from realm._util import file_sha256, write_bytes_atomic, write_json_atomic
-from realm.bench._report import _finite
 from realm.errors import RealmError, SceneFormatError
 from realm.exec._executor import Executor, InProcessExecutor, Task, TaskOutcome, one_line_error
 
@@ -331,9 +331,7 @@ def _drive(
     for n, err in failed.items():
         status[n] = SceneStatus(n, str(by_name[n].path), "failed", error=err)
         log(f"scene {n}: FAILED: {err}")
-    from realm.bench._accuracy import _Bar
-
-    with _Bar(progress, _console() if progress else None) as bar:
+    with TaskBar(progress, _console() if progress else None) as bar:
         t = bar.add(f"scenes ({executor.name})", len(tasks))
         for out in executor.map(tasks.values()):
             scene = by_name[out.key]
@@ -466,14 +464,6 @@ def _eval_summary(d: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _saved_eval(path: Path, fingerprint: dict[str, Any]) -> dict[str, Any] | None:
-    try:
-        d = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-    return d if d.get("fingerprint") == fingerprint else None
-
-
 def run_eval_dataset(
     root: str | Path,
     out: str | Path,
@@ -504,7 +494,7 @@ def run_eval_dataset(
             failed[s.name] = one_line_error(e)
             continue
         current = field_is_current(fdir, fp)
-        saved = _saved_eval(out / EVAL_DIR / s.name / "eval.json", efp) if current else None
+        saved = load_result(out / EVAL_DIR / s.name / "eval.json", efp) if current else None
         if saved is not None:
             reused[s.name] = _eval_summary(saved)
             continue
@@ -522,7 +512,7 @@ def run_eval_dataset(
             write_field(fields / scene.name, r["field"]["files"], field_fps[scene.name])
         d = {**r["eval"], "fingerprint": eval_fps[scene.name], "wall_s": outcome.wall_s}
         write_bytes_atomic(out / EVAL_DIR / scene.name / "eval.md", r["markdown"].encode())
-        write_json_atomic(out / EVAL_DIR / scene.name / "eval.json", _finite(d))
+        write_json_atomic(out / EVAL_DIR / scene.name / "eval.json", finite(d))
         return _eval_summary(d)
 
     statuses = _drive(scenes, tasks, executor, finish, reused, failed, log, progress)
@@ -531,7 +521,7 @@ def run_eval_dataset(
     keys += [k for k in SET_KEYS if any(k in h for h in have)]
     overall = {k: _mean([h.get(k) for h in have]) for k in keys}
     run = DatasetRun(statuses, executor.name, overall)
-    write_json_atomic(out / "dataset.json", _finite(run.to_dict()))
+    write_json_atomic(out / "dataset.json", finite(run.to_dict()))
     write_bytes_atomic(
         out / "dataset.md", dataset_markdown(run, title=f"realm eval: {Path(root).name}").encode()
     )

@@ -9,7 +9,7 @@ from __future__ import annotations
 import asyncio
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -85,6 +85,22 @@ class Grounder(Protocol):
         ...
 
 
+async def _each(
+    native: Any, sync: Any, images: Sequence[np.ndarray], query: str, concurrency: int
+) -> list[Any]:
+    """``native(img, query)`` (a coroutine function) or else ``sync`` in threads, for every image, at
+    most ``concurrency`` in flight, in order."""
+    sem = asyncio.Semaphore(max(1, concurrency))
+
+    async def one(img: np.ndarray) -> Any:
+        async with sem:
+            if native is not None:
+                return await native(img, query)
+            return await asyncio.to_thread(sync, img, query)
+
+    return list(await asyncio.gather(*(one(im) for im in images)))
+
+
 async def aground_many(
     grounder: Grounder, images: Sequence[np.ndarray], query: str, *, concurrency: int = 8
 ) -> list[Grounding]:
@@ -92,16 +108,7 @@ async def aground_many(
 
     Uses the grounder's own ``aground`` coroutine when it has one, else runs ``ground`` in threads.
     """
-    sem = asyncio.Semaphore(max(1, concurrency))
-    native = getattr(grounder, "aground", None)
-
-    async def one(img: np.ndarray) -> Grounding:
-        async with sem:
-            if native is not None:
-                return await native(img, query)
-            return await asyncio.to_thread(grounder.ground, img, query)
-
-    return list(await asyncio.gather(*(one(im) for im in images)))
+    return await _each(getattr(grounder, "aground", None), grounder.ground, images, query, concurrency)
 
 
 def ground_many(
@@ -266,16 +273,8 @@ async def aground_multi_many(
     grounder: MultiGrounder, images: Sequence[np.ndarray], query: str, *, concurrency: int = 8
 ) -> list[MultiGrounding]:
     """:func:`aground_many` for multi-target answers (``aground_multi`` when the grounder has one)."""
-    sem = asyncio.Semaphore(max(1, concurrency))
     native = getattr(grounder, "aground_multi", None)
-
-    async def one(img: np.ndarray) -> MultiGrounding:
-        async with sem:
-            if native is not None:
-                return await native(img, query)
-            return await asyncio.to_thread(grounder.ground_multi, img, query)
-
-    return list(await asyncio.gather(*(one(im) for im in images)))
+    return await _each(native, grounder.ground_multi, images, query, concurrency)
 
 
 def ground_multi_many(
