@@ -1,5 +1,13 @@
 """Evaluation: Gaussian Grouping's LERF-Mask metrics (mIoU, boundary mIoU) and benchmark readers."""
 
+from realm.eval._dataset_table import (
+    SET_KEYS,
+    DatasetRun,
+    SceneStatus,
+    dataset_markdown,
+    dataset_means,
+    eval_summary,
+)
 from realm.eval._datasets import (
     SegDataset,
     cameras_from_llff,
@@ -44,6 +52,12 @@ from realm.eval._sets import (
 )
 
 __all__ = [
+    "SET_KEYS",
+    "DatasetRun",
+    "SceneStatus",
+    "dataset_markdown",
+    "dataset_means",
+    "eval_summary",
     "BOTH_EMPTY_SCORE",
     "GG_DILATION_RATIO",
     "GG_THRESHOLD",
