@@ -73,7 +73,7 @@ def test_dataset_set_scores_equal_the_single_scene_path_and_a_rerun_reuses_them(
     from realm.agent import Agent
     from realm.eval._datasets import read_dataset
     from realm.eval._runner import evaluate_set_queries
-    from realm.sim import read_ground_truth
+    from realm.sim import read_ground_truth, segmenter_for
 
     listing, out, kw, run = set_run
     spec = kw["spec"]
@@ -82,7 +82,7 @@ def test_dataset_set_scores_equal_the_single_scene_path_and_a_rerun_reuses_them(
         scene,
         out / "fields" / "scene_b",
         grounder=spec.mllm,
-        segmenter=spec.sam,
+        segmenter=segmenter_for(spec.mllm, spec.sam),
         cfg=spec.query_config(),
         device="cpu",
         backend="torch",
