@@ -259,14 +259,14 @@ def main() -> None:
         print(f"\nall scenes ({len(scenes)}; every query weighs the same)\n")
         print(markdown(tables["all scenes"]))
     if a.json:
+        from realm._runs import finite
         from realm._util import write_json_atomic
-        from realm.bench._report import _finite
 
         meta = {k: v for k, v in vars(a).items() if k != "sets"}
         meta["set_config"] = dataclasses.asdict(a.sets)
         write_json_atomic(
             Path(a.json),
-            _finite({"args": meta, "where": where, "wall_s": wall, "tables": tables, "scenes": scenes}),
+            finite({"args": meta, "where": where, "wall_s": wall, "tables": tables, "scenes": scenes}),
         )
         print(f"\nwrote {a.json}")
 
