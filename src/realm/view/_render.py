@@ -19,8 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from realm.scene import Cameras, GaussianScene
-from realm.scene._colmap import qvec_to_rotmat, rotmat_to_qvec
+from realm.scene import Cameras, GaussianScene, qvec_to_rotmat, rotmat_to_qvec
 
 RenderMode = Literal["rgb", "selection", "depth", "identity"]
 RENDER_MODES: dict[str, RenderMode] = {
@@ -123,12 +122,12 @@ def camera_from_view(
     f = 0.5 * height / math.tan(0.5 * fov_y)
     return Cameras(
         world_to_cam=np.linalg.inv(c2w)[None],
-        fx=f,
-        fy=f,
-        cx=0.5 * width,
-        cy=0.5 * height,
-        width=width,
-        height=height,
+        fx=np.asarray(f),
+        fy=np.asarray(f),
+        cx=np.asarray(0.5 * width),
+        cy=np.asarray(0.5 * height),
+        width=np.asarray(width),
+        height=np.asarray(height),
         names=["viewer"],
     )
 
@@ -179,7 +178,7 @@ def segment_map(
     """(H, W) int64 segment id under each pixel (0 = none): the identity field's classified rendered
     features when a field is given, else the winning id of per-Gaussian ``segments``; None without
     either."""
-    from realm.render._rasterize import cpu_threads
+    from realm.render import cpu_threads
 
     with cpu_threads(cfg.raster(), scene.device):
         return _segment_map(scene, camera, segments, field_features, field, cfg)
@@ -198,6 +197,7 @@ def _segment_map(scene, camera, segments, field_features, field, cfg) -> np.ndar
             backend=cfg.backend,
             raster=cfg.raster(),
         )
+        assert out.features is not None
         ids = field.classify(out.features[0]).argmax(-1) + 1
         ids[out.alpha[0, ..., 0] < cfg.min_alpha] = 0
         return ids.cpu().numpy()
@@ -234,7 +234,7 @@ def render_frame(
     """
     import time
 
-    from realm.render._rasterize import cpu_threads
+    from realm.render import cpu_threads
 
     t0 = time.perf_counter()
     with cpu_threads(cfg.raster(), scene.device):
