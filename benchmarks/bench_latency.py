@@ -432,6 +432,66 @@ def print_report(r: dict[str, Any]) -> None:
         f"Server: {srv['requests']} requests, at most {srv['max_in_service']} in service and "
         f"{srv['max_waiting']} waiting at once."
     )
+    print_stage_profile(r["queries"])
+
+
+STAGE_LABELS = {
+    "ours_global_views": "global views (cached candidates, selection)",
+    "ours_vote": "vote and id intersection of the global replies",
+    "ours_verify_views": "verification close-ups' renders",
+    "ours_verify_vote": "verification votes",
+    "ours_coarse": "coarse mask",
+    "ours_local_views": "local views' renders (critical path)",
+    "ours_local_filter": "local filter and id intersection",
+    "ours_refine": "refinement (set-up + steps)",
+    "refine_steps_only": "  of it: the optimisation steps",
+}
+"""Realm's own stages in a query's timings, in pipeline order (``refine_steps_only`` is inside
+``ours_refine``)."""
+
+
+def stage_profile(queries: list[dict[str, Any]]) -> list[tuple[str, float, float]]:
+    """(stage, median seconds, median share of ``ours_total``) per stage of realm's own time, then the
+    rest of ``ours_total`` that no stage timer holds (hooks, result assembly, thread hand-offs)."""
+    out = []
+    named = [k for k in STAGE_LABELS if k != "refine_steps_only"]
+    for key in STAGE_LABELS:
+        secs = [q["timings"].get(key, 0.0) for q in queries]
+        share = [q["timings"].get(key, 0.0) / max(q["ours_s"], 1e-9) for q in queries]
+        out.append((key, statistics.median(secs), statistics.median(share)))
+    rest = [q["ours_s"] - sum(q["timings"].get(k, 0.0) for k in named) for q in queries]
+    out.append(
+        (
+            "other",
+            statistics.median(rest),
+            statistics.median(r / max(q["ours_s"], 1e-9) for r, q in zip(rest, queries, strict=True)),
+        )
+    )
+    out.append(("ours_total", statistics.median(q["ours_s"] for q in queries), 1.0))
+    return out
+
+
+def print_stage_profile(queries: list[dict[str, Any]]) -> None:
+    """Median seconds per stage of realm's own time over the queries (the preparation thread's renders
+    are listed apart: they are not on the critical path)."""
+    rows = [
+        (f"{STAGE_LABELS.get(k, k)} (`{k}`)" if k in STAGE_LABELS else k, f"{s:.3f}", f"{share:.0%}")
+        for k, s, share in stage_profile(queries)
+    ]
+    for key in ("prep_used", "prep_discarded", "oracle_gt"):
+        rows.append(
+            (
+                f"not in ours_total: `{key}`",
+                f"{statistics.median(q['timings'].get(key, 0.0) for q in queries):.3f}",
+                "",
+            )
+        )
+    print_table(
+        f"Realm's own time per stage, median of {len(queries)} queries (a stage's median share of each "
+        "query's ours_total)",
+        rows,
+        ("stage", "median s", "share"),
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
