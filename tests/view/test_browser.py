@@ -108,6 +108,20 @@ def _wait_still(r, *, after: float, version: int | None = None, timeout: float =
     raise AssertionError(f"no still frame within {timeout} s (log {r.log[-3:]})")
 
 
+def _wait_view(r, v, *, after: float, timeout: float = 60.0) -> float:
+    """Wait for a full-size frame of the current state drawn from the training view the answer moved
+    the camera to (``Gui.focused``); its send time."""
+    assert v.gui.focused is not None, "the answer moved no camera"
+    centre = v.cameras.centers[v.gui.focused]
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        t = _wait_still(r, after=after, version=v.state.version, timeout=timeout)
+        if np.allclose(r.last_frame.camera.centers[0], centre, atol=1e-3):
+            return t
+        after = t
+    raise AssertionError(f"no frame from view {v.gui.focused} within {timeout} s")
+
+
 def _wait_for(pred, timeout: float = 30.0) -> bool:
     t0 = time.monotonic()
     while not pred() and time.monotonic() - t0 < timeout:
@@ -132,6 +146,28 @@ def _gt_map(v, scene_dir: Path, frame, size: tuple[int, int]) -> np.ndarray:
     return resize_nearest(ids, width=size[0], height=size[1])
 
 
+def _assert_overlaid(page, r, v, answered, gt, ids, left, plain_path) -> None:
+    """The selection overlay of ``answered`` lies on the objects ``ids`` and covers them: compared with
+    the same view once "clear selection" removed the selection (left of the panel only)."""
+    from scipy.ndimage import binary_dilation, binary_erosion
+
+    t = r.log[-1][0]
+    page.get_by_role("button", name="clear selection").click()
+    assert _wait_for(lambda: not v.state.selection.any()), "clear selection did not clear it"
+    _wait_still(r, after=t, version=v.state.version)
+    plain = _shot(page, plain_path)
+    changed = np.abs(answered - plain).sum(-1) > 60
+    changed[:, left:] = False
+    obj = np.isin(gt, ids)
+    obj[:, left:] = False
+    assert changed.sum() > 100
+    near = binary_dilation(obj, iterations=4)
+    assert changed[near].sum() / changed.sum() > 0.9, "overlay pixels outside the answer's objects"
+    for i in ids:
+        core = binary_erosion((gt == i) & obj, iterations=3)
+        assert core.sum() > 20 and changed[core].mean() > 0.6, f"object {i} is not overlaid"
+
+
 def _panel_left(page) -> int:
     box = page.get_by_role("button", name="ground").bounding_box()
     return int(box["x"]) - 24
@@ -146,7 +182,8 @@ def test_query_click_and_remove_preview_in_the_browser(session, artifacts):
     page.wait_for_selector("canvas")
     for btn in page.locator(".mantine-Notification-closeButton").all():  # "software WebGL" notice
         btn.click()
-    page.get_by_role("checkbox").first.uncheck(force=True)  # hide the frustums: compare pixels only
+    show_cams = page.get_by_role("checkbox").first
+    assert not show_cams.is_checked() and not any(h.visible for h in v.gui.frustums), "frustums start shown"
     page.get_by_role("button", name="go to view").click()  # already there: the same frame stays
     time.sleep(0.5)
     before = _shot(page, artifacts / "01_first_frame.png")
@@ -189,17 +226,14 @@ def test_query_click_and_remove_preview_in_the_browser(session, artifacts):
     round_trip = time.perf_counter() - t_click
     ans = v.gui.answer
     assert ans.found and ans.target_id == inst[target] and ans.label
-    t = _wait_still(r, after=t, version=v.state.version)
+    t = _wait_view(r, v, after=t)
     answered = _shot(page, artifacts / "02_answered.png")
-    changed = np.abs(answered - before).sum(-1) > 60
-    changed[:, left:] = False
-    obj = gt == inst[target]
-    obj[:, left:] = False
-    near = binary_dilation(obj, iterations=4)
-    assert changed.sum() > 100
-    assert changed[near].sum() / changed.sum() > 0.9, "overlay pixels outside the answer's object"
-    core = binary_erosion(obj, iterations=3)
-    assert changed[core].mean() > 0.6, "the answer's object is not overlaid"
+    # the camera moved to the view that shows the answer best: it covers more of the frame than before
+    gt_answered = _gt_map(v, scene_dir, r.last_frame, (w, h))
+    share_before, share_after = (float((m == inst[target]).mean()) for m in (gt, gt_answered))
+    assert share_after > share_before, (share_before, share_after)
+    _assert_overlaid(page, r, v, answered, gt_answered, [inst[target]], left, artifacts / "02_plain.png")
+    t = r.log[-1][0]
 
     # "targets: many": a query naming two objects selects both and the panel lists each one
     sets = json.loads((scene_dir / "queries.json").read_text())["queries"]
@@ -219,14 +253,16 @@ def test_query_click_and_remove_preview_in_the_browser(session, artifacts):
     for n in multi["targets"]:
         union |= gtg == inst[n]
     assert (v.state.selection & union).sum() > 0.9 * union.sum() and not (v.state.selection & ~union).any()
-    t = _wait_still(r, after=t, version=v.state.version)
+    t = _wait_view(r, v, after=t)
     many = _shot(page, artifacts / "02b_answered_many.png")
-    for n in multi["targets"]:  # both objects overlaid
-        core = binary_erosion(gt == inst[n], iterations=3)
-        core[:, left:] = False
-        assert (np.abs(many - before).sum(-1) > 60)[core].mean() > 0.6, f"{n} is not overlaid"
-    page.get_by_role("button", name="clear selection").click()
-    assert _wait_for(lambda: not v.state.selection.any()), "clear selection did not clear it"
+    gt_many = _gt_map(v, scene_dir, r.last_frame, (w, h))
+    _assert_overlaid(
+        page, r, v, many, gt_many, [inst[n] for n in multi["targets"]], left, artifacts / "02c_plain.png"
+    )
+    t = r.log[-1][0]
+    page.get_by_role("button", name="go to view").click()  # back to the first view
+    t = _wait_still(r, after=t)
+    assert np.allclose(r.last_frame.camera.world_to_cam, frame.camera.world_to_cam, atol=1e-4)
 
     # click another object: it alone is selected
     others = [n for n in prompts if n != target and visible[n] > 150]

@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from _blobs import three_blobs
 
 from realm.errors import ConfigError
 from realm.scene import Cameras, GaussianScene, read_ply
@@ -26,20 +27,7 @@ from realm.view._render import (
 
 def _scene(n_per: int = 60, seed: int = 0) -> GaussianScene:
     """Three coloured blobs (segments 1, 2, 3) along x, in front of a camera at y = -3."""
-    g = torch.Generator().manual_seed(seed)
-    centres = torch.tensor([[-0.8, 0.0, 0.0], [0.0, 0.0, 0.0], [0.8, 0.0, 0.0]])
-    means = torch.cat([c + 0.12 * torch.randn(n_per, 3, generator=g) for c in centres])
-    n = len(means)
-    sh = torch.zeros(n, 4, 3)
-    sh[:, 0] = torch.randn(n, 3, generator=g)
-    return GaussianScene(
-        means=means,
-        quats=torch.randn(n, 4, generator=g),
-        log_scales=torch.full((n, 3), float(np.log(0.06))),
-        opacity_logits=torch.full((n,), 4.0),
-        sh=sh,
-        attributes={"instance_id": torch.arange(1, 4).repeat_interleave(n_per).int()},
-    )
+    return three_blobs(n_per, seed)
 
 
 def _camera(w: int = 64, h: int = 48) -> Cameras:

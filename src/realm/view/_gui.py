@@ -41,6 +41,8 @@ class Gui:
         self.answer = None
         self.query_busy = threading.Event()
         self.frustums: list[Any] = []
+        self.focused: int | None = None
+        """The training view the last answer moved the cameras to (None: none yet, or no view shows it)."""
         gui = self.server.gui
         cams = viewer.cameras
 
@@ -49,7 +51,7 @@ class Gui:
             names = list(cams.names) if len(cams) else ["(no cameras)"]
             self.view_pick = gui.add_dropdown("training view", names, initial_value=names[0])
             self.goto = gui.add_button("go to view", disabled=len(cams) == 0)
-            self.show_cams = gui.add_checkbox("show cameras", True)
+            self.show_cams = gui.add_checkbox("show cameras", False)
         with gui.add_folder("Query"):
             self.query = gui.add_text("query", "", disabled=viewer.agent_specs is None)
             self.targets = gui.add_dropdown(
@@ -177,6 +179,19 @@ class Gui:
             client.camera.up_direction = -np.asarray(self.viewer.cameras.cam_to_world[i][:3, 1])
             client.camera.wxyz = wxyz
 
+    def focus(self, mask3d: np.ndarray) -> int | None:
+        """Move every tab's camera to the training view that shows the Gaussians of ``mask3d`` best
+        (:func:`realm.view._focus.best_view`); returns its index (None: no view shows them)."""
+        from realm.view._focus import best_view
+
+        v = self.viewer
+        i = best_view(v.scene, v.cameras, mask3d)
+        self.focused = i
+        if i is not None:
+            for client in self.server.get_clients().values():
+                self.go_to_view(client, i)
+        return i
+
     def _show_frustums(self, on: bool) -> None:
         for h in self.frustums:
             h.visible = on
@@ -203,6 +218,7 @@ class Gui:
                 wxyz=wxyz,
                 position=pos,
                 color=(90, 160, 255),
+                visible=self.show_cams.value,
             )
             h.on_click(self.safe(lambda ev, i=int(i): self.go_to_view(ev.client, i)))
             self.frustums.append(h)
@@ -259,8 +275,9 @@ class Gui:
         try:
             ans = ask(self.viewer.agent(), text, on_stage=self._on_stage, targets=targets)
             self.answer = ans
-            if ans.found:  # a multi-target answer selects the union of its targets
+            if ans.found:  # a multi-target answer selects the union of its targets, seen from its best view
                 self.viewer.state.select(ans.mask3d)
+                self.focus(ans.mask3d)
             self.answer_md.content = _answer_md(ans, time.perf_counter() - t0)
             self.refresh()
         except Exception as e:
