@@ -235,7 +235,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         oracle = GroundTruthOracle(big.scene, big.gt_ids, backend=backend)
         engine = QueryEngine(big.scene, field, big.train, cfg=cfg, backend=backend, ground_truth=oracle)
         t0 = time.perf_counter()
-        engine.candidate_views()
+        engine.prepare()  # once per field: the candidate views at both scales (QueryEngine.prepare)
         _ = engine.labels
         warm_s = time.perf_counter() - t0
         rows = []
@@ -334,7 +334,7 @@ def print_report(r: dict[str, Any]) -> None:
         f"{srv['latency_s']:g} s per call, {srv['concurrency']} slots, jitter {srv['jitter']:g}, slow tail "
         f"{srv['tail']}; realm keeps {r['realm_concurrency']} requests in flight, views sent as "
         f"{r['image_format']}; SAM: simulated, {r['sam_latency_s'] * 1000:g} ms per call. Candidate views "
-        f"rendered and cached before the first query: {r['candidate_views_s']:.2f} s. Slow-tail rule "
+        f"(both scales) rendered and cached before the first query (QueryEngine.prepare): {r['candidate_views_s']:.2f} s. Slow-tail rule "
         f"(QueryConfig.drop_tail) {'/'.join(sorted({'on' if q['tail'] else 'off' for q in r['queries']}))}: "
         f"quorum {r['tail_rule']['quorum']:g}, grace {r['tail_rule']['grace']:g}x the median latency, "
         f"{'every round' if r['tail_rule'].get('global', False) else 'local and verification rounds'}."

@@ -21,6 +21,7 @@ from realm.agent._prepare import StagePrep
 from realm.agent._refine import RefineJob, refine_masks
 from realm.agent._robust import spatial_core
 from realm.agent._timing import ORACLE_KEY, StageTimer
+from realm.agent._view_cache import ViewCache
 from realm.agent._views import (
     closeup_cameras,
     estimate_up,
@@ -188,6 +189,8 @@ class QueryEngine:
         """Ground-truth id maps, only for simulated models (evaluation); None for real models."""
         self._labels: torch.Tensor | None = None
         self._global: dict[tuple, RenderedViews] = {}
+        self.views = ViewCache()
+        """Every view rendered for this scene and field, by camera (:meth:`prepare` fills it)."""
         self._up = estimate_up(cameras)
 
     def _clock(self) -> float:
@@ -205,16 +208,23 @@ class QueryEngine:
                 self._labels = self.field.gaussian_labels()
         return self._labels
 
-    @torch.no_grad()
     def render_views(
         self, cams: Cameras, source: list[int], *, cfg: QueryConfig | None = None
     ) -> RenderedViews:
-        """RGB renders and field id maps of ``cams`` (longer side at most ``cfg.render_max_side``)."""
-        from realm.render import render
-
+        """RGB renders and field id maps of ``cams`` (longer side at most ``cfg.render_max_side``); a view
+        rendered before for this field is taken from :attr:`views` (:class:`ViewCache`)."""
         cfg = cfg or self.cfg
         cams = _fit_max_side(cams, cfg.render_max_side)
-        # one batched call per distinct size
+        images, ids = self.views.render(cams, cfg.min_alpha, partial(self._render_uncached, cfg=cfg))
+        return RenderedViews(cams, images, ids, source)
+
+    @torch.no_grad()
+    def _render_uncached(
+        self, cams: Cameras, *, cfg: QueryConfig
+    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """RGB renders and field id maps of ``cams`` (as sized), one batched call per distinct size."""
+        from realm.render import render
+
         sizes: dict[tuple[int, int], list[int]] = {}
         for i in range(len(cams)):
             sizes.setdefault((int(cams.width[i]), int(cams.height[i])), []).append(i)
@@ -236,7 +246,18 @@ class QueryEngine:
             lab_np = lab.cpu().numpy().astype(np.int32)
             for j, i in enumerate(idx):
                 images[i], ids[i] = rgb[j], lab_np[j]
-        return RenderedViews(cams, images, ids, source)
+        return images, ids
+
+    def prepare(self, cfg: QueryConfig | None = None) -> RenderedViews:
+        """Render, once per field, every training view a query of ``cfg`` can ask (kept in
+        :attr:`views`): the candidate views at the camera resolution (the global stage) and, with the
+        local stage on, at ``local_scale`` (the local stage asks the candidates that see the target);
+        a query then renders only its close-ups. Returns the candidate views."""
+        cfg = cfg or self.cfg
+        cand = self.candidate_views(cfg)
+        if cfg.use_local:
+            self._render_local_scale([self.cameras[cand.source]], list(cand.source), cfg)
+        return cand
 
     def candidate_views(self, cfg: QueryConfig | None = None) -> RenderedViews:
         """The cluster representatives (or random views), rendered; cached per configuration."""
