@@ -95,3 +95,48 @@ def test_several_targets_in_one_optimisation_give_each_its_own_result(world):
     mixed = refine_masks(scene.gaussians, field, [empty, jobs[1]], cfg=CFG, backend="torch")
     np.testing.assert_array_equal(mixed[0], jobs[0].coarse)
     np.testing.assert_array_equal(mixed[1], alone[1])
+
+
+def test_only_the_unfrozen_gaussians_are_optimised_and_the_result_is_the_same(world, monkeypatch):
+    """The frozen Gaussians' share of each pixel is rendered once and only the others' values are
+    optimised (``FrozenRaster.columns``); rendering every candidate at each step with the frozen ones
+    at their coarse values (the path gsplat's raster mode takes) gives the same refined mask."""
+    from realm.agent import _refine
+    from realm.render._frozen import FrozenRaster
+
+    scene, field, ids, big = world
+    job, _ = _job(scene, ids, big[0], seed=2)
+    prob = _refine._setup(scene.gaussians, field, job, cfg=CFG, backend="torch")
+    assert prob is not None and prob.scatter is None
+    n_moved = prob.fr.num_gaussians
+    fast = refine_masks(scene.gaussians, field, [job], cfg=CFG, backend="torch")[0]
+    monkeypatch.setattr(FrozenRaster, "columns", lambda self, keep: None)
+    full = _refine._setup(scene.gaussians, field, job, cfg=CFG, backend="torch")
+    assert full is not None and full.scatter is not None
+    assert full.fr.num_gaussians > n_moved > 0  # some candidates are frozen, and the fast path drops them
+    slow = refine_masks(scene.gaussians, field, [job], cfg=CFG, backend="torch")[0]
+    np.testing.assert_array_equal(fast, slow)
+    assert (fast != job.coarse).any()
+
+
+def test_a_field_sure_of_every_candidate_refines_nothing_and_renders_nothing(world, monkeypatch):
+    """With ``refine_confidence`` every Gaussian the field is sure about keeps its coarse value; when that
+    is every candidate, the coarse mask is the result and no blend weights are computed."""
+    import dataclasses
+
+    from realm.render._frozen import FrozenRaster
+
+    scene, field, ids, big = world
+    job, _ = _job(scene, ids, big[0], seed=0)
+    sure = dataclasses.replace(field, weight=1e4 * field.weight, bias=1e4 * field.bias)
+    job = dataclasses.replace(job, target_id=1)
+    cfg = dataclasses.replace(CFG, refine_confidence=0.9)
+    unsure = refine_masks(scene.gaussians, field, [job], cfg=dataclasses.replace(cfg, refine_confidence=1.0))
+    assert (unsure[0] != job.coarse).any()  # the same job refines something when nothing is frozen
+
+    def no_weights(*args, **kwargs):
+        raise AssertionError("blend weights computed for a job with nothing to refine")
+
+    monkeypatch.setattr(FrozenRaster, "build", no_weights)
+    out = refine_masks(scene.gaussians, sure, [job], cfg=cfg, backend="torch")
+    np.testing.assert_array_equal(out[0], job.coarse)

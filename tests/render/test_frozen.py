@@ -54,3 +54,20 @@ def test_frozen_raster_rejects_unknown_mode() -> None:
     cams = random_cameras(1, seed=1, width=16, height=12)
     with pytest.raises(ConfigError, match="mode 'fast'"):
         FrozenRaster.build(scene, cams, backend="torch", mode="fast")
+
+
+def test_columns_render_the_kept_gaussians_alone():
+    """``FrozenRaster.columns(keep)`` renders features of the kept Gaussians as the full raster renders
+    them with zeros on every other Gaussian."""
+    scene = random_scene(1500, seed=0, spread=1.0)
+    cams = random_cameras(2, seed=7, width=64, height=48, dist=3.0)
+    fr = FrozenRaster.build(scene, cams, backend="torch")
+    g = torch.Generator().manual_seed(3)
+    keep = torch.nonzero(torch.rand(scene.num_gaussians, generator=g) < 0.4).squeeze(1)
+    feats = torch.rand(len(keep), 2, generator=g)
+    full = torch.zeros(scene.num_gaussians, 2)
+    full[keep] = feats
+    sub = fr.columns(keep)
+    assert sub is not None and sub.num_gaussians == len(keep)
+    torch.testing.assert_close(sub.render(feats), fr.render(full), rtol=1e-5, atol=1e-6)
+    assert fr.render(full).abs().sum() > 0

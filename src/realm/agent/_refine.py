@@ -35,19 +35,25 @@ class RefineJob:
 
 @dataclass
 class _Problem:
-    """A job set up for the optimisation: its candidates, frozen renderer, targets and loss weights."""
+    """A job set up for the optimisation: the Gaussians it moves, their renderer, the fixed Gaussians'
+    share of each pixel, the targets and the loss weights."""
 
-    cand: torch.Tensor  # (M,) long: Gaussians whose centre projects into a window
-    logit: torch.Tensor  # (M,) the optimised values (a leaf)
-    fr: FrozenRaster
+    cand: torch.Tensor  # (L,) long: the Gaussians optimised (scene indices)
+    logit: torch.Tensor  # (L,) their values (a leaf)
+    fr: FrozenRaster  # renders the L optimised Gaussians (or, see ``scatter``, every candidate)
+    offset: torch.Tensor  # (C, ch, cw) what the fixed candidates (at their coarse values) add to each pixel
     target: torch.Tensor  # (C, ch, cw) float 2D masks
     care: torch.Tensor  # (C, ch, cw) 0 on the ignored band around each mask, 1 elsewhere
     norm: torch.Tensor  # () the care weights' sum
-    frozen: torch.Tensor  # (M,) bool: keep their coarse value
-    frozen_idx: torch.Tensor  # (F,) long: indices of ``frozen`` (once: boolean indexing syncs)
+    scatter: tuple[torch.Tensor, torch.Tensor] | None = None
+    """gsplat's raster mode (which cannot drop Gaussians): every candidate's value (M,) and the
+    optimised ones' positions in it; ``fr`` then renders all M and ``offset`` is 0."""
 
     def loss(self) -> torch.Tensor:
-        pred = self.fr.render(torch.sigmoid(self.logit)[:, None])[..., 0]
+        vals = torch.sigmoid(self.logit)
+        if self.scatter is not None:
+            vals = self.scatter[0].index_put((self.scatter[1],), vals)
+        pred = self.offset + self.fr.render(vals[:, None])[..., 0]
         return (self.care * (pred - self.target).abs()).sum() / self.norm
 
 
@@ -101,9 +107,6 @@ def refine_masks(
             loss = torch.stack([p.loss() for p in live]).sum()
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            for p in live:
-                assert p.logit.grad is not None
-                p.logit.grad.index_fill_(0, p.frozen_idx, 0.0)
             opt.step()
     if timings is not None:  # the optimisation loop alone (the rest of ours_refine is set-up)
         timings["refine_steps_only"] = clock() - t_steps
@@ -111,9 +114,8 @@ def refine_masks(
     for j, prob in zip(jobs, problems, strict=True):
         refined = j.coarse.copy()
         if prob is not None:
-            keep = ~prob.frozen
-            values = (torch.sigmoid(prob.logit[keep]) > cfg.threshold).detach().cpu().numpy()
-            refined[prob.cand[keep].cpu().numpy()] = values
+            values = (torch.sigmoid(prob.logit) > cfg.threshold).detach().cpu().numpy()
+            refined[prob.cand.cpu().numpy()] = values
         out.append(refined)
     return out
 
@@ -153,20 +155,38 @@ def _setup(
     cand = torch.nonzero(inside).squeeze(1)
     if len(cand) == 0 or cfg.steps <= 0:  # nothing to optimise: skip the weights/renders
         return None
+    sure = torch.zeros(len(cand), dtype=torch.bool, device=dev)
+    if cfg.refine_confidence < 1.0 and job.target_id is not None:
+        with torch.no_grad():
+            prob = field.classify(field.features[cand]).softmax(-1)[:, job.target_id - 1]
+        sure = (prob >= cfg.refine_confidence) | (prob <= 1.0 - cfg.refine_confidence)
+        if bool(sure.all()):  # the field is sure of every candidate: nothing moves, no weights needed
+            return None
     sub = scene.subset(cand)
     base = torch.as_tensor(job.coarse, device=dev)[cand].float()
-    logit = ((base * 2 - 1) * cfg.init_logit).clone().requires_grad_(True)
+    init = (base * 2 - 1) * cfg.init_logit
     # geometry is frozen: the crops' sparse blend weights are computed once (by the reference
     # rasteriser on the CPU, from gsplat's per-pixel lists on CUDA); a step is one sparse product
     fr = FrozenRaster.build(sub, crop_cams, backend=backend, mode="weights")
     # only Gaussians that visibly contribute take part: Adam would move near-invisible ones
     # (tiny, noisy gradients) as far as visible ones
-    frozen = fr.weight_mass() < cfg.min_refine_weight
-    if cfg.refine_confidence < 1.0 and job.target_id is not None:
+    frozen = (fr.weight_mass() < cfg.min_refine_weight) | sure
+    # a frozen Gaussian keeps its coarse value (Adam never moves a value whose gradient is always 0), so
+    # only the others are optimised; the frozen ones' share of each pixel is rendered once
+    moved = torch.nonzero(~frozen).squeeze(1)
+    if len(moved) == 0:
+        return None
+    values = torch.sigmoid(init)
+    fr_moved = fr.columns(moved)
+    scatter = None
+    if fr_moved is None:  # every candidate rendered at each step, the fixed ones at their values
+        offset = torch.zeros((), device=dev)
+        scatter = (values.masked_fill(~frozen, 0.0), moved)
+        fr_moved = fr
+    else:
         with torch.no_grad():
-            prob = field.classify(field.features[cand]).softmax(-1)[:, job.target_id - 1]
-        frozen |= (prob >= cfg.refine_confidence) | (prob <= 1.0 - cfg.refine_confidence)
-    frozen_idx = torch.nonzero(frozen).squeeze(1)
+            offset = fr.render(values.masked_fill(~frozen, 0.0)[:, None])[..., 0]
+    logit = init[moved].clone().requires_grad_(True)
     # L1 to the local 2D masks; background pixels in a band of refine_ignore_px around each mask
     # do not count: a mask a pixel too tight (as SAM's and the simulated segmenter's can be) would
     # otherwise switch off the object's edge Gaussians, while a mask a pixel too wide cannot switch
@@ -177,7 +197,7 @@ def _setup(
         grown = torch.nn.functional.max_pool2d(target[:, None], 2 * r_px + 1, 1, r_px)[:, 0]
         care = 1.0 - (grown - target)  # (C, ch, cw): 0 on the band, 1 elsewhere
     norm = care.sum().clamp_min(1.0)
-    return _Problem(cand, logit, fr, target, care, norm, frozen, frozen_idx)
+    return _Problem(cand[moved], logit, fr_moved, offset, target, care, norm, scatter)
 
 
 def _crop_windows(

@@ -113,6 +113,15 @@ class FrozenRaster:
             return s["weights"][0].render(features).reshape(-1, self.height, self.width, features.shape[1])
         return torch.stack([w.render(features) for w in s["weights"]])
 
+    def columns(self, keep: Tensor) -> FrozenRaster | None:
+        """The same views rendering the Gaussians ``keep`` ((K,) int64, ascending) alone: ``render(F)``
+        of (K, D) features equals this raster's render of F scattered into ``keep``'s rows with zeros
+        elsewhere (up to float rounding). None for gsplat's raster mode (its Gaussians are fixed)."""
+        if self.backend == "gsplat":
+            return None
+        state = {"weights": [w.columns(keep) for w in self._s["weights"]]}
+        return FrozenRaster(self.backend, self.width, self.height, len(keep), state)
+
     def weight_mass(self) -> Tensor:
         """(N,) each Gaussian's total blend weight over all views (pixel units)."""
         if self.backend != "gsplat":

@@ -58,6 +58,16 @@ class BlendWeights:
             warnings.simplefilter("ignore", UserWarning)
             return torch.sparse_coo_tensor(idx, self.vals, shape).coalesce().to_sparse_csr()
 
+    def columns(self, keep: Tensor) -> BlendWeights:
+        """The weights of the Gaussians ``keep`` ((K,) int64, ascending) alone, as a view of K Gaussians
+        (Gaussian ``keep[j]`` becomes column j): ``W[:, keep] @ F[keep]``, the other Gaussians' share of
+        each pixel left out (still in (row, col) order: the renumbering keeps the column order)."""
+        new = torch.full((self.num_gaussians,), -1, dtype=torch.int64, device=self.cols.device)
+        new[keep] = torch.arange(len(keep), device=self.cols.device)
+        col = new[self.cols]
+        sel = col >= 0
+        return BlendWeights(self.rows[sel], col[sel], self.vals[sel], self.width, self.height, len(keep))
+
     def render(self, features: Tensor) -> Tensor:
         """(N, D) features -> (H, W, D) alpha-blended map (differentiable w.r.t. ``features``)."""
         if features.requires_grad and torch.is_grad_enabled():
