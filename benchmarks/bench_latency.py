@@ -85,6 +85,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--backend", default="auto", help="render backend: auto, gsplat, torch")
     ap.add_argument("--preset", default="default", help="realm.sim preset of the synthetic room")
     ap.add_argument("--views", type=int, default=None, help="training views (default: the preset's)")
+    ap.add_argument(
+        "--gaussians",
+        type=int,
+        default=None,
+        help="resample the room to this many Gaussians (benchmarks/_bigscene.py; default: as generated)",
+    )
     ap.add_argument("--queries", type=int, default=10, help="timed queries (explicit prompts, by object)")
     ap.add_argument("--latency", type=float, default=1.5, help="MLLM service seconds per call")
     ap.add_argument("--concurrency", type=int, default=16, help="the MLLM server's batch slots")
@@ -138,12 +144,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def build_scene(args: argparse.Namespace, dev: torch.device) -> BigScene:
-    """The preset's room as generated (no resampling), ground-truth ids attached."""
+    """The preset's room (resampled to ``--gaussians`` when given), ground-truth ids attached."""
     from realm.sim import SynthConfig
 
     cfg = SynthConfig.preset(args.preset, seed=args.seed)
     return build_big_scene(
-        None,
+        args.gaussians,
         num_train=args.views or cfg.num_train_views,
         num_test=1,
         width=cfg.width,
@@ -242,7 +248,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         switch = {"on": [True], "off": [False], "both": [False, True]}
         modes = [(p, t) for p in switch[args.prepare] for t in switch[args.tail]]
         runs = [(t, m) for i, t in enumerate(_queries(big, args.queries)) for m in modes[:: 1 - 2 * (i % 2)]]
+        crops = _record_crops()
         for (text, target), (prepare, tail) in runs:  # 'both': off first, then on first, alternately
+            crops.clear()
             _sync(dev)
             t0 = time.perf_counter()
             qcfg = dataclasses.replace(cfg, prepare_next=prepare, drop_tail=tail)
@@ -267,6 +275,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     "prep_used_s": tm.get("prep_used", 0.0),
                     "prep_discarded_s": tm.get("prep_discarded", 0.0),
                     "correct": res.target_id == target,
+                    "crop_gaussians": max(crops, default=0),
                     "wall_s": wall,
                     "oracle_s": tm.get("oracle_gt", 0.0),
                     "ours_s": tm["ours_total"],
@@ -297,6 +306,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "device": device_name(dev),
         "render_backend": backend,
         "scene": big.source,
+        "gaussians": big.scene.num_gaussians,
         "train_views": len(big.train),
         "resolution": [int(big.train.width[0]), int(big.train.height[0])],
         "server": {
@@ -314,6 +324,23 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "candidate_views_s": warm_s,
         "queries": rows,
     }
+
+
+def _record_crops() -> list[int]:
+    """A list that gets the size of every crop the refinement takes (``_refine.crop_candidates``: the
+    Gaussians whose centre projects into its windows), for the report."""
+    from realm.agent import _refine
+
+    sizes: list[int] = []
+    inner = _refine.crop_candidates
+
+    def recorded(*args: Any, **kwargs: Any) -> torch.Tensor:
+        out = inner(*args, **kwargs)
+        sizes.append(len(out))
+        return out
+
+    _refine.crop_candidates = recorded  # type: ignore[assignment]
+    return sizes
 
 
 def _mode(prepare: bool, tail: bool) -> str:
@@ -433,6 +460,14 @@ def print_report(r: dict[str, Any]) -> None:
         f"{srv['max_waiting']} waiting at once."
     )
     print_stage_profile(r["queries"])
+    crops = [q["crop_gaussians"] for q in r["queries"] if q.get("crop_gaussians")]
+    if crops:
+        m = statistics.median(crops)
+        print(
+            f"\nRefinement crop (Gaussians whose centre projects into its windows): median {m:,.0f} of the "
+            f"scene's {r['gaussians']:,} ({m / r['gaussians']:.1%}), {len(crops)} of {len(r['queries'])} "
+            "queries refined."
+        )
 
 
 STAGE_LABELS = {

@@ -146,13 +146,7 @@ def _setup(
     ch, cw = targets[0].shape
     target = torch.as_tensor(np.stack(targets).astype(np.float32), device=dev)  # (C, ch, cw)
 
-    # Gaussians that can matter: centre projects into a window (with margin)
-    with torch.no_grad():
-        uv, z = project_means(scene, crop_cams)
-    inside = (
-        (uv[..., 0] >= -mg) & (uv[..., 0] < cw + mg) & (uv[..., 1] >= -mg) & (uv[..., 1] < ch + mg) & (z > 0)
-    ).any(0)
-    cand = torch.nonzero(inside).squeeze(1)
+    cand = crop_candidates(scene, crop_cams, margin=mg)
     if len(cand) == 0 or cfg.steps <= 0:  # nothing to optimise: skip the weights/renders
         return None
     sure = torch.zeros(len(cand), dtype=torch.bool, device=dev)
@@ -198,6 +192,19 @@ def _setup(
         care = 1.0 - (grown - target)  # (C, ch, cw): 0 on the band, 1 elsewhere
     norm = care.sum().clamp_min(1.0)
     return _Problem(cand[moved], logit, fr_moved, offset, target, care, norm, scatter)
+
+
+def crop_candidates(scene: GaussianScene, crop_cams: Cameras, *, margin: int) -> torch.Tensor:
+    """(M,) int64 the refinement's crop of the scene: the Gaussians whose centre projects in front of
+    some crop camera within ``margin`` pixels of its window (the only ones that can matter there)."""
+    ch, cw = int(crop_cams.height[0]), int(crop_cams.width[0])
+    with torch.no_grad():
+        uv, z = project_means(scene, crop_cams)
+    mg = margin
+    inside = (
+        (uv[..., 0] >= -mg) & (uv[..., 0] < cw + mg) & (uv[..., 1] >= -mg) & (uv[..., 1] < ch + mg) & (z > 0)
+    ).any(0)
+    return torch.nonzero(inside).squeeze(1)
 
 
 def _crop_windows(
