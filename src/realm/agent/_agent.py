@@ -137,6 +137,11 @@ class Agent:
         """The identity field."""
         return self.engine.field
 
+    def prepare(self, cfg: QueryConfig | None = None) -> None:
+        """Render once, for this field, every training view a query can ask (:meth:`QueryEngine.prepare`:
+        the candidate views at both scales), so that later queries render at most their close-ups."""
+        self.engine.prepare(cfg)
+
     def query(
         self,
         sentence: str,
