@@ -14,7 +14,9 @@ realm.sim's synthetic room (``--preset default``: 10 objects, ~55k Gaussians, 12
 * SAM: realm.sim's simulated segmenter taking ``--sam-latency`` s (0.05) per call;
 * realm: ``QueryEngine.run`` with the default ``QueryConfig`` (as ``realm query``), on an identity field
   built from ground truth (``bench_query.gt_field``: no training, so the script starts in seconds),
-  candidate views cached before the first timed query (a session's later queries).
+  the views a query can ask rendered once per field before the first timed query
+  (``QueryEngine.prepare``: the candidate views at both scales; ``--warm closeups``: and every field
+  id's close-ups, so a query renders nothing).
 
 Per query it prints the wall time, realm's own time (``ours_total``: everything but the MLLM, SAM and
 the ground-truth renders the simulated models need), the ground-truth renders (evaluation overhead a
@@ -105,6 +107,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=None,
         help="realm's requests in flight (default: the server's --concurrency, as the README advises; "
         "QueryConfig's default is 8)",
+    )
+    ap.add_argument(
+        "--warm",
+        choices=["candidates", "closeups"],
+        default="candidates",
+        help="what QueryEngine.prepare renders before the first timed query: the candidate views at both "
+        "scales, or those and every field id's close-ups (a query then renders nothing)",
     )
     ap.add_argument("--image-format", choices=["jpeg", "png"], default="jpeg", help="encoding of sent views")
     ap.add_argument("--seed", type=int, default=0)
@@ -241,7 +250,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         oracle = GroundTruthOracle(big.scene, big.gt_ids, backend=backend)
         engine = QueryEngine(big.scene, field, big.train, cfg=cfg, backend=backend, ground_truth=oracle)
         t0 = time.perf_counter()
-        engine.prepare()  # once per field: the candidate views at both scales (QueryEngine.prepare)
+        engine.prepare(closeups=args.warm == "closeups")  # once per field (QueryEngine.prepare)
         _ = engine.labels
         warm_s = time.perf_counter() - t0
         rows = []
@@ -322,6 +331,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "tail_rule": {"quorum": cfg.tail_quorum, "grace": cfg.tail_grace, "global": cfg.drop_tail_global},
         "image_format": args.image_format,
         "candidate_views_s": warm_s,
+        "warm": args.warm,
+        "views_prepared": len(engine.views),
         "queries": rows,
     }
 
@@ -360,8 +371,9 @@ def print_report(r: dict[str, Any]) -> None:
         f"MLLM: simulated grounder (evaluation tool, p={srv['p']:g}) behind the latency server: "
         f"{srv['latency_s']:g} s per call, {srv['concurrency']} slots, jitter {srv['jitter']:g}, slow tail "
         f"{srv['tail']}; realm keeps {r['realm_concurrency']} requests in flight, views sent as "
-        f"{r['image_format']}; SAM: simulated, {r['sam_latency_s'] * 1000:g} ms per call. Candidate views "
-        f"(both scales) rendered and cached before the first query (QueryEngine.prepare): {r['candidate_views_s']:.2f} s. Slow-tail rule "
+        f"{r['image_format']}; SAM: simulated, {r['sam_latency_s'] * 1000:g} ms per call. Views rendered "
+        f"and cached before the first query (QueryEngine.prepare, {r.get('warm', 'candidates')}: "
+        f"{r.get('views_prepared', '?')} views): {r['candidate_views_s']:.2f} s. Slow-tail rule "
         f"(QueryConfig.drop_tail) {'/'.join(sorted({'on' if q['tail'] else 'off' for q in r['queries']}))}: "
         f"quorum {r['tail_rule']['quorum']:g}, grace {r['tail_rule']['grace']:g}x the median latency, "
         f"{'every round' if r['tail_rule'].get('global', False) else 'local and verification rounds'}."

@@ -99,3 +99,18 @@ def test_a_prepared_engine_renders_only_close_ups_and_answers_the_same(world):
             ans.view.startswith(("closeup", "verify")) for ans in a.local_answers + a.verify_answers
         )
         assert prepared.views.misses - miss0 == closeups > 0
+
+
+def test_with_the_close_ups_prepared_a_query_renders_nothing(world):
+    scene, field, train, oracle, instances = world
+    prompts = {f"ball_{j}": {"explicit": [f"the ball number {j}"]} for j in range(8)}
+    grounder = make_simulated_grounder("sim:p=0,malformed_rate=0", instances=instances, prompts=prompts)
+    eng, plain = _engine(world), _engine(world)
+    cand = eng.prepare(closeups=True)
+    n_ids = len([t for t in torch.unique(eng.labels).tolist() if t > 0])
+    assert len(eng.views) == 2 * len(cand.images) + CFG.n_closeups * n_ids
+    miss0 = eng.views.misses
+    a = eng.run("the ball number 3", grounder, make_simulated_segmenter("sim"))
+    b = plain.run("the ball number 3", grounder, make_simulated_segmenter("sim"))
+    assert eng.views.misses == miss0 and a.found
+    np.testing.assert_array_equal(a.mask3d, b.mask3d)

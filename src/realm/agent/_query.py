@@ -248,15 +248,26 @@ class QueryEngine:
                 images[i], ids[i] = rgb[j], lab_np[j]
         return images, ids
 
-    def prepare(self, cfg: QueryConfig | None = None) -> RenderedViews:
+    def prepare(self, cfg: QueryConfig | None = None, *, closeups: bool = False) -> RenderedViews:
         """Render, once per field, every training view a query of ``cfg`` can ask (kept in
         :attr:`views`): the candidate views at the camera resolution (the global stage) and, with the
         local stage on, at ``local_scale`` (the local stage asks the candidates that see the target);
-        a query then renders only its close-ups. Returns the candidate views."""
+        a query then renders only its close-ups. ``closeups``: also the close-ups of every field id
+        (``n_closeups`` per id, placed as the local stage places them; the verification close-ups of an
+        id are the same cameras), so that a query renders nothing. Returns the candidate views."""
         cfg = cfg or self.cfg
         cand = self.candidate_views(cfg)
-        if cfg.use_local:
-            self._render_local_scale([self.cameras[cand.source]], list(cand.source), cfg)
+        if not cfg.use_local:
+            return cand
+        self._render_local_scale([self.cameras[cand.source]], list(cand.source), cfg)
+        if closeups:
+            cams = []
+            for t in (int(t) for t in torch.unique(self.labels).tolist() if t > 0):
+                src = _local_sources(cand, t, cfg)
+                close = self._closeups_around(self._coarse(t, cfg), src, cfg.n_closeups, cfg)
+                if close is not None:
+                    cams.append(close)
+            self._render_local_scale(cams, [], cfg)
         return cand
 
     def candidate_views(self, cfg: QueryConfig | None = None) -> RenderedViews:
@@ -641,9 +652,7 @@ class QueryEngine:
         :meth:`_coarse`, when already computed)."""
         if coarse is None:
             coarse = self._coarse(target, cfg)
-        seen = [(int((m == target).sum()), i) for i, m in enumerate(cand.id_maps)]
-        seen_pos = [i for c, i in sorted(seen, reverse=True) if c >= cfg.min_id_pixels][: cfg.max_local_views]
-        src_idx = [cand.source[i] for i in seen_pos]
+        src_idx = _local_sources(cand, target, cfg)
         lcams_list = [self.cameras[src_idx]] if src_idx else []
         close = self._closeups_around(coarse, src_idx, cfg.n_closeups, cfg)
         if close is not None:
@@ -840,6 +849,14 @@ class QueryEngine:
             timings=timings,
             clock=self._clock,
         )
+
+
+def _local_sources(cand: RenderedViews, target: int, cfg: QueryConfig) -> list[int]:
+    """Training indices of the candidate views that show ``target`` (at least ``min_id_pixels``), most
+    pixels first, at most ``max_local_views``: the local stage's training views and close-up sources."""
+    seen = [(int((m == target).sum()), i) for i, m in enumerate(cand.id_maps)]
+    pos = [i for c, i in sorted(seen, reverse=True) if c >= cfg.min_id_pixels][: cfg.max_local_views]
+    return [cand.source[i] for i in pos]
 
 
 def _leader(votes: Counter[int], scores: dict[int, float]) -> int:
