@@ -44,7 +44,7 @@ def _engine(world) -> QueryEngine:
     return QueryEngine(scene, field, train, cfg=CFG, backend="torch", ground_truth=oracle)
 
 
-def test_cache_keys_are_exact_and_the_oldest_views_go_first():
+def test_cache_keys_are_exact_and_the_least_recently_used_views_go_first():
     cams = orbit(3, 4.0, 0.0, width=8, height=6)
     imgs = [np.full((6, 8, 3), i, np.uint8) for i in range(3)]
     ids = [np.full((6, 8), i, np.int32) for i in range(3)]
@@ -55,6 +55,9 @@ def test_cache_keys_are_exact_and_the_oldest_views_go_first():
     hits = cache.lookup(cams, 0.5)
     assert hits[0] is None and hits[1] is not None and hits[1][0] is imgs[1] and hits[2][1] is ids[2]
     assert cache.lookup(cams, 0.4) == [None] * 3  # another id-map cut is another render
+    cache.lookup(cams[[1]], 0.5)  # view 1 used again: view 2 is now the least recently used
+    cache.store(cams[[0]], 0.5, imgs[:1], ids[:1])
+    assert [h is not None for h in cache.lookup(cams, 0.5)] == [True, True, False]
     nudged = cams[[2]]
     nudged.world_to_cam = nudged.world_to_cam.copy()
     nudged.world_to_cam[0, 0, 3] += 1e-9

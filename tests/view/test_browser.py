@@ -298,6 +298,7 @@ def test_query_click_and_remove_preview_in_the_browser(session, artifacts):
     assert not list(Path(scene_dir).glob("edit*")), "the viewer wrote into the scene folder"
     print(
         f"\nviewer timings: first frame {first_frame_s:.1f} s after opening the page; still frame {latency:.2f} s after the camera stopped; query round trip "
-        f"{round_trip:.2f} s (agent {ans.seconds:.2f} s)"
+        f"{round_trip:.2f} s (agent {ans.seconds:.2f} s); the answer's share of the frame {share_before:.2%} "
+        f"before the query, {share_after:.2%} after it"
     )
     assert round_trip - ans.seconds < 2.0

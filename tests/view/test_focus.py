@@ -45,6 +45,11 @@ def test_best_view_is_the_camera_where_the_target_covers_most_of_the_frame():
     shares = _shares(scene, cams, 3)
     got = best_view(scene, cams, target.numpy())
     assert got == int(np.argmax(shares)) == 2, shares
+    # a shortlist by the unoccluded footprint keeps the close camera (and drops the one looking away)
+    assert best_view(scene, cams, target.numpy(), shortlist=2) == 2
+    # without the close camera: one of the two that see the row from the side (their shares differ by
+    # 0.3 % of the frame, below what the centres' depth test resolves), never the end-on one
+    assert best_view(scene, cams[[0, 1, 3, 4]], target.numpy(), shortlist=2) in (0, 2)
     # occlusion counts: from the row's far end every target centre is in the frame, but the target is
     # mostly hidden, so the camera that sees the whole row from the side wins over it
     side_or_end = cams[[0, 1]]

@@ -22,9 +22,10 @@ import numpy as np
 
 from realm.scene import Cameras
 
-DEFAULT_MAX_BYTES = 1 << 30
-"""What a cache holds at most (1 GiB: 2,000 views of 640x480, RGB and int32 ids); the oldest views go
-first beyond it."""
+DEFAULT_MAX_BYTES = 512 << 20
+"""What a cache holds at most (512 MiB: about 250 views of 640x480, RGB and int32 ids, against the 48
+that :meth:`QueryEngine.prepare` renders for 24 candidates); beyond it the least recently used
+views go first."""
 
 
 def view_key(cams: Cameras, i: int, min_alpha: float) -> bytes:
@@ -66,7 +67,10 @@ class ViewCache:
         out: list[tuple[np.ndarray, np.ndarray] | None] = []
         with self._lock:
             for i in range(len(cams)):
-                hit = self._views.get(view_key(cams, i, min_alpha))
+                key = view_key(cams, i, min_alpha)
+                hit = self._views.get(key)
+                if hit is not None:
+                    self._views.move_to_end(key)  # least recently used first out
                 out.append(hit)
             n_hit = sum(h is not None for h in out)
             self.hits += n_hit
@@ -74,7 +78,8 @@ class ViewCache:
         return out
 
     def store(self, cams: Cameras, min_alpha: float, images: list[np.ndarray], ids: list[np.ndarray]) -> None:
-        """Keep camera ``i``'s ``images[i]`` and ``ids[i]`` (the oldest views go beyond ``max_bytes``)."""
+        """Keep camera ``i``'s ``images[i]`` and ``ids[i]`` (the least recently used views go beyond
+        ``max_bytes``)."""
         with self._lock:
             for i in range(len(cams)):
                 key = view_key(cams, i, min_alpha)
