@@ -201,3 +201,20 @@ def test_density_reference_is_the_dense_scenes_own_truth() -> None:
     base = bench.reference_maps(big, dense, base_gt, small, bench.parse_args(["--reference", "base"]))
     assert base is base_gt
     assert bench.reference_maps(big, big.scene, base_gt, small, args) is base_gt
+
+
+def test_latency_stage_profile_takes_medians_per_stage_and_keeps_the_rest() -> None:
+    """``bench_latency.stage_profile``: each stage's median over the queries (0 where a query lacks it),
+    its median share of the query's ours_total, and what no stage timer holds."""
+    lat = _load("bench_latency")
+    queries = [
+        {"ours_s": 4.0, "timings": {"ours_local_views": 2.0, "ours_refine": 1.0, "refine_steps_only": 0.5}},
+        {"ours_s": 2.0, "timings": {"ours_local_views": 0.5, "ours_verify_views": 1.0}},
+        {"ours_s": 1.0, "timings": {"ours_local_views": 0.2, "ours_refine": 0.2}},
+    ]
+    prof = {k: (s, share) for k, s, share in lat.stage_profile(queries)}
+    assert prof["ours_local_views"] == (0.5, 0.25)  # medians of 2 / 0.5 / 0.2 s and 50 / 25 / 20 %
+    assert prof["ours_verify_views"][0] == 0.0  # one query of three ran it
+    assert prof["refine_steps_only"][0] == 0.0
+    # the rest: 4 - 3, 2 - 1.5, 1 - 0.4 (refine_steps_only is inside ours_refine, not counted twice)
+    assert math.isclose(prof["other"][0], 0.6) and prof["ours_total"] == (2.0, 1.0)
