@@ -253,6 +253,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         engine.prepare(closeups=args.warm == "closeups")  # once per field (QueryEngine.prepare)
         _ = engine.labels
         warm_s = time.perf_counter() - t0
+        n_prepared = len(engine.views)
         rows = []
         switch = {"on": [True], "off": [False], "both": [False, True]}
         modes = [(p, t) for p in switch[args.prepare] for t in switch[args.tail]]
@@ -332,7 +333,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "image_format": args.image_format,
         "candidate_views_s": warm_s,
         "warm": args.warm,
-        "views_prepared": len(engine.views),
+        "views_prepared": n_prepared,
         "queries": rows,
     }
 
@@ -478,7 +479,7 @@ def print_report(r: dict[str, Any]) -> None:
         print(
             f"\nRefinement crop (Gaussians whose centre projects into its windows): median {m:,.0f} of the "
             f"scene's {r['gaussians']:,} ({m / r['gaussians']:.1%}), {len(crops)} of {len(r['queries'])} "
-            "queries refined."
+            "queries reached the refinement (whose field may be sure of every Gaussian there: then nothing is optimised)."
         )
 
 
