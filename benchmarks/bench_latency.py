@@ -14,7 +14,9 @@ realm.sim's synthetic room (``--preset default``: 10 objects, ~55k Gaussians, 12
 * SAM: realm.sim's simulated segmenter taking ``--sam-latency`` s (0.05) per call;
 * realm: ``QueryEngine.run`` with the default ``QueryConfig`` (as ``realm query``), on an identity field
   built from ground truth (``bench_query.gt_field``: no training, so the script starts in seconds),
-  candidate views cached before the first timed query (a session's later queries).
+  the views a query can ask rendered once per field before the first timed query
+  (``QueryEngine.prepare``: the candidate views at both scales; ``--warm closeups``: and every field
+  id's close-ups, so a query renders nothing).
 
 Per query it prints the wall time, realm's own time (``ours_total``: everything but the MLLM, SAM and
 the ground-truth renders the simulated models need), the ground-truth renders (evaluation overhead a
@@ -85,6 +87,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--backend", default="auto", help="render backend: auto, gsplat, torch")
     ap.add_argument("--preset", default="default", help="realm.sim preset of the synthetic room")
     ap.add_argument("--views", type=int, default=None, help="training views (default: the preset's)")
+    ap.add_argument(
+        "--gaussians",
+        type=int,
+        default=None,
+        help="resample the room to this many Gaussians (benchmarks/_bigscene.py; default: as generated)",
+    )
     ap.add_argument("--queries", type=int, default=10, help="timed queries (explicit prompts, by object)")
     ap.add_argument("--latency", type=float, default=1.5, help="MLLM service seconds per call")
     ap.add_argument("--concurrency", type=int, default=16, help="the MLLM server's batch slots")
@@ -99,6 +107,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=None,
         help="realm's requests in flight (default: the server's --concurrency, as the README advises; "
         "QueryConfig's default is 8)",
+    )
+    ap.add_argument(
+        "--warm",
+        choices=["candidates", "closeups"],
+        default="candidates",
+        help="what QueryEngine.prepare renders before the first timed query: the candidate views at both "
+        "scales, or those and every field id's close-ups (a query then renders nothing)",
     )
     ap.add_argument("--image-format", choices=["jpeg", "png"], default="jpeg", help="encoding of sent views")
     ap.add_argument("--seed", type=int, default=0)
@@ -138,12 +153,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def build_scene(args: argparse.Namespace, dev: torch.device) -> BigScene:
-    """The preset's room as generated (no resampling), ground-truth ids attached."""
+    """The preset's room (resampled to ``--gaussians`` when given), ground-truth ids attached."""
     from realm.sim import SynthConfig
 
     cfg = SynthConfig.preset(args.preset, seed=args.seed)
     return build_big_scene(
-        None,
+        args.gaussians,
         num_train=args.views or cfg.num_train_views,
         num_test=1,
         width=cfg.width,
@@ -235,14 +250,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         oracle = GroundTruthOracle(big.scene, big.gt_ids, backend=backend)
         engine = QueryEngine(big.scene, field, big.train, cfg=cfg, backend=backend, ground_truth=oracle)
         t0 = time.perf_counter()
-        engine.candidate_views()
+        engine.prepare(closeups=args.warm == "closeups")  # once per field (QueryEngine.prepare)
         _ = engine.labels
         warm_s = time.perf_counter() - t0
+        n_prepared = len(engine.views)
         rows = []
         switch = {"on": [True], "off": [False], "both": [False, True]}
         modes = [(p, t) for p in switch[args.prepare] for t in switch[args.tail]]
         runs = [(t, m) for i, t in enumerate(_queries(big, args.queries)) for m in modes[:: 1 - 2 * (i % 2)]]
+        crops = _record_crops()
         for (text, target), (prepare, tail) in runs:  # 'both': off first, then on first, alternately
+            crops.clear()
             _sync(dev)
             t0 = time.perf_counter()
             qcfg = dataclasses.replace(cfg, prepare_next=prepare, drop_tail=tail)
@@ -267,6 +285,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     "prep_used_s": tm.get("prep_used", 0.0),
                     "prep_discarded_s": tm.get("prep_discarded", 0.0),
                     "correct": res.target_id == target,
+                    "crop_gaussians": max(crops, default=0),
                     "wall_s": wall,
                     "oracle_s": tm.get("oracle_gt", 0.0),
                     "ours_s": tm["ours_total"],
@@ -297,6 +316,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "device": device_name(dev),
         "render_backend": backend,
         "scene": big.source,
+        "gaussians": big.scene.num_gaussians,
         "train_views": len(big.train),
         "resolution": [int(big.train.width[0]), int(big.train.height[0])],
         "server": {
@@ -312,8 +332,27 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "tail_rule": {"quorum": cfg.tail_quorum, "grace": cfg.tail_grace, "global": cfg.drop_tail_global},
         "image_format": args.image_format,
         "candidate_views_s": warm_s,
+        "warm": args.warm,
+        "views_prepared": n_prepared,
         "queries": rows,
     }
+
+
+def _record_crops() -> list[int]:
+    """A list that gets the size of every crop the refinement takes (``_refine.crop_candidates``: the
+    Gaussians whose centre projects into its windows), for the report."""
+    from realm.agent import _refine
+
+    sizes: list[int] = []
+    inner = _refine.crop_candidates
+
+    def recorded(*args: Any, **kwargs: Any) -> torch.Tensor:
+        out = inner(*args, **kwargs)
+        sizes.append(len(out))
+        return out
+
+    _refine.crop_candidates = recorded  # type: ignore[assignment]
+    return sizes
 
 
 def _mode(prepare: bool, tail: bool) -> str:
@@ -333,8 +372,9 @@ def print_report(r: dict[str, Any]) -> None:
         f"MLLM: simulated grounder (evaluation tool, p={srv['p']:g}) behind the latency server: "
         f"{srv['latency_s']:g} s per call, {srv['concurrency']} slots, jitter {srv['jitter']:g}, slow tail "
         f"{srv['tail']}; realm keeps {r['realm_concurrency']} requests in flight, views sent as "
-        f"{r['image_format']}; SAM: simulated, {r['sam_latency_s'] * 1000:g} ms per call. Candidate views "
-        f"rendered and cached before the first query: {r['candidate_views_s']:.2f} s. Slow-tail rule "
+        f"{r['image_format']}; SAM: simulated, {r['sam_latency_s'] * 1000:g} ms per call. Views rendered "
+        f"and cached before the first query (QueryEngine.prepare, {r.get('warm', 'candidates')}: "
+        f"{r.get('views_prepared', '?')} views): {r['candidate_views_s']:.2f} s. Slow-tail rule "
         f"(QueryConfig.drop_tail) {'/'.join(sorted({'on' if q['tail'] else 'off' for q in r['queries']}))}: "
         f"quorum {r['tail_rule']['quorum']:g}, grace {r['tail_rule']['grace']:g}x the median latency, "
         f"{'every round' if r['tail_rule'].get('global', False) else 'local and verification rounds'}."
@@ -431,6 +471,74 @@ def print_report(r: dict[str, Any]) -> None:
     print(
         f"Server: {srv['requests']} requests, at most {srv['max_in_service']} in service and "
         f"{srv['max_waiting']} waiting at once."
+    )
+    print_stage_profile(r["queries"])
+    crops = [q["crop_gaussians"] for q in r["queries"] if q.get("crop_gaussians")]
+    if crops:
+        m = statistics.median(crops)
+        print(
+            f"\nRefinement crop (Gaussians whose centre projects into its windows): median {m:,.0f} of the "
+            f"scene's {r['gaussians']:,} ({m / r['gaussians']:.1%}), {len(crops)} of {len(r['queries'])} "
+            "queries reached the refinement (whose field may be sure of every Gaussian there: then nothing is optimised)."
+        )
+
+
+STAGE_LABELS = {
+    "ours_global_views": "global views (cached candidates, selection)",
+    "ours_vote": "vote and id intersection of the global replies",
+    "ours_verify_views": "verification close-ups' renders",
+    "ours_verify_vote": "verification votes",
+    "ours_coarse": "coarse mask",
+    "ours_local_views": "local views' renders (critical path)",
+    "ours_local_filter": "local filter and id intersection",
+    "ours_refine": "refinement (set-up + steps)",
+    "refine_steps_only": "  of it: the optimisation steps",
+}
+"""Realm's own stages in a query's timings, in pipeline order (``refine_steps_only`` is inside
+``ours_refine``)."""
+
+
+def stage_profile(queries: list[dict[str, Any]]) -> list[tuple[str, float, float]]:
+    """(stage, median seconds, median share of ``ours_total``) per stage of realm's own time, then the
+    rest of ``ours_total`` that no stage timer holds (hooks, result assembly, thread hand-offs)."""
+    out = []
+    named = [k for k in STAGE_LABELS if k != "refine_steps_only"]
+    for key in STAGE_LABELS:
+        secs = [q["timings"].get(key, 0.0) for q in queries]
+        share = [q["timings"].get(key, 0.0) / max(q["ours_s"], 1e-9) for q in queries]
+        out.append((key, statistics.median(secs), statistics.median(share)))
+    rest = [q["ours_s"] - sum(q["timings"].get(k, 0.0) for k in named) for q in queries]
+    out.append(
+        (
+            "other",
+            statistics.median(rest),
+            statistics.median(r / max(q["ours_s"], 1e-9) for r, q in zip(rest, queries, strict=True)),
+        )
+    )
+    out.append(("ours_total", statistics.median(q["ours_s"] for q in queries), 1.0))
+    return out
+
+
+def print_stage_profile(queries: list[dict[str, Any]]) -> None:
+    """Median seconds per stage of realm's own time over the queries (the preparation thread's renders
+    are listed apart: they are not on the critical path)."""
+    rows = [
+        (f"{STAGE_LABELS.get(k, k)} (`{k}`)" if k in STAGE_LABELS else k, f"{s:.3f}", f"{share:.0%}")
+        for k, s, share in stage_profile(queries)
+    ]
+    for key in ("prep_used", "prep_discarded", "oracle_gt"):
+        rows.append(
+            (
+                f"not in ours_total: `{key}`",
+                f"{statistics.median(q['timings'].get(key, 0.0) for q in queries):.3f}",
+                "",
+            )
+        )
+    print_table(
+        f"Realm's own time per stage, median of {len(queries)} queries (a stage's median share of each "
+        "query's ours_total)",
+        rows,
+        ("stage", "median s", "share"),
     )
 
 

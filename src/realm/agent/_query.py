@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -18,6 +19,7 @@ from realm.agent._refine import RefineJob, refine_masks
 from realm.agent._robust import spatial_core
 from realm.agent._round import RoundLimits, RoundOutcome, Stage, TailRule, ViewJob, run_round
 from realm.agent._timing import ORACLE_KEY, StageTimer
+from realm.agent._view_cache import ViewCache
 from realm.agent._views import (
     closeup_cameras,
     estimate_up,
@@ -185,6 +187,8 @@ class QueryEngine:
         """Ground-truth id maps, only for simulated models (evaluation); None for real models."""
         self._labels: torch.Tensor | None = None
         self._global: dict[tuple, RenderedViews] = {}
+        self.views = ViewCache()
+        """Every view rendered for this scene and field, by camera (:meth:`prepare` fills it)."""
         self._up = estimate_up(cameras)
 
     def clock(self) -> float:
@@ -202,16 +206,23 @@ class QueryEngine:
                 self._labels = self.field.gaussian_labels()
         return self._labels
 
-    @torch.no_grad()
     def render_views(
         self, cams: Cameras, source: list[int], *, cfg: QueryConfig | None = None
     ) -> RenderedViews:
-        """RGB renders and field id maps of ``cams`` (longer side at most ``cfg.render_max_side``)."""
-        from realm.render import render
-
+        """RGB renders and field id maps of ``cams`` (longer side at most ``cfg.render_max_side``); a view
+        rendered before for this field is taken from :attr:`views` (:class:`ViewCache`)."""
         cfg = cfg or self.cfg
         cams = _fit_max_side(cams, cfg.render_max_side)
-        # one batched call per distinct size
+        images, ids = self.views.render(cams, cfg.min_alpha, partial(self._render_uncached, cfg=cfg))
+        return RenderedViews(cams, images, ids, source)
+
+    @torch.no_grad()
+    def _render_uncached(
+        self, cams: Cameras, *, cfg: QueryConfig
+    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """RGB renders and field id maps of ``cams`` (as sized), one batched call per distinct size."""
+        from realm.render import render
+
         sizes: dict[tuple[int, int], list[int]] = {}
         for i in range(len(cams)):
             sizes.setdefault((int(cams.width[i]), int(cams.height[i])), []).append(i)
@@ -233,7 +244,31 @@ class QueryEngine:
             lab_np = lab.cpu().numpy().astype(np.int32)
             for j, i in enumerate(idx):
                 images[i], ids[i] = rgb[j], lab_np[j]
-        return RenderedViews(cams, images, ids, source)
+        return images, ids
+
+    def prepare(self, cfg: QueryConfig | None = None, *, closeups: bool = False) -> RenderedViews:
+        """Render, once per field, every training view a query of ``cfg`` can ask (kept in
+        :attr:`views`): the candidate views at the camera resolution (the global stage) and, with the
+        local stage on, at ``local_scale`` (the local stage asks the candidates that see the target);
+        a query then renders only its close-ups. ``closeups``: also the close-ups of every field id
+        (``n_closeups`` per id, placed as the local stage places them; the verification close-ups of an
+        id are the same cameras), so that a query renders nothing. Returns the candidate views."""
+        cfg = cfg or self.cfg
+        cand = self.candidate_views(cfg)
+        if not cfg.use_local:
+            return cand
+        self.render_local_scale([self.cameras[cand.source]], list(cand.source), cfg)
+        if closeups:
+            from realm.agent._single import local_sources
+
+            cams = []
+            for t in (int(t) for t in torch.unique(self.labels).tolist() if t > 0):
+                src = local_sources(cand, t, cfg)
+                close = self.closeups_around(self.coarse(t, cfg), src, cfg.n_closeups, cfg)
+                if close is not None:
+                    cams.append(close)
+            self.render_local_scale(cams, [], cfg)
+        return cand
 
     def candidate_views(self, cfg: QueryConfig | None = None) -> RenderedViews:
         """The cluster representatives (or random views), rendered; cached per configuration."""

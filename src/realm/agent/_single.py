@@ -324,9 +324,7 @@ def render_local_views(
     already computed)."""
     if coarse is None:
         coarse = e.coarse(target, cfg)
-    seen = [(int((m == target).sum()), i) for i, m in enumerate(cand.id_maps)]
-    seen_pos = [i for c, i in sorted(seen, reverse=True) if c >= cfg.min_id_pixels][: cfg.max_local_views]
-    src_idx = [cand.source[i] for i in seen_pos]
+    src_idx = local_sources(cand, target, cfg)
     lcams_list = [e.cameras[src_idx]] if src_idx else []
     close = e.closeups_around(coarse, src_idx, cfg.n_closeups, cfg)
     if close is not None:
@@ -478,3 +476,11 @@ def answer(e: QueryEngine, q: QueryRun) -> QueryResult:
     return QueryResult(
         **common, mask3d=refined, local_answers=lanswers, local_views=[lviews.cameras.names[i] for i in keep]
     )
+
+
+def local_sources(cand: RenderedViews, target: int, cfg: QueryConfig) -> list[int]:
+    """Training indices of the candidate views that show ``target`` (at least ``min_id_pixels``), most
+    pixels first, at most ``max_local_views``: the local stage's training views and close-up sources."""
+    seen = [(int((m == target).sum()), i) for i, m in enumerate(cand.id_maps)]
+    pos = [i for c, i in sorted(seen, reverse=True) if c >= cfg.min_id_pixels][: cfg.max_local_views]
+    return [cand.source[i] for i in pos]
