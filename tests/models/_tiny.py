@@ -188,6 +188,45 @@ def save_tiny_qwen_tokenizer(path: Path, *, vocab_size: int = 400):
     return hf
 
 
+def _qwen_text_config(tok, ids: dict[str, int], *, mrope_interleaved: bool | None = None, **extra) -> dict:
+    """The tiny Qwen text decoder (1 layer, hidden 32, M-RoPE sections 2+3+3) of both Qwen VL generations."""
+    rope = {"rope_type": "default", "rope_theta": 10000.0, "mrope_section": [2, 3, 3]}
+    if mrope_interleaved is not None:
+        rope["mrope_interleaved"] = mrope_interleaved
+    return dict(
+        vocab_size=len(tok),
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        num_key_value_heads=1,
+        max_position_embeddings=4096,
+        rope_parameters=rope,
+        bos_token_id=ids["<|endoftext|>"],
+        eos_token_id=ids["<|im_end|>"],
+        pad_token_id=ids["<|endoftext|>"],
+        **extra,
+    )
+
+
+def _qwen_vision_token_ids(ids: dict[str, int]) -> dict[str, int]:
+    """The image / video / vision start and end token ids a Qwen VL config names."""
+    return dict(
+        image_token_id=ids["<|image_pad|>"],
+        video_token_id=ids["<|video_pad|>"],
+        vision_start_token_id=ids["<|vision_start|>"],
+        vision_end_token_id=ids["<|vision_end|>"],
+    )
+
+
+def _save_qwen(model, ids: dict[str, int], path: Path) -> None:
+    """Save a tiny Qwen VL whose generation ends at <|im_end|> and pads with <|endoftext|>."""
+    model.eval()
+    model.generation_config.eos_token_id = ids["<|im_end|>"]
+    model.generation_config.pad_token_id = ids["<|endoftext|>"]
+    model.save_pretrained(path)
+
+
 def save_tiny_qwen25vl(path: Path, *, seed: int = 0, chat_template: bool = True) -> Path:
     """A tiny ``Qwen2_5_VLForConditionalGeneration`` (1 text layer, 1 vision block) + tokenizer + image
     processor config, saved to ``path`` the way a real checkpoint directory looks."""
@@ -198,19 +237,7 @@ def save_tiny_qwen25vl(path: Path, *, seed: int = 0, chat_template: bool = True)
     ids = {t: tok.convert_tokens_to_ids(t) for t in QWEN_SPECIAL_TOKENS}
     torch.manual_seed(seed)
     cfg = Qwen2_5_VLConfig(
-        text_config=dict(
-            vocab_size=len(tok),
-            hidden_size=32,
-            intermediate_size=64,
-            num_hidden_layers=1,
-            num_attention_heads=2,
-            num_key_value_heads=1,
-            max_position_embeddings=4096,
-            rope_parameters={"rope_type": "default", "rope_theta": 10000.0, "mrope_section": [2, 3, 3]},
-            bos_token_id=ids["<|endoftext|>"],
-            eos_token_id=ids["<|im_end|>"],
-            pad_token_id=ids["<|endoftext|>"],
-        ),
+        text_config=_qwen_text_config(tok, ids),
         vision_config=dict(
             depth=1,
             hidden_size=16,
@@ -223,15 +250,9 @@ def save_tiny_qwen25vl(path: Path, *, seed: int = 0, chat_template: bool = True)
             out_hidden_size=32,
             fullatt_block_indexes=[0],
         ),
-        image_token_id=ids["<|image_pad|>"],
-        video_token_id=ids["<|video_pad|>"],
-        vision_start_token_id=ids["<|vision_start|>"],
-        vision_end_token_id=ids["<|vision_end|>"],
+        **_qwen_vision_token_ids(ids),
     )
-    model = Qwen2_5_VLForConditionalGeneration(cfg).eval()
-    model.generation_config.eos_token_id = ids["<|im_end|>"]
-    model.generation_config.pad_token_id = ids["<|endoftext|>"]
-    model.save_pretrained(path)
+    _save_qwen(Qwen2_5_VLForConditionalGeneration(cfg), ids, path)
     # What a real checkpoint ships for the image processor (Qwen2.5-VL's values).
     prep = {
         "image_processor_type": "Qwen2VLImageProcessor",
@@ -250,3 +271,64 @@ def save_tiny_qwen25vl(path: Path, *, seed: int = 0, chat_template: bool = True)
         tc.pop("chat_template", None)
         (path / "tokenizer_config.json").write_text(json.dumps(tc, indent=2))
     return path
+
+
+QWEN3_PREPROCESSOR = {
+    "image_processor_type": "Qwen2VLImageProcessorFast",
+    "image_mean": [0.5, 0.5, 0.5],
+    "image_std": [0.5, 0.5, 0.5],
+    "patch_size": 16,
+    "temporal_patch_size": 2,
+    "merge_size": 2,
+    "size": {"longest_edge": 16777216, "shortest_edge": 65536},
+}
+"""What a Qwen3-VL checkpoint ships as preprocessor_config.json (Qwen3-VL-8B-Instruct's values)."""
+
+
+def save_tiny_qwen3vl(path: Path, *, seed: int = 0, preprocessor: bool = True) -> Path:
+    """A tiny ``Qwen3VLForConditionalGeneration`` (1 text layer, 2 vision blocks with one deepstack
+    merger, patch 16) + tokenizer + image processor config, saved to ``path`` like a real checkpoint."""
+    from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
+
+    path.mkdir(parents=True, exist_ok=True)
+    tok = save_tiny_qwen_tokenizer(path)
+    ids = {t: tok.convert_tokens_to_ids(t) for t in QWEN_SPECIAL_TOKENS}
+    torch.manual_seed(seed)
+    cfg = Qwen3VLConfig(
+        text_config=_qwen_text_config(tok, ids, head_dim=16, mrope_interleaved=True),
+        vision_config=dict(
+            depth=2,
+            hidden_size=16,
+            intermediate_size=32,
+            num_heads=2,
+            patch_size=16,
+            spatial_merge_size=2,
+            temporal_patch_size=2,
+            out_hidden_size=32,
+            num_position_embeddings=64,
+            deepstack_visual_indexes=[0],
+        ),
+        **_qwen_vision_token_ids(ids),
+    )
+    _save_qwen(Qwen3VLForConditionalGeneration(cfg), ids, path)
+    if preprocessor:
+        (path / "preprocessor_config.json").write_text(json.dumps(QWEN3_PREPROCESSOR, indent=2))
+    return path
+
+
+def random_image(h: int = 60, w: int = 90, seed: int = 0):
+    """(h, w, 3) uint8 noise, seeded."""
+    import numpy as np
+
+    return np.random.default_rng(seed).integers(0, 256, size=(h, w, 3), dtype=np.uint8)
+
+
+def force_reply(grounder, monkeypatch, reply: str) -> None:
+    """Make a local Qwen grounder's generate() return the prompt followed by ``reply``'s tokens (the
+    decoding and parsing under test)."""
+
+    def fake_generate(input_ids, **kwargs):
+        tail = grounder.tokenizer(reply, add_special_tokens=False, return_tensors="pt")["input_ids"]
+        return torch.cat([input_ids, tail.to(input_ids.device)], dim=1)
+
+    monkeypatch.setattr(grounder.model, "generate", fake_generate)

@@ -11,7 +11,7 @@ import torch
 
 pytest.importorskip("transformers")
 
-from _tiny import one_torch_thread, save_tiny_qwen25vl  # noqa: E402,F401  (tests/models is on sys.path)
+from _tiny import force_reply, one_torch_thread, random_image, save_tiny_qwen25vl  # noqa: E402,F401  (tests/models is on sys.path)
 
 from realm.errors import ConfigError, ModelError  # noqa: E402
 from realm.models._frames import smart_resize  # noqa: E402
@@ -31,10 +31,6 @@ def grounder(qwen_dir):
     return QwenVLGrounder(qwen_dir, device="cpu", max_new_tokens=MAX_NEW)
 
 
-def _image(h=60, w=90, seed=0):
-    return np.random.default_rng(seed).integers(0, 256, size=(h, w, 3), dtype=np.uint8)
-
-
 # --------------------------------------------------------------------------- preprocessing
 
 
@@ -45,7 +41,7 @@ def test_patcher_matches_transformers_qwen_image_processor(hw):
     if proc_cls is None:
         pytest.skip("this transformers has no torchvision-free Qwen2VLImageProcessorPil")
     patcher = QwenImagePatcher(max_pixels=28 * 28 * 64)
-    img = _image(*hw, seed=hw[0])
+    img = random_image(*hw, seed=hw[0])
     ref = proc_cls(min_pixels=patcher.min_pixels, max_pixels=patcher.max_pixels)(
         images=[img], return_tensors="pt"
     )
@@ -62,7 +58,7 @@ def test_patcher_sizes_follow_smart_resize():
         iw, ih = p.input_wh((w, h))
         assert (ih, iw) == smart_resize(h, w, max_pixels=28 * 28 * 100)
         assert iw % 28 == 0 and ih % 28 == 0 and iw * ih <= 28 * 28 * 100
-    pv, grid, wh = p(_image(60, 90))
+    pv, grid, wh = p(random_image(60, 90))
     assert p.num_image_tokens(grid) == (wh[0] // 28) * (wh[1] // 28) == pv.shape[0] // 4
     with pytest.raises(ConfigError):
         p(np.zeros((10, 10), np.uint8))
@@ -80,7 +76,7 @@ def test_patcher_reads_the_checkpoint_config(qwen_dir):
 def test_random_model_output_is_never_an_exception(grounder):
     assert isinstance(grounder, Grounder)
     assert grounder.frame == "qwen2.5" and grounder.chat_template_source == "chat_template.jinja"
-    g = grounder.ground(_image(), "the red mug on the table")
+    g = grounder.ground(random_image(), "the red mug on the table")
     assert isinstance(g, Grounding)
     assert g.found is False and g.box_xyxy is None and g.error  # garbage from a random model
     assert g.raw_text  # what the model wrote is kept
@@ -89,8 +85,8 @@ def test_random_model_output_is_never_an_exception(grounder):
 
 
 def test_generation_is_greedy_and_deterministic(grounder):
-    a = grounder.generate_text(_image(seed=3), "a chair")
-    b = grounder.generate_text(_image(seed=3), "a chair")
+    a = grounder.generate_text(random_image(seed=3), "a chair")
+    b = grounder.generate_text(random_image(seed=3), "a chair")
     assert a == b
 
 
@@ -106,7 +102,7 @@ def test_model_sees_expanded_image_tokens_and_3d_positions(grounder, monkeypatch
         return pos, deltas
 
     monkeypatch.setattr(inner, "get_rope_index", spy)
-    img = _image(90, 130, seed=1)
+    img = random_image(90, 130, seed=1)
     inputs, input_wh = grounder.encode(img, "the lamp")
     assert input_wh == (140, 84)  # smart_resize(90, 130) -> (84, 140)
     ids = inputs["input_ids"][0]
@@ -126,23 +122,13 @@ def test_model_sees_expanded_image_tokens_and_3d_positions(grounder, monkeypatch
         torch.testing.assert_close(seen["grid"].cpu(), torch.tensor([[1, 6, 10]]))
 
 
-def _force_reply(grounder, monkeypatch, reply: str):
-    """Make generate() return the prompt followed by ``reply``'s tokens (the decoding/parsing under test)."""
-
-    def fake_generate(input_ids, **kwargs):
-        tail = grounder.tokenizer(reply, add_special_tokens=False, return_tensors="pt")["input_ids"]
-        return torch.cat([input_ids, tail.to(input_ids.device)], dim=1)
-
-    monkeypatch.setattr(grounder.model, "generate", fake_generate)
-
-
 def test_reply_is_parsed_in_the_qwen_frame_and_mapped_to_original_pixels(grounder, monkeypatch):
     reply = (
         '{"found": true, "bbox_2d": [21, 14, 63, 42], "label": "red mug", "category": "mug", '
         '"explanation": "it is red"}<|im_end|>{"bbox_2d": [0, 0, 1, 1]}'
     )
-    _force_reply(grounder, monkeypatch, reply)
-    g = grounder.ground(_image(60, 90), "the red mug")  # sent as 84 x 56
+    force_reply(grounder, monkeypatch, reply)
+    g = grounder.ground(random_image(60, 90), "the red mug")  # sent as 84 x 56
     assert g.found and g.error is None
     np.testing.assert_allclose(
         g.box_xyxy, [21 * 90 / 84, 14 * 60 / 56, 63 * 90 / 84, 42 * 60 / 56], atol=1e-6
@@ -154,8 +140,8 @@ def test_reply_is_parsed_in_the_qwen_frame_and_mapped_to_original_pixels(grounde
 
 def test_qwen_box_tokens_survive_decoding(grounder, monkeypatch):
     reply = "<|object_ref_start|>the mug<|object_ref_end|><|box_start|>(21,14),(63,42)<|box_end|><|im_end|>"
-    _force_reply(grounder, monkeypatch, reply)
-    g = grounder.ground(_image(60, 90), "the mug")
+    force_reply(grounder, monkeypatch, reply)
+    g = grounder.ground(random_image(60, 90), "the mug")
     assert g.raw_text == reply.removesuffix("<|im_end|>")  # special tokens kept, stop token cut
     assert g.found and g.label == "the mug"
     np.testing.assert_allclose(
@@ -164,8 +150,8 @@ def test_qwen_box_tokens_survive_decoding(grounder, monkeypatch):
 
 
 def test_not_found_sentence_is_a_clean_not_found(grounder, monkeypatch):
-    _force_reply(grounder, monkeypatch, "There is no such object in the image.<|im_end|>")
-    g = grounder.ground(_image(), "a unicorn")
+    force_reply(grounder, monkeypatch, "There is no such object in the image.<|im_end|>")
+    g = grounder.ground(random_image(), "a unicorn")
     assert not g.found and g.box_xyxy is None and g.raw_text == "There is no such object in the image."
 
 
@@ -174,12 +160,12 @@ def test_generation_failure_is_reported_not_raised(grounder, monkeypatch):
         raise RuntimeError("CUDA out of memory\nlots of detail")
 
     monkeypatch.setattr(grounder.model, "generate", boom)
-    g = grounder.ground(_image(), "the mug")
+    g = grounder.ground(random_image(), "the mug")
     assert not g.found and g.error == "generation failed: RuntimeError: CUDA out of memory"
 
 
 def test_ground_many_in_threads(grounder):
-    out = ground_many(grounder, [_image(seed=s) for s in range(3)], "the mug", concurrency=2)
+    out = ground_many(grounder, [random_image(seed=s) for s in range(3)], "the mug", concurrency=2)
     assert len(out) == 3 and all(isinstance(g, Grounding) for g in out)
 
 
@@ -189,7 +175,7 @@ def test_checkpoint_without_chat_template_uses_chatml(tmp_path, grounder):
     assert g2.chat_template is None and g2.chat_template_source == "built-in"
     # the built-in ChatML layout renders exactly what the checkpoint's template renders
     assert g2.build_prompt("the mug", (84, 56)) == grounder.build_prompt("the mug", (84, 56))
-    assert isinstance(g2.ground(_image(), "the mug"), Grounding)
+    assert isinstance(g2.ground(random_image(), "the mug"), Grounding)
 
 
 def test_clear_model_errors(tmp_path, qwen_dir):
@@ -221,7 +207,7 @@ def test_clear_model_errors(tmp_path, qwen_dir):
 def test_cuda_bf16_grounding_runs(qwen_dir):
     g = QwenVLGrounder(qwen_dir, device="cuda", dtype="auto", max_new_tokens=8)
     assert g.dtype in (torch.bfloat16, torch.float16)
-    assert isinstance(g.ground(_image(), "the mug"), Grounding)
+    assert isinstance(g.ground(random_image(), "the mug"), Grounding)
 
 
 # --------------------------------------------------------------------------- several targets
@@ -236,13 +222,13 @@ def test_ground_multi_uses_the_multi_prompt_and_reads_every_box(grounder, monkey
         ' {"bbox_2d": [0, 0, 28, 28], "label": "blue mug", "category": "mug", "explanation": "blue"}],'
         ' "explanation": "two mugs"}<|im_end|>'
     )
-    _force_reply(grounder, monkeypatch, reply)
-    m = grounder.ground_multi(_image(60, 90), "all the mugs")  # sent as 84 x 56
+    force_reply(grounder, monkeypatch, reply)
+    m = grounder.ground_multi(random_image(60, 90), "all the mugs")  # sent as 84 x 56
     assert m.error is None and [b.label for b in m.boxes] == ["red mug", "blue mug"]
     np.testing.assert_allclose(m.boxes[1].box_xyxy, [0, 0, 28 * 90 / 84, 28 * 60 / 56], atol=1e-6)
     assert m.extra["model"] == grounder.name and m.explanation == "two mugs"
-    _force_reply(grounder, monkeypatch, '{"objects": [], "explanation": "no knife"}<|im_end|>')
-    m = grounder.ground_multi(_image(), "the knife")
+    force_reply(grounder, monkeypatch, '{"objects": [], "explanation": "no knife"}<|im_end|>')
+    m = grounder.ground_multi(random_image(), "the knife")
     assert m.absent and m.explanation == "no knife"
 
 
@@ -251,5 +237,5 @@ def test_ground_multi_generation_failure_is_reported(grounder, monkeypatch):
         raise RuntimeError("out of memory")
 
     monkeypatch.setattr(grounder.model, "generate", boom)
-    m = grounder.ground_multi(_image(), "all the mugs")
+    m = grounder.ground_multi(random_image(), "all the mugs")
     assert not m.boxes and not m.absent and m.error == "generation failed: RuntimeError: out of memory"

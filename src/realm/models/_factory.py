@@ -2,7 +2,8 @@
 
 - :func:`build_grounder`: ``http(s)://HOST[:PORT][/PATH][#MODEL]`` (OpenAIGrounder; the model is MODEL
   after '#', else ``model=``, else the one model the server lists at GET /models), ``qwen:DIR`` (local
-  Qwen2.5-VL), ``sim[:KEY=VALUE,...]`` (SIMULATED grounder; needs the scene's ground truth).
+  Qwen2.5-VL), ``qwen3:DIR`` (local Qwen3-VL), ``sim[:KEY=VALUE,...]`` (SIMULATED grounder; needs the
+  scene's ground truth).
 - :func:`build_segmenter`: ``sam:DIR`` or a SAM / SAM 2 folder (SamBoxSegmenter), ``sim[:KEY=VALUE,...]``
   (SIMULATED segmenter).
 - :func:`build_chat_client`: ``http(s)://...[#MODEL]``: the OpenAI-compatible client (the same one that
@@ -46,18 +47,8 @@ def build_grounder(
     ms = parse_spec(spec)
     if ms.kind == "http":
         return _openai_client(ms, model=model, api_key_env=api_key_env, frame=frame, **options)
-    if ms.kind == "qwen":
-        if not ms.target:
-            raise ConfigError(
-                f"grounder spec {ms.text!r}: 'qwen:' needs a model directory, e.g. qwen:/models/Qwen2.5-VL-7B"
-            )
-        if frame is not None and parse_frame(frame) is not BoxFrame.QWEN25:
-            raise ConfigError(
-                f"grounder spec {ms.text!r}: a local Qwen2.5-VL answers in the qwen2.5 frame, not {frame!r}"
-            )
-        from realm.models._qwen_local import QwenVLGrounder
-
-        return QwenVLGrounder(ms.target, **options)
+    if ms.kind in ("qwen", "qwen3"):
+        return _local_qwen(ms, frame, **options)
     if ms.kind == "sim":
         from realm.sim import make_simulated_grounder
 
@@ -75,8 +66,29 @@ def build_grounder(
             )
         return make_simulated_grounder(ms.text, **options)
     raise ConfigError(
-        f"unknown grounder spec {ms.text!r}: expected http(s)://HOST[:PORT][/PATH][#MODEL], qwen:DIR or sim[:KEY=VALUE,...]"
+        f"unknown grounder spec {ms.text!r}: expected http(s)://HOST[:PORT][/PATH][#MODEL], qwen:DIR, qwen3:DIR or sim[:KEY=VALUE,...]"
     )
+
+
+def _local_qwen(ms: ModelSpec, frame: BoxFrame | str | None, **options: Any) -> Grounder:
+    """The local Qwen2.5-VL ('qwen:DIR') or Qwen3-VL ('qwen3:DIR'); each answers in one frame only."""
+    from realm.models._qwen3_local import Qwen3VLGrounder
+    from realm.models._qwen_local import QwenVLGrounder
+
+    cls, own, example = {
+        "qwen": (QwenVLGrounder, BoxFrame.QWEN25, "Qwen2.5-VL-7B"),
+        "qwen3": (Qwen3VLGrounder, BoxFrame.NORM1000, "Qwen3-VL-8B"),
+    }[ms.kind]
+    if not ms.target:
+        raise ConfigError(
+            f"grounder spec {ms.text!r}: '{ms.kind}:' needs a model directory, e.g. {ms.kind}:/models/{example}"
+        )
+    if frame is not None and parse_frame(frame) is not own:
+        name = example.rsplit("-", 1)[0]
+        raise ConfigError(
+            f"grounder spec {ms.text!r}: a local {name} answers in the {own} frame, not {frame!r}"
+        )
+    return cls(ms.target, **options)
 
 
 def build_segmenter(spec: str | ModelSpec, *, device: str = "cpu", **options: Any) -> BoxSegmenter:

@@ -17,7 +17,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -77,19 +77,26 @@ class QwenImagePatcher:
 
     @classmethod
     def from_model_dir(
-        cls, model_dir: Path, *, min_pixels: int = QWEN_MIN_PIXELS, max_pixels: int = QWEN_MAX_PIXELS
+        cls,
+        model_dir: Path,
+        *,
+        min_pixels: int = QWEN_MIN_PIXELS,
+        max_pixels: int = QWEN_MAX_PIXELS,
+        defaults: QwenImagePatcher | None = None,
     ) -> QwenImagePatcher:
-        """Patch geometry and normalisation from ``preprocessor_config.json``; the pixel budget is ours
-        (the view is resized before the model sees it, so the checkpoint's own budget never applies)."""
+        """Patch geometry and normalisation from ``preprocessor_config.json`` (``defaults``: what a key
+        the file lacks takes, Qwen2.5-VL's when None); the pixel budget is ours (the view is resized
+        before the model sees it, so the checkpoint's own budget never applies)."""
         prep = read_optional_json(model_dir / "preprocessor_config.json")
+        d = defaults or cls()
         return cls(
-            patch_size=int(prep.get("patch_size", 14)),
-            merge_size=int(prep.get("merge_size", 2)),
-            temporal_patch_size=int(prep.get("temporal_patch_size", 2)),
+            patch_size=int(prep.get("patch_size", d.patch_size)),
+            merge_size=int(prep.get("merge_size", d.merge_size)),
+            temporal_patch_size=int(prep.get("temporal_patch_size", d.temporal_patch_size)),
             min_pixels=int(min_pixels),
             max_pixels=int(max_pixels),
-            image_mean=_rgb_triple(prep.get("image_mean", CLIP_MEAN)),
-            image_std=_rgb_triple(prep.get("image_std", CLIP_STD)),
+            image_mean=_rgb_triple(prep.get("image_mean", d.image_mean)),
+            image_std=_rgb_triple(prep.get("image_std", d.image_std)),
         )
 
     @property
@@ -166,6 +173,11 @@ class QwenVLGrounder:
     answers are ``found=False`` with ``error`` set and ``raw_text`` kept.
     """
 
+    MODEL_CLASSES: ClassVar[dict[str, tuple[str, BoxFrame]]] = QWEN_MODEL_CLASSES
+    """config.json ``model_type`` -> (transformers class, box frame) this grounder loads."""
+    PATCHER_DEFAULTS: ClassVar[QwenImagePatcher] = QwenImagePatcher()
+    """Image preprocessing of a checkpoint whose preprocessor_config.json lacks a key."""
+
     def __init__(
         self,
         model_dir: str | Path,
@@ -182,14 +194,14 @@ class QwenVLGrounder:
         self.device = resolve_device(device)
         self.dtype = resolve_dtype(dtype, self.device)
         self.max_new_tokens = int(max_new_tokens)
-        classes = {k: v[0] for k, v in QWEN_MODEL_CLASSES.items()}
+        classes = {k: v[0] for k, v in self.MODEL_CLASSES.items()}
         kwargs = {} if attn_implementation is None else {"attn_implementation": attn_implementation}
         model, self.model_dir, model_type = load_local_model(
             model_dir, classes, what="supported Qwen VL model", dtype=self.dtype, **kwargs
         )
-        self.frame = QWEN_MODEL_CLASSES[model_type][1]
+        self.frame = self.MODEL_CLASSES[model_type][1]
         self.patcher = QwenImagePatcher.from_model_dir(
-            self.model_dir, min_pixels=min_pixels, max_pixels=max_pixels
+            self.model_dir, min_pixels=min_pixels, max_pixels=max_pixels, defaults=self.PATCHER_DEFAULTS
         )
         tf = require_transformers()
         try:

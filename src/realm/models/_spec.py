@@ -7,7 +7,11 @@ exactly as written, so paths, model names and option values keep their case)::
                                             (an evaluation tool, ``realm.sim``), e.g. "sim:p=0.3,seed=1"
     http(s)://HOST[:PORT][/PATH][#MODEL]    OpenAI-compatible chat-completions server
     qwen:DIR                                local Qwen2.5-VL transformers checkpoint
+    qwen3:DIR                               local Qwen3-VL transformers checkpoint (boxes in 0-1000)
     sam:DIR                                 local SAM / SAM 2 transformers checkpoint
+    sam3:DIR                                local SAM 3 checkpoint: box segmenter (its tracker), concept
+                                            segmenter (text -> every instance), mask source
+    sim-concept | sim-concept:KEY=VALUE,... SIMULATED segmenter that also answers concept prompts
     builtin                                 the rule-based text parser of the edit commands (no model)
     DIR                                     anything else: a folder (a SAM checkpoint for segmenters,
                                             a mask folder for mask sources)
@@ -24,9 +28,16 @@ from typing import Any, Literal
 
 from realm.errors import ConfigError
 
-SpecKind = Literal["sim", "http", "qwen", "sam", "builtin", "path"]
+SpecKind = Literal["sim", "sim-concept", "http", "qwen", "qwen3", "sam", "sam3", "builtin", "path"]
 
-_PREFIXES: tuple[tuple[str, SpecKind], ...] = (("qwen:", "qwen"), ("sam:", "sam"), ("sim:", "sim"))
+_PREFIXES: tuple[tuple[str, SpecKind], ...] = (
+    ("qwen:", "qwen"),
+    ("qwen3:", "qwen3"),
+    ("sam:", "sam"),
+    ("sam3:", "sam3"),
+    ("sim:", "sim"),
+    ("sim-concept:", "sim-concept"),
+)
 
 
 @dataclass(frozen=True)
@@ -45,8 +56,8 @@ class ModelSpec:
 
     @property
     def simulated(self) -> bool:
-        """True for 'sim' specs (evaluation tools reading ground truth)."""
-        return self.kind == "sim"
+        """True for 'sim' and 'sim-concept' specs (evaluation tools reading ground truth)."""
+        return self.kind in ("sim", "sim-concept")
 
 
 def parse_spec(spec: str | ModelSpec) -> ModelSpec:
@@ -60,6 +71,8 @@ def parse_spec(spec: str | ModelSpec) -> ModelSpec:
         return ModelSpec("http", url, fragment.strip(), text)
     if low == "sim":
         return ModelSpec("sim", "", "", text)
+    if low == "sim-concept":
+        return ModelSpec("sim-concept", "", "", text)
     if low == "builtin":
         return ModelSpec("builtin", "", "", text)
     for prefix, kind in _PREFIXES:
@@ -79,10 +92,10 @@ def is_simulated(spec_or_model: Any) -> bool:
 
 
 def sim_options(spec: str | ModelSpec, fields: dict[str, type], what: str) -> dict[str, Any]:
-    """The typed ``KEY=VALUE`` options of a 'sim' spec (``fields``: allowed key -> int, float or str);
-    :class:`ConfigError` naming the bad part."""
+    """The typed ``KEY=VALUE`` options of a 'sim' (or 'sim-concept') spec (``fields``: allowed key ->
+    int, float or str); :class:`ConfigError` naming the bad part."""
     ms = parse_spec(spec)
-    if ms.kind != "sim":
+    if not ms.simulated:
         raise ConfigError(f"{what} spec {ms.text!r}: must be 'sim' or 'sim:key=value,...'")
     if not ms.target:
         if ":" in ms.text:
