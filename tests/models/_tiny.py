@@ -162,21 +162,28 @@ def save_tiny_sam2(path: Path, *, seed: int = 0, side: int = TINY_SAM_SIDE) -> P
     return path
 
 
-def save_tiny_qwen_tokenizer(path: Path, *, vocab_size: int = 400):
-    """A byte-level BPE trained here on a few sentences, with Qwen's special tokens and a chat template."""
+def _train_bpe(texts: list[str], specials: list[str], vocab_size: int):
+    """A byte-level BPE ``tokenizers.Tokenizer`` trained on ``texts`` (specials get ids 0, 1, ...)."""
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
-    from transformers import PreTrainedTokenizerFast
 
     tok = Tokenizer(models.BPE())
     tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
     tok.decoder = decoders.ByteLevel()
     trainer = trainers.BpeTrainer(
         vocab_size=vocab_size,
-        special_tokens=QWEN_SPECIAL_TOKENS,
+        special_tokens=specials,
         initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
         show_progress=False,
     )
-    tok.train_from_iterator(_TOKENIZER_TEXT * 4, trainer)
+    tok.train_from_iterator(texts * 4, trainer)
+    return tok
+
+
+def save_tiny_qwen_tokenizer(path: Path, *, vocab_size: int = 400):
+    """A byte-level BPE trained here on a few sentences, with Qwen's special tokens and a chat template."""
+    from transformers import PreTrainedTokenizerFast
+
+    tok = _train_bpe(_TOKENIZER_TEXT, QWEN_SPECIAL_TOKENS, vocab_size)
     hf = PreTrainedTokenizerFast(
         tokenizer_object=tok,
         eos_token="<|im_end|>",
@@ -332,3 +339,123 @@ def force_reply(grounder, monkeypatch, reply: str) -> None:
         return torch.cat([input_ids, tail.to(input_ids.device)], dim=1)
 
     monkeypatch.setattr(grounder.model, "generate", fake_generate)
+
+
+TINY_SAM3_SIDE = 112
+"""Input side of the tiny SAM 3 (real checkpoints: 1008 = 72 patches of 14); the code reads it from the config."""
+
+_SAM3_PHRASES = ["red mug", "chair", "all the chairs", "the blue lamp", "table", "plant", "sofa", "window"]
+
+
+def save_tiny_clip_tokenizer(path: Path, *, vocab_size: int = 120):
+    """A byte-level BPE trained here on a few noun phrases, with CLIP's start / end / pad tokens."""
+    from tokenizers import processors
+    from transformers import PreTrainedTokenizerFast
+
+    tok = _train_bpe(_SAM3_PHRASES, ["<|endoftext|>", "<|startoftext|>"], vocab_size)
+    bos, eos = tok.token_to_id("<|startoftext|>"), tok.token_to_id("<|endoftext|>")
+    tok.post_processor = processors.TemplateProcessing(
+        single="<|startoftext|> $A <|endoftext|>",
+        special_tokens=[("<|startoftext|>", bos), ("<|endoftext|>", eos)],
+    )
+    hf = PreTrainedTokenizerFast(
+        tokenizer_object=tok,
+        bos_token="<|startoftext|>",
+        eos_token="<|endoftext|>",
+        pad_token="<|endoftext|>",
+    )
+    hf.save_pretrained(path)
+    return hf
+
+
+def _sam3_vision(side: int) -> dict:
+    """A 2-layer SAM 3 ViT (hidden 32, patch 14) with its FPN neck (hidden 32)."""
+    g = side // 14
+    vit = dict(
+        model_type="sam3_vit_model",
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        image_size=side,
+        patch_size=14,
+        window_size=4,
+        global_attn_indexes=[1],
+        pretrain_image_size=side // 2,
+    )
+    return dict(
+        backbone_config=vit, fpn_hidden_size=32, backbone_feature_sizes=[[4 * g] * 2, [2 * g] * 2, [g] * 2]
+    )
+
+
+def _sam3_detector_config(side: int, vocab_size: int, *, eos: int) -> dict:
+    """The tiny SAM 3 detector: CLIP text encoder (1 layer), DETR encoder / decoder (1 layer, 8 queries)."""
+    small = dict(hidden_size=32, num_attention_heads=2, intermediate_size=64)
+    return dict(
+        vision_config=_sam3_vision(side),
+        text_config=dict(
+            vocab_size=vocab_size,
+            hidden_size=32,
+            intermediate_size=64,
+            projection_dim=32,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            max_position_embeddings=32,
+            bos_token_id=eos - 1 if eos > 0 else 0,
+            eos_token_id=eos,
+            pad_token_id=eos,
+        ),
+        geometry_encoder_config=dict(num_layers=1, **small),
+        detr_encoder_config=dict(num_layers=1, **small),
+        detr_decoder_config=dict(num_layers=1, num_queries=8, **small),
+        mask_decoder_config=dict(hidden_size=32, num_upsampling_stages=3, num_attention_heads=2),
+    )
+
+
+def _sam3_tracker_config(side: int) -> dict:
+    """The tiny SAM 3 tracker: SAM 2 style prompt encoder and mask decoder (hidden 32)."""
+    cfg = _sam_prompt_and_decoder(side)
+    cfg["prompt_encoder_config"]["patch_size"] = 14  # SAM 3's patch: the embedding grid is side / 14
+    return dict(vision_config=_sam3_vision(side), image_size=side, **cfg)
+
+
+SAM3_PRESENCE_LOGIT = 4.0
+"""The tiny detector's presence logit (sigmoid 0.98): its instance scores are then about
+sigmoid(query logit), so that some pass the real 0.3 threshold (random init gives 0.25 at best)."""
+
+
+@torch.no_grad()
+def _calibrate_sam3_presence(detector) -> None:
+    """The presence head answers ~SAM3_PRESENCE_LOGIT for every image (as for a phrase that is there)."""
+    head = detector.detr_decoder.presence_head.layer3
+    head.weight.mul_(0.01)
+    head.bias.fill_(SAM3_PRESENCE_LOGIT)
+
+
+def save_tiny_sam3(path: Path, *, kind: str = "video", seed: int = 0, side: int = TINY_SAM3_SIDE) -> Path:
+    """A tiny SAM 3 saved to ``path`` with its tokenizer: ``kind`` "video" (``Sam3VideoModel``: detector
+    and tracker sharing one backbone, the layout of the released checkpoint), "detector" (``Sam3Model``)
+    or "tracker" (``Sam3TrackerModel``)."""
+    import transformers as tf
+
+    path.mkdir(parents=True, exist_ok=True)
+    tok = save_tiny_clip_tokenizer(path)
+    torch.manual_seed(seed)
+    det = _sam3_detector_config(side, len(tok), eos=tok.eos_token_id)
+    if kind == "detector":
+        model = tf.Sam3Model(tf.Sam3Config(**det)).eval()
+        _calibrate_sam3_presence(model)
+    elif kind == "tracker":
+        model = tf.Sam3TrackerModel(tf.Sam3TrackerConfig(**_sam3_tracker_config(side))).eval()
+        _calibrate_sam_heads(model, side, iou_bias=0.0)
+    elif kind == "video":
+        trk = dict(_sam3_tracker_config(side), memory_attention_hidden_size=32, memory_encoder_hidden_size=32)
+        trk.update(memory_encoder_output_channels=16, mem_dim=16)
+        model = tf.Sam3VideoModel(tf.Sam3VideoConfig(detector_config=det, tracker_config=trk)).eval()
+        _calibrate_sam3_presence(model.detector_model)
+    else:
+        raise ValueError(kind)
+    model.save_pretrained(path)
+    prep = {"image_processor_type": "Sam3ImageProcessor", "image_mean": [0.5] * 3, "image_std": [0.5] * 3}
+    (path / "preprocessor_config.json").write_text(json.dumps(prep))
+    return path

@@ -32,7 +32,7 @@ def build(
 
     Args:
         path: scene path (folder with a 3DGS PLY and cameras), or a dataset root.
-        masks: mask source: 'sim[:seed=S]' (simulated, synthetic scenes only), 'sam:MODEL_DIR', or a folder.
+        masks: mask source: 'sim[:seed=S]' (simulated, synthetic scenes only), 'sam:MODEL_DIR', 'sam3:MODEL_DIR' (automatic masks) or 'sam3:MODEL_DIR#PHRASE,...' (concept masks), or a folder.
         out: output folder of the field (field.json + tensors.pt); of a dataset root: the per-scene fields.
         device: 'auto', 'cpu' or 'cuda[:i]'.
         backend: renderer backend: 'auto', 'torch' or 'gsplat'.

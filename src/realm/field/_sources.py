@@ -6,6 +6,8 @@ Specs (``realm field build --masks``):
   (``gt_ids/<view>.png``) under the documented error model of :mod:`realm.sim` (an evaluation tool);
   any ``SimMaskConfig`` field may be set too (``sim:seed=0,min_region_px=8,boundary_px_max=1``);
 * ``sam:MODEL_DIR``: SAM automatic mask generation (transformers) on the training images;
+* ``sam3:MODEL_DIR``: SAM 3 automatic masks (its tracker prompted with a point grid) on the training
+  images; ``sam3:MODEL_DIR#PHRASE,PHRASE,...``: SAM 3 concept masks, every instance of each phrase;
 * ``DIR``: masks on disk, matched to views by file stem:
   ``DIR/<stem>.png`` grey-level id maps (Gaussian Grouping's ``object_mask/``, already associated
   across views unless ``DIR/masks.json`` says ``{"associated": false}``), or ``DIR/<stem>/*.png``
@@ -66,6 +68,18 @@ def load_masks(
             maps[n] = lambda p=p: read_id_map(p)
         src = SimulatedMaskSource(maps, seed=seed, cfg=SimMaskConfig(**opts))
         return MaskSet(list(src), False, src.name)
+    if ms.kind == "sam3" and ms.target:
+        from realm.models._sam3 import sam3_instance_masks
+
+        model_dir, _, phrases = ms.target.partition("#")
+        views = ((names[i], _training_image(cameras, i, "SAM 3 masks")) for i in range(len(cameras)))
+        it3: Iterable[tuple[str, np.ndarray]] = views
+        if progress:
+            from realm._progress import track
+
+            it3 = track(views, description="SAM 3 masks", total=len(cameras))
+        masks = list(sam3_instance_masks(model_dir, it3, phrases=phrases.split(","), device=device))
+        return MaskSet(masks, False, f"sam3:{Path(model_dir).name}" + (f"#{phrases}" if phrases else ""))
     if ms.kind == "sam":
         from realm.models import SamAutomaticMaskGenerator, SamBoxSegmenter
 
@@ -79,17 +93,14 @@ def load_masks(
 
             it = track(it, description="SAM automatic masks")
         for i in it:
-            image_path = cameras.image_paths[i]
-            if image_path is None or not Path(image_path).is_file():
-                raise SceneFormatError(
-                    image_path or names[i], "training image missing (SAM masks need the images)"
-                )
-            img = read_image(image_path, "RGB")
+            img = _training_image(cameras, i, "SAM masks")
             masks.append(InstanceMasks(view=names[i], ids=amg.generate_id_map(img), associated=False))
         return MaskSet(masks, False, f"sam:{Path(model_dir).name}")
     d = Path(ms.target)
     if ms.kind != "path" or not d.is_dir():
-        raise ConfigError(f"--masks {spec!r}: expected 'sim', 'sam:MODEL_DIR' or a folder of masks")
+        raise ConfigError(
+            f"--masks {spec!r}: expected 'sim', 'sam:MODEL_DIR', 'sam3:MODEL_DIR[#PHRASE,...]' or a folder of masks"
+        )
     associated = True
     meta = d / "masks.json"
     if meta.is_file():
@@ -122,3 +133,13 @@ def load_masks(
             )
     any_unassoc = any(not m.associated for m in masks)
     return MaskSet(masks, not any_unassoc, f"dir:{d.name}")
+
+
+def _training_image(cameras: Cameras, i: int, what: str) -> np.ndarray:
+    """Training image ``i`` as (H, W, 3) uint8 RGB; SceneFormatError naming it when it is missing."""
+    image_path = cameras.image_paths[i]
+    if image_path is None or not Path(image_path).is_file():
+        raise SceneFormatError(
+            image_path or cameras.names[i], f"training image missing ({what} need the images)"
+        )
+    return read_image(image_path, "RGB")

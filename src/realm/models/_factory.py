@@ -4,8 +4,9 @@
   after '#', else ``model=``, else the one model the server lists at GET /models), ``qwen:DIR`` (local
   Qwen2.5-VL), ``qwen3:DIR`` (local Qwen3-VL), ``sim[:KEY=VALUE,...]`` (SIMULATED grounder; needs the
   scene's ground truth).
-- :func:`build_segmenter`: ``sam:DIR`` or a SAM / SAM 2 folder (SamBoxSegmenter), ``sim[:KEY=VALUE,...]``
-  (SIMULATED segmenter).
+- :func:`build_segmenter`: ``sam:DIR`` or a SAM / SAM 2 folder (SamBoxSegmenter), ``sam3:DIR`` (SAM 3:
+  box and concept prompts), ``sim[:KEY=VALUE,...]`` (SIMULATED segmenter), ``sim-concept[:KEY=VALUE,...]``
+  (SIMULATED segmenter that answers concept prompts too).
 - :func:`build_chat_client`: ``http(s)://...[#MODEL]``: the OpenAI-compatible client (the same one that
   grounds) for text prompts.
 
@@ -91,19 +92,47 @@ def _local_qwen(ms: ModelSpec, frame: BoxFrame | str | None, **options: Any) -> 
     return cls(ms.target, **options)
 
 
-def build_segmenter(spec: str | ModelSpec, *, device: str = "cpu", **options: Any) -> BoxSegmenter:
-    """The box segmenter ``spec`` names: ``sam:DIR`` or a SAM / SAM 2 folder, or ``sim[:KEY=VALUE,...]``."""
+def build_segmenter(
+    spec: str | ModelSpec,
+    *,
+    device: str = "cpu",
+    ground_truth: GroundTruth | None = None,
+    **options: Any,
+) -> BoxSegmenter:
+    """The box segmenter ``spec`` names: ``sam:DIR`` or a SAM / SAM 2 folder, ``sam3:DIR`` (SAM 3: its
+    tracker for boxes, its detector for concept prompts), ``sim[:KEY=VALUE,...]``, or
+    ``sim-concept[:KEY=VALUE,...]`` (SIMULATED, concept prompts too; bound to ``ground_truth``, the
+    synthetic scene's prompt tables)."""
     ms = parse_spec(spec)
     if ms.kind == "sim":
         from realm.sim import make_simulated_segmenter
 
         return make_simulated_segmenter(ms.text, **options)
+    if ms.kind == "sim-concept":
+        from realm.sim import make_simulated_concept_segmenter
+
+        if ground_truth is None:
+            raise ConfigError(
+                f"segmenter spec {ms.text!r}: a simulated concept segmenter needs a synthetic scene's ground truth"
+            )
+        return make_simulated_concept_segmenter(
+            ms.text,
+            instances=ground_truth.instances,
+            prompts=ground_truth.prompts,
+            set_queries=ground_truth.set_queries,
+            **options,
+        )
+    if ms.kind == "sam3" and ms.target:
+        from realm.models._sam3 import Sam3Segmenter
+
+        return Sam3Segmenter(ms.target, device=device, **options)
     if ms.kind in ("sam", "path") and ms.target:
         from realm.models._sam import SamBoxSegmenter
 
         return SamBoxSegmenter(ms.target, device=device, **options)
     raise ConfigError(
-        f"unknown segmenter spec {ms.text!r}: expected sim[:KEY=VALUE,...], sam:DIR or a SAM folder"
+        f"unknown segmenter spec {ms.text!r}: expected sim[:KEY=VALUE,...], sim-concept[:KEY=VALUE,...], "
+        "sam:DIR, sam3:DIR or a SAM folder"
     )
 
 

@@ -13,6 +13,7 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -70,6 +71,13 @@ class SamBoxSegmenter:
     removed, thresholded at ``mask_threshold``). Boxes are XYXY continuous pixels of the original image.
     """
 
+    MODEL_CLASSES: ClassVar[dict[str, str]] = SAM_MODEL_CLASSES
+    """config.json ``model_type`` -> transformers class this segmenter loads."""
+    PIXEL_MEAN: ClassVar[tuple[float, float, float]] = IMAGENET_MEAN
+    """Per-channel mean where the checkpoint's preprocessor_config.json gives none."""
+    PIXEL_STD: ClassVar[tuple[float, float, float]] = IMAGENET_STD
+    """Per-channel std where the checkpoint's preprocessor_config.json gives none."""
+
     def __init__(
         self,
         model_dir: str | Path,
@@ -84,9 +92,7 @@ class SamBoxSegmenter:
             raise ConfigError(f"cache_size {cache_size}: must be >= 1")
         self.device = resolve_device(device)
         self.dtype = resolve_dtype(dtype, self.device)
-        model, self.model_dir, model_type = load_local_model(
-            model_dir, SAM_MODEL_CLASSES, what="SAM model", dtype=self.dtype
-        )
+        model, self.model_dir, model_type = self._load(model_dir)
         self.model = model.to(device=self.device, dtype=self.dtype).eval()
         self.model_type: str = model_type
         self.multimask = bool(multimask)
@@ -97,13 +103,17 @@ class SamBoxSegmenter:
         # The square frame the prompt encoder normalises coordinates by (= the vision input side).
         self.target_length = int(self.model.config.prompt_encoder_config.image_size)
         prep = read_optional_json(self.model_dir / "preprocessor_config.json")
-        self.pixel_mean = tuple(float(v) for v in prep.get("image_mean", IMAGENET_MEAN))
-        self.pixel_std = tuple(float(v) for v in prep.get("image_std", IMAGENET_STD))
+        self.pixel_mean = tuple(float(v) for v in prep.get("image_mean", self.PIXEL_MEAN))
+        self.pixel_std = tuple(float(v) for v in prep.get("image_std", self.PIXEL_STD))
         if len(self.pixel_mean) != 3 or len(self.pixel_std) != 3:
             raise ModelError(f"{self.model_dir}/preprocessor_config.json: image_mean/image_std need 3 values")
 
         self._cache: OrderedDict[str, SamImageState] = OrderedDict()
         self._lock = threading.RLock()
+
+    def _load(self, model_dir: str | Path) -> tuple[Any, Path, str]:
+        """(model on CPU, its directory, its model_type) of a checkpoint of :attr:`MODEL_CLASSES`."""
+        return load_local_model(model_dir, self.MODEL_CLASSES, what="SAM model", dtype=self.dtype)
 
     @classmethod
     def from_config(cls, cfg: SamSegmenterConfig) -> SamBoxSegmenter:

@@ -7,6 +7,9 @@ segmenter and mask source are EVALUATION TOOLS, not models: they read a view's g
 (docs/SIMULATED_MODELS.md), so that the 3D pipeline can be measured without weights.
 """
 
+from realm.sim._concept import SimConceptConfig as SimConceptConfig
+from realm.sim._concept import SimulatedConceptSegmenter as SimulatedConceptSegmenter
+from realm.sim._concept import make_simulated_concept_segmenter as make_simulated_concept_segmenter
 from realm.sim._gt import GroundTruth as GroundTruth
 from realm.sim._gt import Instance as Instance
 from realm.sim._gt import load_ground_truth as load_ground_truth
