@@ -5,16 +5,18 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 from realm._util import resolve_device
 from realm.agent._config import QueryConfig
 from realm.agent._oracle import GroundTruthSource, ground_truth_oracle
 from realm.agent._query import QueryEngine, QueryResult
+from realm.agent._route import Route, choose_route, run_concept_query
 from realm.agent._set_query import run_set_query
 from realm.agent._sets import TARGET_MODES, SetConfig, TargetMode, wants_many
 from realm.errors import ConfigError
 from realm.field import IdentityField
+from realm.models._concept import ConceptSegmenter
 from realm.models._spec import is_simulated
 from realm.models._types import BoxSegmenter, Grounder
 from realm.scene import Cameras, GaussianScene, LoadedScene
@@ -49,14 +51,17 @@ class Agent:
             :class:`IdentityField`.
         grounder: a model spec (``'sim[:p=..,seed=..]'``, ``http(s)://HOST[:PORT][/PATH][#MODEL]``,
             ``'qwen:DIR'``; see :mod:`realm.models._spec`) or a grounder object.
-        segmenter: a spec (``'sim[:..]'``, ``'sam:DIR'`` or a SAM folder) or a segmenter object; None:
-            ``'sim'`` with a simulated grounder (a real grounder needs a real segmenter or 'sim').
+        segmenter: a spec (``'sim[:..]'``, ``'sim-concept[:..]'``, ``'sam:DIR'``, ``'sam3:DIR'`` or a SAM
+            folder) or a segmenter object; None: ``'sim'`` with a simulated grounder (a real grounder
+            needs a real segmenter or 'sim'). One that answers concept prompts (``sam3:DIR``,
+            ``sim-concept``) also answers explicit noun phrases without the MLLM (``route``).
         cfg: the default :class:`QueryConfig` (a query's own ``cfg=`` applies to it alone).
         sets: the default set rule of multi-target queries (``query(..., targets="many")``).
         ground_truth: the ground-truth id maps simulated models read (evaluation only). None: rendered
             from the synthetic scene's files when a model is simulated.
         model, api_key_env: model name and API-key variable of an HTTP grounder.
         device, backend: torch device and renderer backend.
+        route: the default query route, "auto", "concept" or "mllm" (:mod:`realm.agent._route`).
 
     SIMULATED models (``'sim'``) are evaluation tools that read ground truth (``realm.sim``); real
     models never see it.
@@ -76,6 +81,7 @@ class Agent:
         api_key_env: str = "OPENAI_API_KEY",
         device: str = "auto",
         backend: str = "auto",
+        route: Route = "auto",
     ):
         from realm.field._build import split_cameras
         from realm.models._factory import build_grounder, build_segmenter
@@ -113,8 +119,12 @@ class Agent:
             else grounder
         )
         self.segmenter: BoxSegmenter = (
-            build_segmenter(segmenter, device=str(dev)) if isinstance(segmenter, str) else segmenter
+            build_segmenter(segmenter, device=str(dev), ground_truth=truth)
+            if isinstance(segmenter, str)
+            else segmenter
         )
+        self.route: Route = route
+        """The default query route ("auto": the rule of realm.agent._route; "concept"; "mllm")."""
         self.sets = sets
         """The default set rule of multi-target queries."""
         self.engine = QueryEngine(
@@ -145,16 +155,39 @@ class Agent:
         on_stage: Callable[[str], None] | None = None,
         targets: TargetMode = "one",
         sets: SetConfig | None = None,
+        route: Route | None = None,
     ) -> QueryResult:
         """Ground ``sentence`` in the scene; ``cfg`` (default: the agent's) applies to this query only.
 
         ``targets``: "one" (default: the single-object REALM path), "many" (set voting over views,
         zero or more targets, "not found" an answer: a :class:`~realm.agent._set_query.SetQueryResult`), or
         "auto" ("many" when the sentence asks for several objects, :func:`~realm.agent._sets.wants_many`).
-        ``sets``: the set rule (default: the agent's ``sets``)."""
+        ``sets``: the set rule (default: the agent's ``sets``). ``route``: "auto" (explicit noun phrases to
+        the concept segmenter when the segmenter answers concept prompts, the rest to the MLLM:
+        :mod:`realm.agent._route`), "concept" or "mllm" (default: the agent's ``route``); the result's
+        ``route`` says which path answered."""
         if targets not in TARGET_MODES:
             raise ConfigError(f"targets={targets!r}: expected one of {', '.join(TARGET_MODES)}")
-        if targets == "many" or (targets == "auto" and wants_many(sentence)):
+        many = targets == "many" or (targets == "auto" and wants_many(sentence))
+        path, why = choose_route(sentence, route or self.route, self.segmenter, many=many)
+        if path == "concept":
+            concept = cast(ConceptSegmenter, self.segmenter)
+            return run_concept_query(self.engine, sentence, concept, cfg=cfg, on_stage=on_stage, reason=why)
+        result = self._query_mllm(sentence, cfg=cfg, on_stage=on_stage, many=many, sets=sets)
+        result.route, result.route_reason = "mllm", why
+        return result
+
+    def _query_mllm(
+        self,
+        sentence: str,
+        *,
+        cfg: QueryConfig | None,
+        on_stage: Callable[[str], None] | None,
+        many: bool,
+        sets: SetConfig | None,
+    ) -> QueryResult:
+        """The MLLM path (single-target REALM, or set voting when ``many``)."""
+        if many:
             return run_set_query(
                 self.engine,
                 sentence,

@@ -108,6 +108,11 @@ class QueryResult:
     accounting: dict[str, Any] = field(default_factory=dict)
     """What the query cost in model calls (:meth:`realm.models.QueryAccounting.summary`: MLLM calls,
     sequential rounds and their spans, images and sizes sent, tokens, SAM calls, seconds per stage)."""
+    route: str = "mllm"
+    """Which path answered: "mllm" (MLLM grounding + box segmenter) or "concept" (a concept segmenter,
+    no MLLM call; ``realm.agent._route``)."""
+    route_reason: str = ""
+    """Why the router chose that path (the rule's reason, or the ``--route`` override)."""
 
     def to_json(self) -> dict[str, Any]:
         """The JSON form written as ``result.json`` (masks as counts)."""
@@ -128,6 +133,8 @@ class QueryResult:
             "verify_answers": [a.summary() for a in self.verify_answers],
             "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
             "accounting": self.accounting,
+            "route": self.route,
+            "route_reason": self.route_reason,
             "config": self.config,
         }
 

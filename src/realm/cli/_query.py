@@ -32,6 +32,7 @@ def query(
     sets: SetConfig = SetConfig(),
     device: str = "auto",
     backend: str = "auto",
+    route: Literal["auto", "concept", "mllm"] = "auto",
 ) -> int:
     """Ground SENTENCE in the 3DGS scene at PATH and write the 3D mask, the object PLY, overlays and result.json.
 
@@ -41,13 +42,18 @@ def query(
         field: identity field folder (from `realm field build`).
         mllm: 'sim[:p=0.3,seed=0]' (simulated grounder, synthetic scenes only), an OpenAI-compatible base URL, or 'qwen:DIR'.
         model: model name for an HTTP grounder (e.g. Qwen/Qwen2.5-VL-7B-Instruct).
-        sam: segmenter: 'sim' or a SAM/SAM2 model folder (default: 'sim' with a simulated grounder).
+        sam: segmenter: 'sim', 'sim-concept' (simulated, answers concept prompts too), a SAM/SAM2 model
+            folder or 'sam3:DIR' (SAM 3: tracker for boxes, detector for concept prompts); default 'sim'
+            with a simulated grounder.
         api_key_env: environment variable holding the API key (never printed).
         out: output folder.
         targets: 'one' (the single-object path), 'many' (every object the sentence names, or "not
             found": set voting over views; target_masks.npy holds each target), 'auto' ('many' when the
             sentence asks for several: all, every, both, a number, "and").
         sets: the set rule of --targets many (votes / views showing an id).
+        route: 'auto' (explicit noun phrases such as "the red mug" go to the concept segmenter when --sam
+            answers concept prompts, with no MLLM call; sentences that need reasoning go to the MLLM),
+            'concept' or 'mllm' (force a path). result.json's "route" says which path answered.
     """
     from rich.console import Console
 
@@ -57,7 +63,7 @@ def query(
     con = Console(stderr=True)
     with con.status("opening scene, field and models") as status:
         s = open_agent(con, path, field, mllm, sam, model, api_key_env, cfg, device, backend)
-        r = s.query(sentence, on_stage=lambda st: status.update(st), targets=targets, sets=sets)
+        r = s.query(sentence, on_stage=lambda st: status.update(st), targets=targets, sets=sets, route=route)
     write_query_outputs(
         s.engine,
         r,
@@ -80,6 +86,11 @@ def query(
         )
     else:
         print(r.message if r.message.startswith("not found") else f"not found: {r.message}")
+    acc = r.accounting
+    print(
+        f"route: {r.route} ({r.route_reason}); {acc.get('mllm_calls', 0)} MLLM calls in "
+        f"{acc.get('mllm_rounds', 0)} rounds, {acc.get('sam_calls', 0)} segmenter calls"
+    )
     print(
         f"time: total {t['total']:.2f}s = MLLM {t['mllm_total']:.2f}s + SAM {t['sam_total']:.2f}s + ours {t['ours_total']:.2f}s"
     )
