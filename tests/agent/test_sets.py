@@ -132,7 +132,8 @@ def test_single_object_query_is_the_default_path_unchanged(world, agent):
     base = agent.engine.run(text, agent.grounder, agent.segmenter)
     r = agent.query(text)
     assert type(r) is type(base) and (r.mask3d == base.mask3d).all()
-    assert _untimed(r.to_json()) == _untimed(base.to_json())
+    assert (r.route, r.route_reason) == ("mllm", "no concept segmenter configured")  # the router's note
+    assert _untimed(r.to_json()) == {**_untimed(base.to_json()), "route_reason": r.route_reason}
     # the set path on a one-object sentence names the same object
     many = agent.query(text, targets="many")
     assert [t.id for t in many.targets] == [base.target_id]
