@@ -89,6 +89,24 @@ def test_ablation_rows_exist(bench):
         assert title in report
 
 
+def test_route_table_shows_the_mllm_and_the_routed_path_side_by_side(bench):
+    out, res = bench
+    rows = {r.method: r for r in res.plan.routes}
+    assert set(rows) == {"mllm", "routed"} and all(r.p == 0.3 for r in rows.values())
+    mllm, routed = res.runs[rows["mllm"].run], res.runs[rows["routed"].run]
+    assert rows["mllm"].run == next(r.run for r in res.plan.main if r.method == "full" and r.p == 0.3)
+    mq, rq = mllm.scenes["standard"].queries, routed.scenes["standard"].queries
+    assert [q["query"] for q in mq] == [q["query"] for q in rq]  # the same explicit queries
+    assert all(q["route"] == "mllm" and q["mllm_calls"] > 0 and q["mllm_rounds"] >= 1 for q in mq)
+    assert all(q["route"] == "concept" and q["mllm_calls"] == 0 and q["mllm_rounds"] == 0 for q in rq)
+    assert all(q["sam_calls"] > 0 for q in rq) and _unit(routed.miou) and _unit(routed.right_object_rate)
+    report = (out / "report.md").read_text()
+    assert "## Query routes side by side" in report and "routed (noun phrases: concept segmenter)" in report
+    assert "| 100.0% | 0.0 / 0.00 |" in report  # every query on the concept path, no MLLM call
+    doc = json.loads((out / "results.json").read_text())
+    assert [r["method"] for r in doc["route_table"]] == ["mllm", "routed"]
+
+
 def test_p0_full_method_finds_every_resolvable_object(bench):
     out, res = bench
     full = res.runs[next(r.run for r in res.plan.main if r.method == "full" and r.p == 0.0)]

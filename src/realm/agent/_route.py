@@ -33,9 +33,10 @@ from __future__ import annotations
 
 import re
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import asdict
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -192,11 +193,10 @@ def run_concept_query(
                 pos = list(range(min(k, len(cand.images))))
             asked = cand.subset(pos)
         with acc.stage("concept_global"):
-            best = lambda a, _i: 0 if a.instances else None  # noqa: E731 (most confident first)
-            answers = _concept_answers(engine, concept, query, asked, timer, "global", best)
+            answers = _concept_answers(engine, concept, query, asked, timer, "global", _most_confident)
         with timer.add("ours_vote"):
             votes, scores = _vote(answers)
-        common: dict = dict(
+        common: dict[str, Any] = dict(
             query=query,
             global_answers=answers,
             global_views=list(asked.cameras.names),
@@ -222,7 +222,24 @@ def run_concept_query(
     return result
 
 
-def _local(engine, concept, query, cfg, cand, votes, scores, timer, acc, stage, common) -> QueryResult:
+def _most_confident(a: ConceptMasks, _view: int) -> int | None:
+    """The first instance (answers come most confident first), or None when there is none."""
+    return 0 if a.instances else None
+
+
+def _local(
+    engine: QueryEngine,
+    concept: ConceptSegmenter,
+    query: str,
+    cfg: QueryConfig,
+    cand: RenderedViews,
+    votes: Counter[int],
+    scores: dict[int, float],
+    timer: StageTimer,
+    acc: QueryAccounting,
+    stage: Callable[[str], None],
+    common: dict[str, Any],
+) -> QueryResult:
     """The winner's coarse mask, its local views segmented, the refinement (the concept path's second half)."""
     target = _leader(votes, scores)
     with timer.add("ours_coarse"):

@@ -147,6 +147,7 @@ class AccuracyResult:
             "scenes": {k: asdict(v) for k, v in self.scenes.items()},
             "main_table": [asdict(r) for r in self.plan.main],
             "ablation_table": [asdict(r) for r in self.plan.ablations],
+            "route_table": [asdict(r) for r in self.plan.routes],
             "runs": {k: asdict(v) for k, v in self.runs.items()},
         }
 
@@ -505,12 +506,23 @@ def run_fingerprint(cfg: AccuracyConfig, spec: RunSpec, info: SceneInfo, field_r
             "grounder": asdict(SimGrounderConfig()),
             "segmenter": asdict(SimSegmenterConfig()),
             "query": asdict(spec.query_config(cfg.query)),
+            **_route_fingerprint(spec),
             "kinds": list(cfg.kinds),
             "queries_per_kind": cfg.queries_per_kind,
             "correct_iou": cfg.correct_iou,
             "git_commit": commit,
         }
     )
+
+
+def _route_fingerprint(spec: RunSpec) -> dict[str, Any]:
+    """A routed run's route and concept-segmenter error model (nothing for an MLLM-only run, whose
+    fingerprint is then what it was before routes existed)."""
+    if spec.route == "mllm":
+        return {}
+    from realm.sim import SimConceptConfig
+
+    return {"route": spec.route, "concept_segmenter": asdict(SimConceptConfig())}
 
 
 def _run_path(out: Path, scene: str, key: str) -> Path:
@@ -663,7 +675,7 @@ def _run_scene(
     (timings 'scenes' and 'queries')."""
     from realm.agent import Agent, ground_truth_oracle, read_ground_truth
     from realm.eval._runner import evaluate
-    from realm.models import build_grounder
+    from realm.models import build_grounder, build_segmenter
     from realm.scene import load_scene
 
     tally = _Tally({}, {r.key: {} for r in the_plan.runs})
@@ -733,6 +745,9 @@ def _run_scene(
         # one engine per scene: candidate views (K-means, renders, id maps) are cached per
         # view-choice configuration and shared by every run and error rate
         run_agent = agent.with_models(grounder=grounders[spec.p])
+        if spec.route != "mllm":  # the router: noun phrases to the SIMULATED concept segmenter
+            concept = build_segmenter(f"sim-concept:seed={cfg.seed}", ground_truth=truth)
+            run_agent = run_agent.with_models(segmenter=concept)
         base = bar.completed(t_q)
 
         def on_query(k: int, n: int, text: str, base=base, spec=spec) -> None:

@@ -119,6 +119,10 @@ class AccuracyConfig:
     """Simulated-MLLM error rates p (share of answers naming a wrong visible object) of the main table."""
     baseline: bool = True
     """Also run the single-view baseline (no global vote, no local stage) at every error rate."""
+    routed_error_rates: tuple[float, ...] = ()
+    """Error rates at which the full method also runs on the routed path: the query router sends
+    explicit noun phrases to the SIMULATED concept segmenter (``sim-concept``, no MLLM call) and the
+    other queries to the simulated MLLM; the route table shows it beside the MLLM path."""
     ablation_p: float = 0.3
     """Error rate at which the ablations run."""
     ablations: tuple[str, ...] = (
@@ -183,7 +187,7 @@ class AccuracyConfig:
         bad = [a for a in self.ablations if a not in ABLATIONS]
         if bad:
             raise ConfigError(f"ablations={self.ablations}: choose among {', '.join(ABLATIONS)}")
-        rates = [*self.error_rates, self.ablation_p]
+        rates = [*self.error_rates, self.ablation_p, *self.routed_error_rates]
         if not self.error_rates or any(not 0.0 <= p <= 1.0 for p in rates):
             raise ConfigError(f"error rates {rates} must be in [0, 1] (and at least one given)")
         if not self.kinds:
@@ -204,12 +208,13 @@ class AccuracyConfig:
     @staticmethod
     def quick() -> AccuracyConfig:
         """The CI-sized suite (minutes on 2 CPU cores): one small 8-object scene, error rates 0 and
-        0.3, three ablations at 0.3, one explicit query per object, a short field training, and half the
+        0.3, three ablations at 0.3, the routed path at 0.3, one explicit query per object, a short field training, and half the
         paper's refinement steps (``QUICK_QUERY``)."""
         return AccuracyConfig(
             scenes=("standard",),
             preset="small",
             error_rates=(0.0, 0.3),
+            routed_error_rates=(0.3,),
             ablations=("no-global", "no-local", "random-views"),
             n_cluster_sweep=(),
             n_global_sweep=(),
@@ -250,6 +255,9 @@ class RunSpec:
     """Simulated-MLLM error rate."""
     overrides: tuple[tuple[str, Any], ...]
     """QueryConfig fields set away from ``AccuracyConfig.query``."""
+    route: str = "mllm"
+    """"mllm": every query to the simulated MLLM; "auto": the query router, explicit noun phrases to the
+    SIMULATED concept segmenter (``AccuracyConfig.routed_error_rates``)."""
 
     def query_config(self, base: QueryConfig) -> QueryConfig:
         return dataclasses.replace(base, **dict(self.overrides))
@@ -275,12 +283,16 @@ class Plan:
     """Distinct runs (a run that two rows share, e.g. ``n_cluster=24`` = the full method, runs once)."""
     main: tuple[TableRow, ...]
     ablations: tuple[TableRow, ...]
+    routes: tuple[TableRow, ...] = ()
+    """The route table: at each routed error rate the MLLM path and the routed path."""
 
 
-def _run(p: float, overrides: dict[str, Any], base: QueryConfig) -> RunSpec:
+def _run(p: float, overrides: dict[str, Any], base: QueryConfig, route: str = "mllm") -> RunSpec:
     eff = {k: v for k, v in overrides.items() if getattr(base, k) != v}
     key = ",".join([f"p={p:g}"] + [f"{k}={v}" for k, v in sorted(eff.items())])
-    return RunSpec(key, float(p), tuple(sorted(eff.items())))
+    if route != "mllm":
+        key += f",route={route}"
+    return RunSpec(key, float(p), tuple(sorted(eff.items())), route)
 
 
 def plan(cfg: AccuracyConfig) -> Plan:
@@ -288,8 +300,8 @@ def plan(cfg: AccuracyConfig) -> Plan:
     base = cfg.query
     runs: dict[str, RunSpec] = {}
 
-    def add(p: float, overrides: dict[str, Any]) -> str:
-        r = _run(p, overrides, base)
+    def add(p: float, overrides: dict[str, Any], route: str = "mllm") -> str:
+        r = _run(p, overrides, base, route)
         runs.setdefault(r.key, r)
         return r.key
 
@@ -313,4 +325,8 @@ def plan(cfg: AccuracyConfig) -> Plan:
             for v in values:
                 title = f"{field_name} = {v}" + (" (default)" if getattr(base, field_name) == v else "")
                 ab.append(TableRow(title, add(pa, {field_name: v}), f"{field_name}={v}", pa))
-    return Plan(tuple(runs.values()), tuple(main), tuple(ab))
+    routes = []
+    for p in cfg.routed_error_rates:
+        routes.append(TableRow("MLLM path (REALM full)", add(p, {}), "mllm", p))
+        routes.append(TableRow("routed (noun phrases: concept segmenter)", add(p, {}, "auto"), "routed", p))
+    return Plan(tuple(runs.values()), tuple(main), tuple(ab), tuple(routes))

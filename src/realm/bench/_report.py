@@ -119,6 +119,30 @@ def ablation_table(result) -> list[str]:
     return lines
 
 
+def route_table(result) -> list[str]:
+    """Markdown rows of the route table: at each routed error rate, the MLLM path and the routed path
+    side by side (accuracy, share of queries the concept segmenter answered, model calls per query)."""
+    rows: tuple[TableRow, ...] = getattr(result.plan, "routes", ())
+    if not rows:
+        return []
+    head = (
+        "| path | p | **mIoU** | **mBIoU** | right object | answered by the concept segmenter | "
+        "MLLM calls / rounds per query | segmenter calls per query | s / query |"
+    )
+    lines = [head, "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for row in rows:
+        r = result.runs[row.run]
+        qs = [q for sc in r.scenes.values() for q in sc.queries]
+        concept = sum(q.get("route") == "concept" for q in qs) / max(1, len(qs))
+        seg = sum(q.get("sam_calls", 0) for q in qs) / max(1, len(qs))
+        lines.append(
+            f"| {row.title} | {row.p:g} | **{_pct(r.miou)}** | **{_pct(r.mbiou)}** | "
+            f"{_pct(r.right_object_rate)}% | {_pct(concept)}% | {_calls_rounds(r)} | {seg:.1f} | "
+            f"{_s(r.timing_means_s.get('total', 0.0))} |"
+        )
+    return lines
+
+
 def _plots(result, out: Path) -> dict[str, str]:
     from realm.bench._plots import plot_accuracy_vs_error, plot_stage_times
 
@@ -210,6 +234,15 @@ def render_markdown(result, plots: dict[str, str]) -> str:
             "",
         ]
         lines += [*ab, ""]
+    rt = route_table(result)
+    if rt:
+        lines += [
+            "## Query routes side by side (% and per query; the routed path sends explicit noun phrases to "
+            "the SIMULATED concept segmenter, with no MLLM call, and the rest to the simulated MLLM)",
+            "",
+            *rt,
+            "",
+        ]
     if "times" in plots:
         lines += [
             "## Time per stage",

@@ -40,6 +40,8 @@ class QueryRecord:
     """Sequential MLLM rounds the query waited for."""
     sam_calls: int = 0
     """SAM calls the query made."""
+    route: str = "mllm"
+    """Which path answered ("mllm" or "concept", the result's ``route``)."""
 
 
 @dataclass
@@ -181,6 +183,7 @@ def evaluate(
                 mllm_calls=int(r.accounting.get("mllm_calls", 0)),
                 mllm_rounds=int(r.accounting.get("mllm_rounds", 0)),
                 sam_calls=int(r.accounting.get("sam_calls", 0)),
+                route=str(getattr(r, "route", "mllm")),
             )
         )
     return EvalRun(aggregate(records), aggregate(coarse_records), qrecs)

@@ -1,16 +1,24 @@
 """2D model adapters behind two protocols, ``Grounder`` (sentence -> box) and ``BoxSegmenter``
 (box -> mask), all built from one spec syntax (``_spec.py``: ``sim[:KEY=VALUE,...]``,
-``http(s)://HOST[:PORT][/PATH][#MODEL]``, ``qwen:DIR``, ``sam:DIR`` or a folder) by
+``http(s)://HOST[:PORT][/PATH][#MODEL]``, ``qwen:DIR``, ``qwen3:DIR``, ``sam:DIR``, ``sam3:DIR``,
+``sim-concept`` or a folder) by
 :func:`build_grounder`, :func:`build_segmenter` and :func:`build_chat_client`.
 
 Real adapters: an OpenAI-compatible chat-completions client (grounding and text prompts), a local
-Qwen2.5-VL, SAM / SAM 2 box segmentation and automatic masks. Simulated models (``realm.sim``,
+Qwen2.5-VL and Qwen3-VL, SAM / SAM 2 box segmentation and automatic masks, SAM 3 (box prompts through
+its tracker, concept prompts through its detector). Simulated models (``realm.sim``,
 evaluation tools) get a view's ground truth only through :class:`ViewContext`.
 """
 
 # Per-query accounting of model calls (calls, rounds, images, tokens, stage times).
 from realm.models._accounting import ModelCall as ModelCall
 from realm.models._accounting import QueryAccounting as QueryAccounting
+
+# Concept segmentation (a noun phrase -> every instance: SAM 3, the simulated concept segmenter).
+from realm.models._concept import ConceptInstance as ConceptInstance
+from realm.models._concept import ConceptMasks as ConceptMasks
+from realm.models._concept import ConceptSegmenter as ConceptSegmenter
+from realm.models._concept import answers_concepts as answers_concepts
 
 # One spec syntax for every model ('sim[:k=v,..]', http(s)://..., 'qwen:DIR', 'sam:DIR' or a folder).
 from realm.models._factory import build_chat_client as build_chat_client
@@ -33,7 +41,9 @@ from realm.models._prompt import grounding_system_prompt as grounding_system_pro
 from realm.models._prompt import multi_grounding_response_format as multi_grounding_response_format
 from realm.models._prompt import multi_grounding_system_prompt as multi_grounding_system_prompt
 
-# Local transformers adapters (SAM / SAM 2 segmenter, automatic masks, Qwen2.5-VL grounder).
+# Local transformers adapters (SAM / SAM 2 / SAM 3 segmenters, automatic and concept masks, Qwen2.5-VL and
+# Qwen3-VL grounders).
+from realm.models._qwen3_local import Qwen3VLGrounder as Qwen3VLGrounder
 from realm.models._qwen_local import QwenImagePatcher as QwenImagePatcher
 from realm.models._qwen_local import QwenLocalConfig as QwenLocalConfig
 from realm.models._qwen_local import QwenVLGrounder as QwenVLGrounder
@@ -41,6 +51,9 @@ from realm.models._resize import ResizeLongestSide as ResizeLongestSide
 from realm.models._sam import SamBoxSegmenter as SamBoxSegmenter
 from realm.models._sam import SamImageState as SamImageState
 from realm.models._sam import SamSegmenterConfig as SamSegmenterConfig
+from realm.models._sam3 import Sam3ConceptSegmenter as Sam3ConceptSegmenter
+from realm.models._sam3 import Sam3Segmenter as Sam3Segmenter
+from realm.models._sam3 import Sam3TrackerSegmenter as Sam3TrackerSegmenter
 from realm.models._sam_amg import AmgConfig as AmgConfig
 from realm.models._sam_amg import AmgMask as AmgMask
 from realm.models._sam_amg import SamAutomaticMaskGenerator as SamAutomaticMaskGenerator
