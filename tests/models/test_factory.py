@@ -68,3 +68,21 @@ def test_one_spec_parser_for_every_model():
     with pytest.raises(ConfigError, match="chat client spec"):
         build_chat_client("sim")
     assert build_chat_client("http://127.0.0.1:9/v1#tiny").model == "tiny"
+
+
+def test_spec_prefixes_of_qwen3_sam3_and_the_simulated_concept_segmenter(tmp_path):
+    from realm.models import build_segmenter, is_simulated, parse_spec
+
+    assert parse_spec("Qwen3:/m/Qwen3-VL-8B").kind == "qwen3" and parse_spec("qwen3:/m/X").target == "/m/X"
+    assert parse_spec("qwen:/m/X").kind == "qwen"  # 'qwen:' is not a prefix of 'qwen3:'
+    assert parse_spec("SAM3:/m/sam3").kind == "sam3" and parse_spec("sam:/m/sam3").kind == "sam"
+    assert parse_spec("sim-concept").kind == parse_spec("sim-concept:seed=2").kind == "sim-concept"
+    assert parse_spec("sim-concept:seed=2").target == "seed=2"
+    assert is_simulated("sim-concept") and is_simulated("Sim-Concept:miss_rate=0")
+    assert not is_simulated("sam3:/m/sam3") and not is_simulated("sim-conceptual")
+    with pytest.raises(ConfigError, match="qwen3:DIR"):
+        build_grounder("qwen3")
+    with pytest.raises(ConfigError, match="sim-concept\\[:KEY=VALUE,...\\], sam:DIR, sam3:DIR"):
+        build_segmenter("sam3:")
+    with pytest.raises(RealmError, match=str(tmp_path / "nope")):
+        build_segmenter(f"sam3:{tmp_path / 'nope'}")
