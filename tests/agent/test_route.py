@@ -85,7 +85,10 @@ def test_choose_route_rule_and_overrides(agent):
     assert choose_route("the red mug", "auto", seg) == ("concept", "an explicit noun phrase")
     assert choose_route("what holds tea?", "auto", seg)[0] == "mllm"
     assert choose_route("the red mug", "auto", None) == ("mllm", "no concept segmenter configured")
-    assert choose_route("the red mug", "auto", seg, many=True)[0] == "mllm"
+    assert choose_route("all the mugs", "auto", seg, many=True) == (
+        "concept",
+        "an explicit noun phrase (several targets)",
+    )
     assert choose_route("the red mug", "mllm", seg)[0] == "mllm"
     assert choose_route("what holds tea?", "concept", seg)[0] == "concept"
     with pytest.raises(ConfigError, match="needs a concept segmenter"):
@@ -157,3 +160,21 @@ def test_realm_query_cli_reports_the_route(world, capsys):
     assert main([*args, "--mllm", "sim", "--sam", "sim-concept", "--route", "mllm", *FAST]) == 0
     doc = json.loads((out / "result.json").read_text())
     assert doc["route"] == "mllm" and doc["accounting"]["mllm_calls"] > 0
+
+
+def test_set_queries_on_the_concept_path_find_every_instance_with_no_mllm_call(world, agent):
+    gt = world[3]
+    labels = agent.engine.labels.cpu().numpy()
+    names = {i.id: i.name for i in gt.instances}
+
+    def truth(ids):
+        return {names[int(np.bincount(gt.gaussian_ids[labels == i]).argmax())] for i in ids}
+
+    cat = next(q for q in gt.set_queries if q["type"] == "category" and len(q["targets"]) == 2)
+    r = agent.query(cat["text"], targets="many")
+    assert r.route == "concept" and r.route_reason == "an explicit noun phrase (several targets)"
+    assert r.found and truth(r.target_ids) == set(cat["targets"])
+    assert r.accounting["mllm_calls"] == 0 and r.accounting["sam_calls"] > 0
+    absent = next(q for q in gt.set_queries if q["type"] == "absent" and q["kind"] == "explicit")
+    a = agent.query(absent["text"], targets="many")
+    assert a.route == "concept" and not a.found and a.absent and a.accounting["mllm_calls"] == 0

@@ -16,7 +16,8 @@ from realm.agent._set_query import run_set_query
 from realm.agent._sets import TARGET_MODES, SetConfig, TargetMode, wants_many
 from realm.errors import ConfigError
 from realm.field import IdentityField
-from realm.models._concept import ConceptSegmenter
+from realm.models._accounting import QueryAccounting
+from realm.models._concept import ConceptGrounder, ConceptSegmenter
 from realm.models._spec import is_simulated
 from realm.models._types import BoxSegmenter, Grounder
 from realm.scene import Cameras, GaussianScene, LoadedScene
@@ -172,13 +173,27 @@ class Agent:
         path, why = choose_route(sentence, route or self.route, self.segmenter, many=many)
         if path == "concept":
             concept = cast(ConceptSegmenter, self.segmenter)
-            return run_concept_query(self.engine, sentence, concept, cfg=cfg, on_stage=on_stage, reason=why)
-        result = self._query_mllm(sentence, cfg=cfg, on_stage=on_stage, many=many, sets=sets)
-        result.route, result.route_reason = "mllm", why
+            if not many:
+                return run_concept_query(
+                    self.engine, sentence, concept, cfg=cfg, on_stage=on_stage, reason=why
+                )
+            # set voting over the phrase's instances, no MLLM; its calls are counted here
+            acc = QueryAccounting()
+            with acc.activate():
+                result = self._query_with(
+                    ConceptGrounder(concept), sentence, cfg=cfg, on_stage=on_stage, many=True, sets=sets
+                )
+            result.accounting = acc.summary()
+        else:
+            result = self._query_with(
+                self.grounder, sentence, cfg=cfg, on_stage=on_stage, many=many, sets=sets
+            )
+        result.route, result.route_reason = path, why
         return result
 
-    def _query_mllm(
+    def _query_with(
         self,
+        grounder: Grounder,
         sentence: str,
         *,
         cfg: QueryConfig | None,
@@ -186,18 +201,18 @@ class Agent:
         many: bool,
         sets: SetConfig | None,
     ) -> QueryResult:
-        """The MLLM path (single-target REALM, or set voting when ``many``)."""
+        """The grounder + box segmenter path (single-target REALM, or set voting when ``many``)."""
         if many:
             return run_set_query(
                 self.engine,
                 sentence,
-                self.grounder,
+                grounder,
                 self.segmenter,
                 cfg=cfg,
                 sets=sets or self.sets,
                 on_stage=on_stage,
             )
-        return self.engine.run(sentence, self.grounder, self.segmenter, cfg=cfg, on_stage=on_stage)
+        return self.engine.run(sentence, grounder, self.segmenter, cfg=cfg, on_stage=on_stage)
 
     def with_models(
         self, *, grounder: Grounder | None = None, segmenter: BoxSegmenter | None = None

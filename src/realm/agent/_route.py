@@ -14,8 +14,7 @@ is split at commas and at the word "and"; it is an explicit noun phrase when eve
 So "the red mug", "all the chairs" and "the red mug and the blue mug" are noun phrases; "what would I
 drink coffee from?", "the cup for hot drinks" and "the mug on the floor" are not. With ``route="auto"``
 a noun phrase goes to the concept path when a concept segmenter is configured (a segmenter that answers
-concept prompts: ``sam3:DIR`` with a detector, ``sim-concept``) and the query asks for one target;
-everything else goes to the MLLM. ``route="concept"`` or ``"mllm"`` overrides the rule (``--route``).
+concept prompts: ``sam3:DIR`` with a detector, ``sim-concept``); everything else goes to the MLLM. ``route="concept"`` or ``"mllm"`` overrides the rule (``--route``).
 The result says which path answered (``QueryResult.route``) and why (``route_reason``).
 
 **The concept path** (:func:`run_concept_query`) runs the REALM stages with the concept segmenter in the
@@ -27,6 +26,11 @@ in a second batch; in each the instance overlapping the target's rendered region
 mask, kept when that IoU is at least ``min_local_iou``; the kept masks refine the 3D mask as on the MLLM
 path. No verification close-ups: one batch already holds every candidate view. The accounting shows
 0 MLLM calls and 0 rounds; each image segmented is one segmenter call.
+
+A query for several targets ("all the chairs", ``targets="many"``) on the concept path runs the set
+path (:mod:`realm.agent._set_query`: set voting, "not found" an answer) with
+:class:`~realm.models._concept.ConceptGrounder` as its grounder: every instance of the phrase in a view
+is one box, which the box segmenter turns into a mask as usual; again no MLLM call.
 """
 
 from __future__ import annotations
@@ -87,25 +91,21 @@ def is_noun_phrase(query: str) -> bool:
 
 def choose_route(query: str, route: str, concept: object | None, *, many: bool = False) -> tuple[str, str]:
     """("concept" or "mllm", why) for ``query`` under ``route`` ("auto", "concept", "mllm"); ``concept``:
-    the configured concept segmenter (None: none); ``many``: the query asks for several targets (the
-    concept path answers single-target queries). ConfigError for a route that cannot be taken."""
+    the configured concept segmenter (None: none); ``many``: the query asks for several targets (said in
+    the reason). ConfigError for a route that cannot be taken."""
     if route not in ROUTES:
         raise ConfigError(f"route {route!r}: expected one of {', '.join(ROUTES)}")
     has = concept is not None and answers_concepts(concept)
     if route == "concept":
         if not has:
             raise ConfigError("--route concept needs a concept segmenter (--sam sam3:DIR or sim-concept)")
-        if many:
-            raise ConfigError("--route concept answers single-target queries (--targets one)")
         return "concept", "asked for (--route concept)"
     if route == "mllm":
         return "mllm", "asked for (--route mllm)"
     if not has:
         return "mllm", "no concept segmenter configured"
-    if many:
-        return "mllm", "a multi-target query (the concept path answers one target)"
     if is_noun_phrase(query):
-        return "concept", "an explicit noun phrase"
+        return "concept", "an explicit noun phrase" + (" (several targets)" if many else "")
     return "mllm", "the sentence needs reasoning (not a plain noun phrase)"
 
 

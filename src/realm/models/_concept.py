@@ -9,6 +9,7 @@ folder may hold a tracker only, and then it does not.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
@@ -16,7 +17,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from realm.errors import ConfigError
-from realm.models._types import BoxXYXY, ViewContext
+from realm.models._accounting import record_call
+from realm.models._types import BoxXYXY, GroundedBox, Grounding, MultiGrounding, ViewContext
 
 
 @dataclass(frozen=True)
@@ -117,3 +119,50 @@ def concept_id_map(
     lut = np.zeros(len(items) + 1, np.int32)
     lut[present] = np.arange(1, len(present) + 1, dtype=np.int32)
     return lut[ids]
+
+
+class ConceptGrounder:
+    """A concept segmenter seen as a :class:`~realm.models.Grounder` and
+    :class:`~realm.models.MultiGrounder`: the phrase's instances as boxes, most confident first, with
+    their scores (no MLLM). ``ground`` answers the most confident instance, ``ground_multi`` every
+    instance scoring at least ``min_score`` (none: a clean "absent" answer). Each image asked is one
+    segmenter call in the active QueryAccounting."""
+
+    records_calls = True
+    """Calls are recorded here (as segmenter calls), never as MLLM calls."""
+
+    def __init__(self, segmenter: ConceptSegmenter, *, min_score: float = 0.0):
+        self.segmenter = segmenter
+        self.min_score = float(min_score)
+        self.name = f"concept:{segmenter.name}"
+
+    def _instances(
+        self, image: np.ndarray, phrase: str, context: ViewContext | None
+    ) -> tuple[ConceptMasks, list[ConceptInstance]]:
+        t0 = time.perf_counter()
+        if context is None:  # a real model: no ground-truth keyword at all
+            a = self.segmenter.segment_concept(image, phrase)
+        else:
+            a = self.segmenter.segment_concept(image, phrase, context=context)
+        if not getattr(self.segmenter, "records_calls", False):
+            wh = (int(image.shape[1]), int(image.shape[0]))
+            record_call("sam", issued=t0, image_wh=wh, orig_wh=wh, ok=a.error is None)
+        return a, [i for i in a.instances if i.score >= self.min_score]
+
+    def ground(self, image: np.ndarray, query: str, *, context: ViewContext | None = None) -> Grounding:
+        """The most confident instance's box (not found when there is none)."""
+        return self.ground_multi(image, query, context=context).first()
+
+    def ground_multi(
+        self, image: np.ndarray, query: str, *, context: ViewContext | None = None
+    ) -> MultiGrounding:
+        """Every instance's box (absent when there is none; ``error`` when the segmenter failed)."""
+        a, insts = self._instances(image, query, context)
+        extra = {"route": "concept", "model": self.segmenter.name, **a.extra}
+        if a.error is not None:
+            return MultiGrounding((), error=a.error, latency_s=a.latency_s, extra=extra)
+        if not insts:
+            why = f"the concept segmenter found no instance of {query!r}"
+            return MultiGrounding((), absent=True, explanation=why, latency_s=a.latency_s, extra=extra)
+        boxes = tuple(GroundedBox(i.box_xyxy, label=query, score=i.score) for i in insts)
+        return MultiGrounding(boxes, latency_s=a.latency_s, extra=extra)
