@@ -253,3 +253,23 @@ def test_mask_source_concept_and_automatic(tmp_path, video_dir):
     cams.image_paths = [paths[0], tmp_path / "missing.png"]
     with pytest.raises(SceneFormatError, match="training image missing"):
         load_masks(f"sam3:{video_dir}#chair", tmp_path, cams, progress=False, device="cpu")
+
+
+def test_a_concept_segmenter_as_grounder(concept):
+    from realm.models._concept import ConceptGrounder
+    from realm.models._types import Grounder, MultiGrounder
+
+    g = ConceptGrounder(concept, min_score=0.0)
+    assert isinstance(g, Grounder) and isinstance(g, MultiGrounder) and g.name == f"concept:{concept.name}"
+    img = random_image(60, 90, seed=4)
+    acc = QueryAccounting()
+    with acc.activate():
+        m = g.ground_multi(img, "red mug")
+        one = g.ground(img, "red mug")
+    direct = concept.segment_concept(img, "red mug")
+    assert [b.box_xyxy for b in m.boxes] == [i.box_xyxy for i in direct.instances]
+    assert [b.score for b in m.boxes] == pytest.approx([i.score for i in direct.instances])
+    assert one.found and one.box_xyxy == m.boxes[0].box_xyxy and one.extra["route"] == "concept"
+    assert acc.mllm_calls == 0 and acc.sam_calls == 2  # one segmenter call per image asked, no MLLM call
+    none = ConceptGrounder(concept, min_score=0.999).ground_multi(img, "red mug")
+    assert none.absent and "no instance of 'red mug'" in none.explanation and not none.found
