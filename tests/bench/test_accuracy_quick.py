@@ -14,6 +14,7 @@ import math
 import numpy as np
 import pytest
 
+from realm.agent._route import is_noun_phrase
 from realm.bench import AccuracyConfig, prepare_scene, run_accuracy, synth_config
 from realm.bench._accuracy import (
     CachedOracle,
@@ -98,11 +99,15 @@ def test_route_table_shows_the_mllm_and_the_routed_path_side_by_side(bench):
     mq, rq = mllm.scenes["standard"].queries, routed.scenes["standard"].queries
     assert [q["query"] for q in mq] == [q["query"] for q in rq]  # the same explicit queries
     assert all(q["route"] == "mllm" and q["mllm_calls"] > 0 and q["mllm_rounds"] >= 1 for q in mq)
-    assert all(q["route"] == "concept" and q["mllm_calls"] == 0 and q["mllm_rounds"] == 0 for q in rq)
-    assert all(q["sam_calls"] > 0 for q in rq) and _unit(routed.miou) and _unit(routed.right_object_rate)
+    for q in rq:  # noun phrases on the concept path (no MLLM call), the rest ("the plant in the red pot") not
+        assert q["route"] == ("concept" if is_noun_phrase(q["query"]) else "mllm"), q["query"]
+        assert (q["mllm_calls"] == 0 and q["mllm_rounds"] == 0) == (q["route"] == "concept"), q
+        assert q["sam_calls"] > 0
+    n_concept = sum(q["route"] == "concept" for q in rq)
+    assert n_concept >= len(rq) - 2 and _unit(routed.miou) and _unit(routed.right_object_rate)
     report = (out / "report.md").read_text()
     assert "## Query routes side by side" in report and "routed (noun phrases: concept segmenter)" in report
-    assert "| 100.0% | 0.0 / 0.00 |" in report  # every query on the concept path, no MLLM call
+    assert f"| {100 * n_concept / len(rq):.1f}% |" in report
     doc = json.loads((out / "results.json").read_text())
     assert [r["method"] for r in doc["route_table"]] == ["mllm", "routed"]
 
