@@ -62,6 +62,7 @@ def test_noun_phrases(text):
         "the cup for hot drinks closest to the book",
         "the mug on the floor",
         "find the mug",
+        "can you see a mug",
         "the mug that is red",
         "the big red shiny round ceramic coffee mug",
         "",

@@ -69,9 +69,10 @@ REASONING_WORDS = frozenset(
     "for to that which who whose where when if because so than as like closest nearest farthest furthest "
     "next near beside besides left right behind front between above below under underneath over on in "
     "inside into onto with without of from by at me my mine i you your we our use used using need needs "
-    "want could would should can will might must".split()
+    "want could would should will might must".split()
 )
-"""A part containing one of these words asks for a relation, a purpose or reasoning (the MLLM's job)."""
+"""A part containing one of these words asks for a relation, a purpose or reasoning (the MLLM's job).
+("can" is not one: "the soda can" is a noun phrase; "can you ..." starts with a request word.)"""
 _WORD = re.compile(r"^[a-z0-9][a-z0-9'\-]*$")
 _SPLIT = re.compile(r",|\band\b")
 
