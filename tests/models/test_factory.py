@@ -82,7 +82,16 @@ def test_spec_prefixes_of_qwen3_sam3_and_the_simulated_concept_segmenter(tmp_pat
     assert not is_simulated("sam3:/m/sam3") and not is_simulated("sim-conceptual")
     with pytest.raises(ConfigError, match="qwen3:DIR"):
         build_grounder("qwen3")
-    with pytest.raises(ConfigError, match="sim-concept\\[:KEY=VALUE,...\\], sam:DIR, sam3:DIR"):
+    with pytest.raises(ConfigError, match="'sam3:' needs a model directory"):
         build_segmenter("sam3:")
+    import realm.field  # noqa: F401  (registers the mask sources)
+    from realm.models import model_choices
+
+    assert "sam3:DIR" in model_choices("segmenter") and "sim-concept[:KEY=VALUE,...]" in model_choices(
+        "segmenter"
+    )
+    assert "qwen3:DIR" in model_choices("grounder") and "sam3:MODEL_DIR[#PHRASE,...]" in model_choices(
+        "masks"
+    )
     with pytest.raises(RealmError, match=str(tmp_path / "nope")):
         build_segmenter(f"sam3:{tmp_path / 'nope'}")

@@ -219,7 +219,7 @@ def test_folders_of_one_part_or_of_another_model(tmp_path, tracker_dir, detector
     (other / "config.json").write_text(json.dumps({"model_type": "sam2"}))
     with pytest.raises(ModelError, match=r"model_type 'sam2' is not a SAM 3 model"):
         build_segmenter(f"sam3:{other}")
-    with pytest.raises(ConfigError, match="unknown segmenter spec"):
+    with pytest.raises(ConfigError, match="'sam3:' needs a model directory"):
         build_segmenter("sam3:")
 
 

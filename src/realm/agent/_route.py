@@ -29,7 +29,7 @@ path. No verification close-ups: one batch already holds every candidate view. T
 
 A query for several targets ("all the chairs", ``targets="many"``) on the concept path runs the set
 path (:mod:`realm.agent._set_query`: set voting, "not found" an answer) with
-:class:`~realm.models._concept.ConceptGrounder` as its grounder: every instance of the phrase in a view
+:class:`~realm.models.ConceptGrounder` as its grounder: every instance of the phrase in a view
 is one box, which the box segmenter turns into a mask as usual; again no MLLM call.
 """
 
@@ -46,13 +46,20 @@ import numpy as np
 
 from realm.agent._config import QueryConfig
 from realm.agent._lmseg import LMSegResult, id_under_mask
-from realm.agent._query import QueryEngine, QueryResult, RenderedViews, _leader, _vote
+from realm.agent._query import QueryEngine, QueryResult, RenderedViews
+from realm.agent._single import leader, render_local_views, vote
 from realm.agent._timing import ORACLE_KEY, StageTimer
 from realm.agent._views import top_by_distinct_ids
 from realm.errors import ConfigError
-from realm.models._accounting import QueryAccounting, record_call
-from realm.models._concept import ConceptMasks, ConceptSegmenter, answers_concepts, segment_concept_many
-from realm.models._types import Grounding
+from realm.models import (
+    ConceptMasks,
+    ConceptSegmenter,
+    Grounding,
+    QueryAccounting,
+    answers_concepts,
+    record_call,
+    segment_concept_many,
+)
 
 Route = Literal["auto", "concept", "mllm"]
 ROUTES: tuple[str, ...] = ("auto", "concept", "mllm")
@@ -178,11 +185,11 @@ def run_concept_query(
     """Answer ``query`` on the concept path (see the module docstring): no MLLM call."""
     cfg = cfg or engine.cfg
     stage = on_stage or (lambda _s: None)
-    timer = StageTimer(engine._clock)
+    timer = StageTimer(engine.clock)
     acc = QueryAccounting()
     n = engine.scene.num_gaussians
     _ = engine.labels
-    t_all = engine._clock()
+    t_all = engine.clock()
     with acc.activate():
         stage("global views (concept segmenter)")
         with timer.add("ours_global_views", exclude=ORACLE_KEY):
@@ -196,7 +203,7 @@ def run_concept_query(
         with acc.stage("concept_global"):
             answers = _concept_answers(engine, concept, query, asked, timer, "global", _most_confident)
         with timer.add("ours_vote"):
-            votes, scores = _vote(answers)
+            votes, scores = vote(answers)
         common: dict[str, Any] = dict(
             query=query,
             global_answers=answers,
@@ -218,7 +225,7 @@ def run_concept_query(
             )
         else:
             result = _local(engine, concept, query, cfg, cand, votes, scores, timer, acc, stage, common)
-    timer.finish(engine._clock() - t_all)
+    timer.finish(engine.clock() - t_all)
     result.accounting = acc.summary()
     return result
 
@@ -242,15 +249,15 @@ def _local(
     common: dict[str, Any],
 ) -> QueryResult:
     """The winner's coarse mask, its local views segmented, the refinement (the concept path's second half)."""
-    target = _leader(votes, scores)
+    target = leader(votes, scores)
     with timer.add("ours_coarse"):
-        coarse = engine._coarse(target, cfg)
+        coarse = engine.coarse(target, cfg)
     common.update(found=True, target_id=target, coarse_mask3d=coarse, votes=dict(votes), vote_scores=scores)
     if not cfg.use_local or coarse.sum() == 0:
         return QueryResult(**common, mask3d=coarse.copy())
     stage("local views (concept segmenter)")
     with timer.add("ours_local_views", exclude=ORACLE_KEY):
-        local = engine._render_local_views(cfg, cand, target, coarse)
+        local = render_local_views(engine, cfg, cand, target, coarse)
     if local is None:
         return QueryResult(
             **common, mask3d=coarse.copy(), message="no local view sees the target; coarse mask kept"
@@ -282,7 +289,7 @@ def _local(
                 target_id=target,
                 cfg=cfg,
             )
-            refined = engine._spatial_core(refined, cfg)
+            refined = engine.spatial_core_of(refined, cfg)
     return QueryResult(
         **common,
         mask3d=refined,

@@ -1,10 +1,9 @@
 """Mask sources: per training view an instance mask set (ids arbitrary per view unless associated).
 
-Specs (``realm field build --masks``):
+Specs (``realm field build --masks``), looked up in the model registry (role "masks",
+:mod:`realm.models._registry`), where this module registers the two below and plugins add theirs (the
+simulated masks of synthetic scenes, ``sim[:seed=S,...]``, an evaluation tool):
 
-* ``sim`` or ``sim:seed=S``: simulated SAM-like masks from a synthetic scene's ground truth
-  (``gt_ids/<view>.png``) under the documented error model of :mod:`realm.sim` (an evaluation tool);
-  any ``SimMaskConfig`` field may be set too (``sim:seed=0,min_region_px=8,boundary_px_max=1``);
 * ``sam:MODEL_DIR``: SAM automatic mask generation (transformers) on the training images;
 * ``sam3:MODEL_DIR``: SAM 3 automatic masks (its tracker prompted with a point grid) on the training
   images; ``sam3:MODEL_DIR#PHRASE,PHRASE,...``: SAM 3 concept masks, every instance of each phrase;
@@ -25,7 +24,15 @@ import numpy as np
 from realm._io import read_id_map, view_stem
 from realm._limits import read_image, read_json
 from realm.errors import ConfigError, SceneFormatError
-from realm.models._types import InstanceMasks
+from realm.models import (
+    BuildContext,
+    InstanceMasks,
+    ModelSpec,
+    model_choices,
+    parse_spec,
+    register_model,
+    registration,
+)
 from realm.scene import Cameras
 
 
@@ -43,64 +50,61 @@ def load_masks(
     spec: str, root: Path, cameras: Cameras, *, progress: bool = True, device: str = "auto"
 ) -> MaskSet:
     """Open the mask source ``spec`` for ``cameras`` of the scene at ``root``."""
-    from realm.models._spec import parse_spec, sim_options
-
-    names = list(cameras.names)
     ms = parse_spec(spec)
-    if ms.kind == "sim":
-        import dataclasses
+    reg = registration("masks", ms.kind)
+    if reg is None:
+        raise ConfigError(f"--masks {spec!r}: expected {model_choices('masks')}")
+    ctx = BuildContext(device=device, scene_root=root, cameras=cameras, progress=progress)
+    return reg.builder(ms, ctx)
 
-        from realm.sim import SimMaskConfig, SimulatedMaskSource
 
-        known = {f.name: type(f.default) for f in dataclasses.fields(SimMaskConfig)}
-        opts = sim_options(ms, {"seed": int, **known}, "mask source")
-        seed = int(opts.pop("seed", 0))
-        gt_dir = root / "gt_ids"
-        if not gt_dir.is_dir():
-            raise ConfigError(
-                f"--masks sim needs ground truth, and {gt_dir} does not exist (only synthetic scenes have it)"
-            )
-        maps = {}
-        for n in names:
-            p = gt_dir / f"{view_stem(n)}.png"
-            if not p.is_file():
-                raise SceneFormatError(p, "ground-truth id map missing for this training view")
-            maps[n] = lambda p=p: read_id_map(p)
-        src = SimulatedMaskSource(maps, seed=seed, cfg=SimMaskConfig(**opts))
-        return MaskSet(list(src), False, src.name)
-    if ms.kind == "sam3" and ms.target:
-        from realm.models._sam3 import sam3_instance_masks
+def _sam_masks(ms: ModelSpec, ctx: BuildContext) -> MaskSet:
+    """SAM automatic masks of every training image."""
+    from realm.models import SamAutomaticMaskGenerator, SamBoxSegmenter
 
-        model_dir, _, phrases = ms.target.partition("#")
-        views = ((names[i], _training_image(cameras, i, "SAM 3 masks")) for i in range(len(cameras)))
-        it3: Iterable[tuple[str, np.ndarray]] = views
-        if progress:
-            from realm._progress import track
+    cameras = ctx.cameras
+    names = list(cameras.names)
+    model_dir = ms.target
+    seg = SamBoxSegmenter(model_dir, device=ctx.device)
+    amg = SamAutomaticMaskGenerator(seg)
+    masks = []
+    it: Iterable[int] = range(len(cameras))
+    if ctx.progress:
+        from realm._progress import track
 
-            it3 = track(views, description="SAM 3 masks", total=len(cameras))
-        masks = list(sam3_instance_masks(model_dir, it3, phrases=phrases.split(","), device=device))
-        return MaskSet(masks, False, f"sam3:{Path(model_dir).name}" + (f"#{phrases}" if phrases else ""))
-    if ms.kind == "sam":
-        from realm.models import SamAutomaticMaskGenerator, SamBoxSegmenter
+        it = track(it, description="SAM automatic masks")
+    for i in it:
+        img = _training_image(cameras, i, "SAM masks")
+        masks.append(InstanceMasks(view=names[i], ids=amg.generate_id_map(img), associated=False))
+    return MaskSet(masks, False, f"sam:{Path(model_dir).name}")
 
-        model_dir = ms.target
-        seg = SamBoxSegmenter(model_dir, device=device)
-        amg = SamAutomaticMaskGenerator(seg)
-        masks = []
-        it: Iterable[int] = range(len(cameras))
-        if progress:
-            from realm._progress import track
 
-            it = track(it, description="SAM automatic masks")
-        for i in it:
-            img = _training_image(cameras, i, "SAM masks")
-            masks.append(InstanceMasks(view=names[i], ids=amg.generate_id_map(img), associated=False))
-        return MaskSet(masks, False, f"sam:{Path(model_dir).name}")
+def _sam3_masks(ms: ModelSpec, ctx: BuildContext) -> MaskSet:
+    """SAM 3 automatic masks ('sam3:MODEL_DIR') or concept masks ('sam3:MODEL_DIR#PHRASE,...') of every
+    training image."""
+    from realm.models import sam3_instance_masks
+
+    cameras = ctx.cameras
+    names = list(cameras.names)
+    model_dir, _, phrases = ms.target.partition("#")
+    if not model_dir:
+        raise ConfigError(f"--masks {ms.text!r}: 'sam3:' needs a model directory, e.g. sam3:/models/sam3")
+    views = ((names[i], _training_image(cameras, i, "SAM 3 masks")) for i in range(len(cameras)))
+    it3: Iterable[tuple[str, np.ndarray]] = views
+    if ctx.progress:
+        from realm._progress import track
+
+        it3 = track(views, description="SAM 3 masks", total=len(cameras))
+    masks = list(sam3_instance_masks(model_dir, it3, phrases=phrases.split(","), device=ctx.device))
+    return MaskSet(masks, False, f"sam3:{Path(model_dir).name}" + (f"#{phrases}" if phrases else ""))
+
+
+def _folder_masks(ms: ModelSpec, ctx: BuildContext) -> MaskSet:
+    """Masks on disk (see the module docstring)."""
+    names = list(ctx.cameras.names)
     d = Path(ms.target)
-    if ms.kind != "path" or not d.is_dir():
-        raise ConfigError(
-            f"--masks {spec!r}: expected 'sim', 'sam:MODEL_DIR', 'sam3:MODEL_DIR[#PHRASE,...]' or a folder of masks"
-        )
+    if not d.is_dir():
+        raise ConfigError(f"--masks {ms.text!r}: expected {model_choices('masks')}")
     associated = True
     meta = d / "masks.json"
     if meta.is_file():
@@ -143,3 +147,8 @@ def _training_image(cameras: Cameras, i: int, what: str) -> np.ndarray:
             image_path or cameras.names[i], f"training image missing ({what} need the images)"
         )
     return read_image(image_path, "RGB")
+
+
+register_model("masks", "sam", _sam_masks, syntax="sam:MODEL_DIR")
+register_model("masks", "sam3", _sam3_masks, syntax="sam3:MODEL_DIR[#PHRASE,...]")
+register_model("masks", "path", _folder_masks, syntax="a folder of masks")

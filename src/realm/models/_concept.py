@@ -135,6 +135,8 @@ class ConceptGrounder:
         self.segmenter = segmenter
         self.min_score = float(min_score)
         self.name = f"concept:{segmenter.name}"
+        self.simulated = bool(getattr(segmenter, "simulated", False))
+        """The concept segmenter's (a wrapper forwards its inner model's)."""
 
     def _instances(
         self, image: np.ndarray, phrase: str, context: ViewContext | None

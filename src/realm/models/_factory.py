@@ -1,16 +1,18 @@
-"""Builders of every 2D model from one spec string (grammar: :mod:`realm.models._spec`).
+"""Builders of every 2D model from one spec string (grammar: :mod:`realm.models._spec`), through the
+registry (:mod:`realm.models._registry`: spec kind -> builder), where realm's own adapters register here:
 
 - :func:`build_grounder`: ``http(s)://HOST[:PORT][/PATH][#MODEL]`` (OpenAIGrounder; the model is MODEL
   after '#', else ``model=``, else the one model the server lists at GET /models), ``qwen:DIR`` (local
-  Qwen2.5-VL), ``qwen3:DIR`` (local Qwen3-VL), ``sim[:KEY=VALUE,...]`` (SIMULATED grounder; needs the
-  scene's ground truth).
+  Qwen2.5-VL), ``qwen3:DIR`` (local Qwen3-VL), or a kind a plugin registered (e.g. the SIMULATED
+  ``sim[:KEY=VALUE,...]``, which needs the scene's ground truth).
 - :func:`build_segmenter`: ``sam:DIR`` or a SAM / SAM 2 folder (SamBoxSegmenter), ``sam3:DIR`` (SAM 3:
-  box and concept prompts), ``sim[:KEY=VALUE,...]`` (SIMULATED segmenter), ``sim-concept[:KEY=VALUE,...]``
-  (SIMULATED segmenter that answers concept prompts too).
+  box and concept prompts), or a plugin's kind (e.g. the SIMULATED ``sim[:KEY=VALUE,...]`` and
+  ``sim-concept[:KEY=VALUE,...]``, which answers concept prompts too).
 - :func:`build_chat_client`: ``http(s)://...[#MODEL]``: the OpenAI-compatible client (the same one that
   grounds) for text prompts.
 
-Extra keyword options go to the backend. Anything else is a :class:`ConfigError` naming the spec.
+Extra keyword options go to the backend. Anything else is a :class:`ConfigError` naming the spec and
+the kinds that are registered.
 """
 
 from __future__ import annotations
@@ -21,16 +23,27 @@ from typing import TYPE_CHECKING, Any
 from realm.errors import ConfigError, ModelError
 from realm.models import _http
 from realm.models._frames import BoxFrame, parse_frame
+from realm.models._registry import BuildContext, Role, register_model, registration
+from realm.models._registry import model_choices as _choices
 from realm.models._spec import ModelSpec, parse_spec
 from realm.models._types import BoxSegmenter, Grounder
 
 if TYPE_CHECKING:
     from realm.models._openai import OpenAIGrounder
-    from realm.sim import GroundTruth
 
 DISCOVER_TIMEOUT_S = 10.0
 """Limit of the whole GET /models call that finds the served model when none is named (seconds; the
 body is capped at realm.models._http.MAX_BODY_BYTES)."""
+
+
+def build_model(role: Role, spec: str | ModelSpec, ctx: BuildContext, **options: Any) -> Any:
+    """The model of ``role`` that ``spec`` names, from the builder registered for its kind;
+    :class:`ConfigError` naming the spec and the accepted forms when no builder is."""
+    ms = parse_spec(spec)
+    reg = registration(role, ms.kind)
+    if reg is None:
+        raise ConfigError(f"unknown {role} spec {ms.text!r}: expected {_choices(role)}")
+    return reg.builder(ms, ctx, **options)
 
 
 def build_grounder(
@@ -39,39 +52,28 @@ def build_grounder(
     model: str | None = None,
     api_key_env: str = "OPENAI_API_KEY",
     frame: BoxFrame | str | None = None,
-    ground_truth: GroundTruth | None = None,
+    scene_root: Any = None,
     **options: Any,
 ) -> Grounder:
-    """The grounder ``spec`` names (see the module docstring). ``ground_truth``: the synthetic scene's
-    (instances and prompts), which a simulated grounder is bound to (``instances=`` and ``prompts=``
-    may be given instead); real grounders never see it."""
-    ms = parse_spec(spec)
-    if ms.kind == "http":
-        return _openai_client(ms, model=model, api_key_env=api_key_env, frame=frame, **options)
-    if ms.kind in ("qwen", "qwen3"):
-        return _local_qwen(ms, frame, **options)
-    if ms.kind == "sim":
-        from realm.sim import make_simulated_grounder
-
-        if ground_truth is not None:
-            options = {
-                "instances": ground_truth.instances,
-                "prompts": ground_truth.prompts,
-                "set_queries": ground_truth.set_queries,
-                **options,
-            }
-        if "instances" not in options or "prompts" not in options:
-            raise ConfigError(
-                f"grounder spec {ms.text!r}: a simulated grounder needs a synthetic scene's ground truth "
-                "(ground_truth=, or instances= and prompts=)"
-            )
-        return make_simulated_grounder(ms.text, **options)
-    raise ConfigError(
-        f"unknown grounder spec {ms.text!r}: expected http(s)://HOST[:PORT][/PATH][#MODEL], qwen:DIR, qwen3:DIR or sim[:KEY=VALUE,...]"
-    )
+    """The grounder ``spec`` names (see the module docstring). ``scene_root``: the scene folder a
+    model bound to one scene reads (simulated grounders: its ground truth); real grounders ignore it.
+    Other keyword options go to the model's builder."""
+    ctx = BuildContext(model=model, api_key_env=api_key_env, frame=frame, scene_root=scene_root)
+    return build_model("grounder", spec, ctx, **options)
 
 
-def _local_qwen(ms: ModelSpec, frame: BoxFrame | str | None, **options: Any) -> Grounder:
+def build_segmenter(
+    spec: str | ModelSpec, *, device: str = "cpu", scene_root: Any = None, **options: Any
+) -> BoxSegmenter:
+    """The box segmenter ``spec`` names: ``sam:DIR`` or a SAM / SAM 2 folder, or a plugin's kind."""
+    return build_model("segmenter", spec, BuildContext(device=device, scene_root=scene_root), **options)
+
+
+def _http_grounder(ms: ModelSpec, ctx: BuildContext, **options: Any) -> Grounder:
+    return _openai_client(ms, model=ctx.model, api_key_env=ctx.api_key_env, frame=ctx.frame, **options)
+
+
+def _qwen_grounder(ms: ModelSpec, ctx: BuildContext, **options: Any) -> Grounder:
     """The local Qwen2.5-VL ('qwen:DIR') or Qwen3-VL ('qwen3:DIR'); each answers in one frame only."""
     from realm.models._qwen3_local import Qwen3VLGrounder
     from realm.models._qwen_local import QwenVLGrounder
@@ -84,56 +86,39 @@ def _local_qwen(ms: ModelSpec, frame: BoxFrame | str | None, **options: Any) -> 
         raise ConfigError(
             f"grounder spec {ms.text!r}: '{ms.kind}:' needs a model directory, e.g. {ms.kind}:/models/{example}"
         )
-    if frame is not None and parse_frame(frame) is not own:
+    if ctx.frame is not None and parse_frame(ctx.frame) is not own:
         name = example.rsplit("-", 1)[0]
         raise ConfigError(
-            f"grounder spec {ms.text!r}: a local {name} answers in the {own} frame, not {frame!r}"
+            f"grounder spec {ms.text!r}: a local {name} answers in the {own} frame, not {ctx.frame!r}"
         )
     return cls(ms.target, **options)
 
 
-def build_segmenter(
-    spec: str | ModelSpec,
-    *,
-    device: str = "cpu",
-    ground_truth: GroundTruth | None = None,
-    **options: Any,
-) -> BoxSegmenter:
-    """The box segmenter ``spec`` names: ``sam:DIR`` or a SAM / SAM 2 folder, ``sam3:DIR`` (SAM 3: its
-    tracker for boxes, its detector for concept prompts), ``sim[:KEY=VALUE,...]``, or
-    ``sim-concept[:KEY=VALUE,...]`` (SIMULATED, concept prompts too; bound to ``ground_truth``, the
-    synthetic scene's prompt tables)."""
-    ms = parse_spec(spec)
-    if ms.kind == "sim":
-        from realm.sim import make_simulated_segmenter
+def _sam_segmenter(ms: ModelSpec, ctx: BuildContext, **options: Any) -> BoxSegmenter:
+    if not ms.target:
+        raise ConfigError(f"segmenter spec {ms.text!r}: 'sam:' needs a model directory, e.g. sam:/models/sam")
+    from realm.models._sam import SamBoxSegmenter
 
-        return make_simulated_segmenter(ms.text, **options)
-    if ms.kind == "sim-concept":
-        from realm.sim import make_simulated_concept_segmenter
+    return SamBoxSegmenter(ms.target, device=ctx.device, **options)
 
-        if ground_truth is None:
-            raise ConfigError(
-                f"segmenter spec {ms.text!r}: a simulated concept segmenter needs a synthetic scene's ground truth"
-            )
-        return make_simulated_concept_segmenter(
-            ms.text,
-            instances=ground_truth.instances,
-            prompts=ground_truth.prompts,
-            set_queries=ground_truth.set_queries,
-            **options,
+
+def _sam3_segmenter(ms: ModelSpec, ctx: BuildContext, **options: Any) -> BoxSegmenter:
+    if not ms.target:
+        raise ConfigError(
+            f"segmenter spec {ms.text!r}: 'sam3:' needs a model directory, e.g. sam3:/models/sam3"
         )
-    if ms.kind == "sam3" and ms.target:
-        from realm.models._sam3 import Sam3Segmenter
+    from realm.models._sam3 import Sam3Segmenter
 
-        return Sam3Segmenter(ms.target, device=device, **options)
-    if ms.kind in ("sam", "path") and ms.target:
-        from realm.models._sam import SamBoxSegmenter
+    return Sam3Segmenter(ms.target, device=ctx.device, **options)
 
-        return SamBoxSegmenter(ms.target, device=device, **options)
-    raise ConfigError(
-        f"unknown segmenter spec {ms.text!r}: expected sim[:KEY=VALUE,...], sim-concept[:KEY=VALUE,...], "
-        "sam:DIR, sam3:DIR or a SAM folder"
-    )
+
+# realm's own adapters; a new one is one more line here (or a plugin's register_model call)
+register_model("grounder", "http", _http_grounder, syntax="http(s)://HOST[:PORT][/PATH][#MODEL]")
+register_model("grounder", "qwen", _qwen_grounder, syntax="qwen:DIR")
+register_model("grounder", "qwen3", _qwen_grounder, syntax="qwen3:DIR")
+register_model("segmenter", "sam", _sam_segmenter, syntax="sam:DIR")
+register_model("segmenter", "sam3", _sam3_segmenter, syntax="sam3:DIR")
+register_model("segmenter", "path", _sam_segmenter, syntax="a SAM folder")
 
 
 def build_chat_client(

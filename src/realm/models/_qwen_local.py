@@ -177,6 +177,8 @@ class QwenVLGrounder:
     """config.json ``model_type`` -> (transformers class, box frame) this grounder loads."""
     PATCHER_DEFAULTS: ClassVar[QwenImagePatcher] = QwenImagePatcher()
     """Image preprocessing of a checkpoint whose preprocessor_config.json lacks a key."""
+    simulated = False
+    """A real model (it never reads ground truth)."""
 
     def __init__(
         self,

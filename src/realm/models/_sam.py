@@ -77,6 +77,8 @@ class SamBoxSegmenter:
     """Per-channel mean where the checkpoint's preprocessor_config.json gives none."""
     PIXEL_STD: ClassVar[tuple[float, float, float]] = IMAGENET_STD
     """Per-channel std where the checkpoint's preprocessor_config.json gives none."""
+    simulated = False
+    """A real model (it never reads ground truth)."""
 
     def __init__(
         self,

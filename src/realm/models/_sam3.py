@@ -156,6 +156,8 @@ class Sam3ConceptSegmenter:
     """This model answers concept prompts."""
     records_calls = True
     """Each image asked is recorded into the active QueryAccounting as one segmenter call."""
+    simulated = False
+    """A real model (it never reads ground truth)."""
 
     def __init__(
         self,
@@ -319,6 +321,8 @@ class Sam3Segmenter:
 
     records_calls = True
     """Both parts record their calls into the active QueryAccounting."""
+    simulated = False
+    """A real model (it never reads ground truth)."""
 
     def __init__(self, model_dir: str | Path, *, device: str = "auto", **options: Any):
         self.model_dir, self.model_type = sam3_model_type(model_dir)

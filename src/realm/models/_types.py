@@ -9,7 +9,7 @@ from __future__ import annotations
 import asyncio
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -53,7 +53,7 @@ class Grounding:
 class ViewContext:
     """Ground truth of the exact view a model is asked about (a training view or a novel render).
 
-    Only simulated models (evaluation tools, ``realm.sim``) read it; real models accept and ignore it.
+    Only simulated models (evaluation tools) read it; real models accept and ignore it.
     Compared and hashed by identity (it holds an array).
     """
 
@@ -76,11 +76,29 @@ class Grounder(Protocol):
     """Anything that boxes the object a query means in an image."""
 
     name: str
+    simulated: bool
+    """True for evaluation tools that read ground truth (wrappers forward their inner model's)."""
 
     def ground(self, image: np.ndarray, query: str, *, context: ViewContext | None = None) -> Grounding:
         """image: (H, W, 3) uint8 RGB; ``context``: the view's ground truth (read by simulated models only).
         Never raises for bad model output (returns found=False + error)."""
         ...
+
+
+async def _each(
+    native: Any, sync: Any, images: Sequence[np.ndarray], query: str, concurrency: int
+) -> list[Any]:
+    """``native(img, query)`` (a coroutine function) or else ``sync`` in threads, for every image, at
+    most ``concurrency`` in flight, in order."""
+    sem = asyncio.Semaphore(max(1, concurrency))
+
+    async def one(img: np.ndarray) -> Any:
+        async with sem:
+            if native is not None:
+                return await native(img, query)
+            return await asyncio.to_thread(sync, img, query)
+
+    return list(await asyncio.gather(*(one(im) for im in images)))
 
 
 async def aground_many(
@@ -90,16 +108,7 @@ async def aground_many(
 
     Uses the grounder's own ``aground`` coroutine when it has one, else runs ``ground`` in threads.
     """
-    sem = asyncio.Semaphore(max(1, concurrency))
-    native = getattr(grounder, "aground", None)
-
-    async def one(img: np.ndarray) -> Grounding:
-        async with sem:
-            if native is not None:
-                return await native(img, query)
-            return await asyncio.to_thread(grounder.ground, img, query)
-
-    return list(await asyncio.gather(*(one(im) for im in images)))
+    return await _each(getattr(grounder, "aground", None), grounder.ground, images, query, concurrency)
 
 
 def ground_many(
@@ -125,6 +134,8 @@ class BoxSegmenter(Protocol):
     """Anything that turns a box prompt into a mask (SAM-like)."""
 
     name: str
+    simulated: bool
+    """True for evaluation tools that read ground truth (wrappers forward their inner model's)."""
 
     def segment(
         self,
@@ -262,16 +273,8 @@ async def aground_multi_many(
     grounder: MultiGrounder, images: Sequence[np.ndarray], query: str, *, concurrency: int = 8
 ) -> list[MultiGrounding]:
     """:func:`aground_many` for multi-target answers (``aground_multi`` when the grounder has one)."""
-    sem = asyncio.Semaphore(max(1, concurrency))
     native = getattr(grounder, "aground_multi", None)
-
-    async def one(img: np.ndarray) -> MultiGrounding:
-        async with sem:
-            if native is not None:
-                return await native(img, query)
-            return await asyncio.to_thread(grounder.ground_multi, img, query)
-
-    return list(await asyncio.gather(*(one(im) for im in images)))
+    return await _each(native, grounder.ground_multi, images, query, concurrency)
 
 
 def ground_multi_many(

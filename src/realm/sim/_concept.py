@@ -34,9 +34,7 @@ from typing import Any
 import numpy as np
 
 from realm.errors import ConfigError, ModelError
-from realm.models._concept import ConceptInstance, ConceptMasks
-from realm.models._spec import sim_options
-from realm.models._types import ViewContext
+from realm.models import ConceptInstance, ConceptMasks, ViewContext, spec_options
 from realm.sim._masks import seeded_rng
 from realm.sim._models import (
     NEEDS_GT_ERROR,
@@ -196,7 +194,7 @@ def make_simulated_concept_segmenter(
     """Build a :class:`SimulatedConceptSegmenter` from ``"sim-concept"`` or ``"sim-concept:KEY=VALUE,..."``
     (``seed`` and any scalar field of :class:`SimConceptConfig` or :class:`SimSegmenterConfig`)."""
     concept_f, seg_f = _scalar_fields(SimConceptConfig), _scalar_fields(SimSegmenterConfig)
-    kv = sim_options(spec, {"seed": int, **concept_f, **seg_f}, "concept segmenter")
+    kv = spec_options(spec, {"seed": int, **concept_f, **seg_f}, "concept segmenter", kind="sim-concept")
     seed = int(kv.pop("seed", 0))
     cfg = dataclasses.replace(SimConceptConfig(), **{k: v for k, v in kv.items() if k in concept_f})
     seg = dataclasses.replace(SimSegmenterConfig(), **{k: v for k, v in kv.items() if k in seg_f})
