@@ -5,16 +5,27 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable
 from pathlib import Path
+from typing import cast
 
 from realm._util import resolve_device
 from realm.agent._config import QueryConfig
 from realm.agent._oracle import GroundTruthSource
 from realm.agent._query import QueryEngine, QueryResult
+from realm.agent._route import Route, choose_route, run_concept_query
 from realm.agent._set_query import run_set_query
 from realm.agent._sets import TARGET_MODES, SetConfig, TargetMode, wants_many
 from realm.errors import ConfigError
 from realm.field import IdentityField
-from realm.models import BoxSegmenter, Grounder, is_simulated, model_choices, scene_ground_truth
+from realm.models import (
+    BoxSegmenter,
+    ConceptGrounder,
+    ConceptSegmenter,
+    Grounder,
+    QueryAccounting,
+    is_simulated,
+    model_choices,
+    scene_ground_truth,
+)
 from realm.scene import Cameras, GaussianScene, LoadedScene
 
 
@@ -26,17 +37,20 @@ class Agent:
             ``split.json`` when the folder has one).
         field: an identity field folder (``realm field build`` / :func:`realm.build_field`) or a loaded
             :class:`IdentityField`.
-        grounder: a model spec (``http(s)://HOST[:PORT][/PATH][#MODEL]``, ``'qwen:DIR'``, or a kind a
-            plugin registered, e.g. the simulated ``'sim[:p=..,seed=..]'``; see
+        grounder: a model spec (``http(s)://HOST[:PORT][/PATH][#MODEL]``, ``'qwen:DIR'``, ``'qwen3:DIR'``,
+            or a kind a plugin registered, e.g. the simulated ``'sim[:p=..,seed=..]'``; see
             :mod:`realm.models._spec`) or a grounder object. Required.
-        segmenter: a spec (``'sam:DIR'``, a SAM folder, or a plugin's kind such as ``'sim[:..]'``) or a
-            segmenter object. Required.
+        segmenter: a spec (``'sam:DIR'``, ``'sam3:DIR'``, a SAM folder, or a plugin's kind such as
+            ``'sim[:..]'`` or ``'sim-concept[:..]'``) or a segmenter object. Required. One that answers
+            concept prompts (``sam3:DIR``, ``sim-concept``) also answers explicit noun phrases without the
+            MLLM (``route``).
         cfg: the default :class:`QueryConfig` (a query's own ``cfg=`` applies to it alone).
         sets: the default set rule of multi-target queries (``query(..., targets="many")``).
         ground_truth: the ground-truth id maps simulated models read (evaluation only). None: from the
             registered ground-truth provider when a model is simulated.
         model, api_key_env: model name and API-key variable of an HTTP grounder.
         device, backend: torch device and renderer backend.
+        route: the default query route, "auto", "concept" or "mllm" (:mod:`realm.agent._route`).
 
     SIMULATED models (``'sim'``) are evaluation tools that read ground truth (a plugin above the core);
     real models never see it.
@@ -56,6 +70,7 @@ class Agent:
         api_key_env: str = "OPENAI_API_KEY",
         device: str = "auto",
         backend: str = "auto",
+        route: Route = "auto",
     ):
         from realm.field import split_cameras
         from realm.models import build_grounder, build_segmenter
@@ -88,6 +103,8 @@ class Agent:
         """True when a 2D model is SIMULATED (an evaluation tool reading ground truth)."""
         if self.simulated and ground_truth is None:
             ground_truth = scene_ground_truth(self.root, gaussians, backend=backend)
+        self.route: Route = route
+        """The default query route ("auto": the rule of realm.agent._route; "concept"; "mllm")."""
         self.sets = sets
         """The default set rule of multi-target queries."""
         self.engine = QueryEngine(
@@ -123,26 +140,63 @@ class Agent:
         on_stage: Callable[[str], None] | None = None,
         targets: TargetMode = "one",
         sets: SetConfig | None = None,
+        route: Route | None = None,
     ) -> QueryResult:
         """Ground ``sentence`` in the scene; ``cfg`` (default: the agent's) applies to this query only.
 
         ``targets``: "one" (default: the single-object REALM path), "many" (set voting over views,
         zero or more targets, "not found" an answer: a :class:`~realm.agent._set_query.SetQueryResult`), or
         "auto" ("many" when the sentence asks for several objects, :func:`~realm.agent._sets.wants_many`).
-        ``sets``: the set rule (default: the agent's ``sets``)."""
+        ``sets``: the set rule (default: the agent's ``sets``). ``route``: "auto" (explicit noun phrases to
+        the concept segmenter when the segmenter answers concept prompts, the rest to the MLLM:
+        :mod:`realm.agent._route`), "concept" or "mllm" (default: the agent's ``route``); the result's
+        ``route`` says which path answered."""
         if targets not in TARGET_MODES:
             raise ConfigError(f"targets={targets!r}: expected one of {', '.join(TARGET_MODES)}")
-        if targets == "many" or (targets == "auto" and wants_many(sentence)):
+        many = targets == "many" or (targets == "auto" and wants_many(sentence))
+        path, why = choose_route(sentence, route or self.route, self.segmenter, many=many)
+        if path == "concept":
+            concept = cast(ConceptSegmenter, self.segmenter)
+            if not many:
+                return run_concept_query(
+                    self.engine, sentence, concept, cfg=cfg, on_stage=on_stage, reason=why
+                )
+            # set voting over the phrase's instances, no MLLM; its calls are counted here
+            acc = QueryAccounting()
+            with acc.activate():
+                result = self._query_with(
+                    ConceptGrounder(concept), sentence, cfg=cfg, on_stage=on_stage, many=True, sets=sets
+                )
+            result.accounting = acc.summary()
+        else:
+            result = self._query_with(
+                self.grounder, sentence, cfg=cfg, on_stage=on_stage, many=many, sets=sets
+            )
+        result.route, result.route_reason = path, why
+        return result
+
+    def _query_with(
+        self,
+        grounder: Grounder,
+        sentence: str,
+        *,
+        cfg: QueryConfig | None,
+        on_stage: Callable[[str], None] | None,
+        many: bool,
+        sets: SetConfig | None,
+    ) -> QueryResult:
+        """The grounder + box segmenter path (single-target REALM, or set voting when ``many``)."""
+        if many:
             return run_set_query(
                 self.engine,
                 sentence,
-                self.grounder,
+                grounder,
                 self.segmenter,
                 cfg=cfg,
                 sets=sets or self.sets,
                 on_stage=on_stage,
             )
-        return self.engine.run(sentence, self.grounder, self.segmenter, cfg=cfg, on_stage=on_stage)
+        return self.engine.run(sentence, grounder, self.segmenter, cfg=cfg, on_stage=on_stage)
 
     def with_models(
         self, *, grounder: Grounder | None = None, segmenter: BoxSegmenter | None = None

@@ -5,6 +5,8 @@ Specs (``realm field build --masks``), looked up in the model registry (role "ma
 simulated masks of synthetic scenes, ``sim[:seed=S,...]``, an evaluation tool):
 
 * ``sam:MODEL_DIR``: SAM automatic mask generation (transformers) on the training images;
+* ``sam3:MODEL_DIR``: SAM 3 automatic masks (its tracker prompted with a point grid) on the training
+  images; ``sam3:MODEL_DIR#PHRASE,PHRASE,...``: SAM 3 concept masks, every instance of each phrase;
 * ``DIR``: masks on disk, matched to views by file stem:
   ``DIR/<stem>.png`` grey-level id maps (Gaussian Grouping's ``object_mask/``, already associated
   across views unless ``DIR/masks.json`` says ``{"associated": false}``), or ``DIR/<stem>/*.png``
@@ -72,14 +74,29 @@ def _sam_masks(ms: ModelSpec, ctx: BuildContext) -> MaskSet:
 
         it = track(it, description="SAM automatic masks")
     for i in it:
-        image_path = cameras.image_paths[i]
-        if image_path is None or not Path(image_path).is_file():
-            raise SceneFormatError(
-                image_path or names[i], "training image missing (SAM masks need the images)"
-            )
-        img = read_image(image_path, "RGB")
+        img = _training_image(cameras, i, "SAM masks")
         masks.append(InstanceMasks(view=names[i], ids=amg.generate_id_map(img), associated=False))
     return MaskSet(masks, False, f"sam:{Path(model_dir).name}")
+
+
+def _sam3_masks(ms: ModelSpec, ctx: BuildContext) -> MaskSet:
+    """SAM 3 automatic masks ('sam3:MODEL_DIR') or concept masks ('sam3:MODEL_DIR#PHRASE,...') of every
+    training image."""
+    from realm.models import sam3_instance_masks
+
+    cameras = ctx.cameras
+    names = list(cameras.names)
+    model_dir, _, phrases = ms.target.partition("#")
+    if not model_dir:
+        raise ConfigError(f"--masks {ms.text!r}: 'sam3:' needs a model directory, e.g. sam3:/models/sam3")
+    views = ((names[i], _training_image(cameras, i, "SAM 3 masks")) for i in range(len(cameras)))
+    it3: Iterable[tuple[str, np.ndarray]] = views
+    if ctx.progress:
+        from realm._progress import track
+
+        it3 = track(views, description="SAM 3 masks", total=len(cameras))
+    masks = list(sam3_instance_masks(model_dir, it3, phrases=phrases.split(","), device=ctx.device))
+    return MaskSet(masks, False, f"sam3:{Path(model_dir).name}" + (f"#{phrases}" if phrases else ""))
 
 
 def _folder_masks(ms: ModelSpec, ctx: BuildContext) -> MaskSet:
@@ -122,5 +139,16 @@ def _folder_masks(ms: ModelSpec, ctx: BuildContext) -> MaskSet:
     return MaskSet(masks, not any_unassoc, f"dir:{d.name}")
 
 
+def _training_image(cameras: Cameras, i: int, what: str) -> np.ndarray:
+    """Training image ``i`` as (H, W, 3) uint8 RGB; SceneFormatError naming it when it is missing."""
+    image_path = cameras.image_paths[i]
+    if image_path is None or not Path(image_path).is_file():
+        raise SceneFormatError(
+            image_path or cameras.names[i], f"training image missing ({what} need the images)"
+        )
+    return read_image(image_path, "RGB")
+
+
 register_model("masks", "sam", _sam_masks, syntax="sam:MODEL_DIR")
+register_model("masks", "sam3", _sam3_masks, syntax="sam3:MODEL_DIR[#PHRASE,...]")
 register_model("masks", "path", _folder_masks, syntax="a folder of masks")

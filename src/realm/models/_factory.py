@@ -3,8 +3,11 @@ registry (:mod:`realm.models._registry`: spec kind -> builder), where realm's ow
 
 - :func:`build_grounder`: ``http(s)://HOST[:PORT][/PATH][#MODEL]`` (OpenAIGrounder; the model is MODEL
   after '#', else ``model=``, else the one model the server lists at GET /models), ``qwen:DIR`` (local
-  Qwen2.5-VL), or a kind a plugin registered.
-- :func:`build_segmenter`: ``sam:DIR`` or a SAM / SAM 2 folder (SamBoxSegmenter), or a plugin's kind.
+  Qwen2.5-VL), ``qwen3:DIR`` (local Qwen3-VL), or a kind a plugin registered (e.g. the SIMULATED
+  ``sim[:KEY=VALUE,...]``, which needs the scene's ground truth).
+- :func:`build_segmenter`: ``sam:DIR`` or a SAM / SAM 2 folder (SamBoxSegmenter), ``sam3:DIR`` (SAM 3:
+  box and concept prompts), or a plugin's kind (e.g. the SIMULATED ``sim[:KEY=VALUE,...]`` and
+  ``sim-concept[:KEY=VALUE,...]``, which answers concept prompts too).
 - :func:`build_chat_client`: ``http(s)://...[#MODEL]``: the OpenAI-compatible client (the same one that
   grounds) for text prompts.
 
@@ -71,17 +74,24 @@ def _http_grounder(ms: ModelSpec, ctx: BuildContext, **options: Any) -> Grounder
 
 
 def _qwen_grounder(ms: ModelSpec, ctx: BuildContext, **options: Any) -> Grounder:
-    if not ms.target:
-        raise ConfigError(
-            f"grounder spec {ms.text!r}: 'qwen:' needs a model directory, e.g. qwen:/models/Qwen2.5-VL-7B"
-        )
-    if ctx.frame is not None and parse_frame(ctx.frame) is not BoxFrame.QWEN25:
-        raise ConfigError(
-            f"grounder spec {ms.text!r}: a local Qwen2.5-VL answers in the qwen2.5 frame, not {ctx.frame!r}"
-        )
+    """The local Qwen2.5-VL ('qwen:DIR') or Qwen3-VL ('qwen3:DIR'); each answers in one frame only."""
+    from realm.models._qwen3_local import Qwen3VLGrounder
     from realm.models._qwen_local import QwenVLGrounder
 
-    return QwenVLGrounder(ms.target, **options)
+    cls, own, example = {
+        "qwen": (QwenVLGrounder, BoxFrame.QWEN25, "Qwen2.5-VL-7B"),
+        "qwen3": (Qwen3VLGrounder, BoxFrame.NORM1000, "Qwen3-VL-8B"),
+    }[ms.kind]
+    if not ms.target:
+        raise ConfigError(
+            f"grounder spec {ms.text!r}: '{ms.kind}:' needs a model directory, e.g. {ms.kind}:/models/{example}"
+        )
+    if ctx.frame is not None and parse_frame(ctx.frame) is not own:
+        name = example.rsplit("-", 1)[0]
+        raise ConfigError(
+            f"grounder spec {ms.text!r}: a local {name} answers in the {own} frame, not {ctx.frame!r}"
+        )
+    return cls(ms.target, **options)
 
 
 def _sam_segmenter(ms: ModelSpec, ctx: BuildContext, **options: Any) -> BoxSegmenter:
@@ -92,10 +102,22 @@ def _sam_segmenter(ms: ModelSpec, ctx: BuildContext, **options: Any) -> BoxSegme
     return SamBoxSegmenter(ms.target, device=ctx.device, **options)
 
 
+def _sam3_segmenter(ms: ModelSpec, ctx: BuildContext, **options: Any) -> BoxSegmenter:
+    if not ms.target:
+        raise ConfigError(
+            f"segmenter spec {ms.text!r}: 'sam3:' needs a model directory, e.g. sam3:/models/sam3"
+        )
+    from realm.models._sam3 import Sam3Segmenter
+
+    return Sam3Segmenter(ms.target, device=ctx.device, **options)
+
+
 # realm's own adapters; a new one is one more line here (or a plugin's register_model call)
 register_model("grounder", "http", _http_grounder, syntax="http(s)://HOST[:PORT][/PATH][#MODEL]")
 register_model("grounder", "qwen", _qwen_grounder, syntax="qwen:DIR")
+register_model("grounder", "qwen3", _qwen_grounder, syntax="qwen3:DIR")
 register_model("segmenter", "sam", _sam_segmenter, syntax="sam:DIR")
+register_model("segmenter", "sam3", _sam3_segmenter, syntax="sam3:DIR")
 register_model("segmenter", "path", _sam_segmenter, syntax="a SAM folder")
 
 

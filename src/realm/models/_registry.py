@@ -84,14 +84,20 @@ def _builtins() -> None:
         import realm.models._factory  # noqa: F401  (registers on import)
 
 
+def is_kind_word(word: str) -> bool:
+    """True when ``word`` has the form of a spec kind: an identifier, or identifiers joined by '-'
+    ('sim-concept')."""
+    return bool(word) and all(part.isidentifier() for part in word.split("-"))
+
+
 def register_model(role: Role, kind: str, builder: Builder, *, syntax: str, simulated: bool = False) -> None:
     """Register ``builder`` for specs of ``kind`` in ``role`` (see the module docstring); registering a
     kind again replaces its builder."""
     if role not in _TABLE:
         raise ValueError(f"unknown model role {role!r}: expected one of {', '.join(ROLES)}")
     key = kind.lower()
-    if not key.isidentifier():
-        raise ValueError(f"model kind {kind!r} must be a word (letters, digits, '_')")
+    if not is_kind_word(key):
+        raise ValueError(f"model kind {kind!r} must be a word (letters, digits, '_', '-' inside)")
     _TABLE[role][key] = Registration(builder, syntax, simulated)
 
 

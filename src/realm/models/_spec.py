@@ -5,10 +5,13 @@ exactly as written, so paths, model names and option values keep their case)::
 
     http(s)://HOST[:PORT][/PATH][#MODEL]    OpenAI-compatible chat-completions server
     qwen:DIR                                local Qwen2.5-VL transformers checkpoint
+    qwen3:DIR                               local Qwen3-VL transformers checkpoint (boxes in 0-1000)
     sam:DIR                                 local SAM / SAM 2 transformers checkpoint
+    sam3:DIR                                local SAM 3 checkpoint: box segmenter (its tracker), concept
+                                            segmenter (text -> every instance), mask source
     KIND | KIND:REST                        any other kind a plugin registered
                                             (:mod:`realm.models._registry`), e.g. the simulated
-                                            models' 'sim:p=0.3,seed=1' (evaluation tools)
+                                            models' 'sim:p=0.3,seed=1' and 'sim-concept' (evaluation tools)
     builtin                                 the rule-based text parser of the edit commands (no model)
     DIR                                     anything else: a folder (a SAM checkpoint for segmenters,
                                             a mask folder for mask sources)
@@ -64,7 +67,7 @@ def parse_spec(spec: str | ModelSpec) -> ModelSpec:
         return ModelSpec("builtin", "", "", text)
     word, colon, rest = low.partition(":")
     # a one-letter word is a drive letter ('C:\\...'), not a kind
-    if len(word) > 1 and word.isidentifier() and word not in _registry.BUILTIN_KINDS:
+    if len(word) > 1 and _registry.is_kind_word(word) and word not in _registry.BUILTIN_KINDS:
         if _registry.bare_kind(word) if not colon else _registry.is_kind(word):
             return ModelSpec(word, text[len(word) + len(colon) :].strip(), "", text)
     return ModelSpec("path", text, "", text)

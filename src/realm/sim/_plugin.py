@@ -1,7 +1,8 @@
 """The simulated models as a plugin of :mod:`realm.models`' registry (EVALUATION TOOLS).
 
 :func:`register` adds the spec kind ``sim`` (``sim[:KEY=VALUE,...]``) for grounders, box segmenters and
-mask sources, marked ``simulated``, and the ground-truth oracle of synthetic scenes. It is the entry
+mask sources, and ``sim-concept`` (``sim-concept[:KEY=VALUE,...]``, a box segmenter that answers concept
+prompts too), all marked ``simulated``, and the ground-truth oracle of synthetic scenes. It is the entry
 point ``realm.models: sim`` of realm's ``pyproject.toml`` and is also called when :mod:`realm.sim` is
 imported, so the core (``models/``, ``field/``, ``agent/``) never imports this package: a spec
 ``sim:...`` reaches it through the registry.
@@ -90,6 +91,26 @@ def _segmenter(ms: ModelSpec, ctx: BuildContext, **options: Any) -> Any:
     return make_simulated_segmenter(ms.text, **options)
 
 
+def _concept_segmenter(ms: ModelSpec, ctx: BuildContext, *, ground_truth: Any = None, **options: Any) -> Any:
+    """The simulated concept segmenter, bound to the synthetic scene's prompt tables (``ground_truth=``,
+    else the scene folder's)."""
+    from realm.sim._concept import make_simulated_concept_segmenter
+
+    if ground_truth is None and ctx.scene_root is not None:
+        ground_truth = read_ground_truth(ctx.scene_root)
+    if ground_truth is None:
+        raise ConfigError(
+            f"segmenter spec {ms.text!r}: a simulated concept segmenter needs a synthetic scene's ground truth"
+        )
+    return make_simulated_concept_segmenter(
+        ms.text,
+        instances=ground_truth.instances,
+        prompts=ground_truth.prompts,
+        set_queries=ground_truth.set_queries,
+        **options,
+    )
+
+
 def _masks(ms: ModelSpec, ctx: BuildContext) -> Any:
     """Simulated SAM-like masks of the training views from ``gt_ids/`` (``realm field build --masks sim``)."""
     from realm.field import MaskSet
@@ -117,6 +138,9 @@ def register() -> None:
     """Register the ``sim`` kind of every role and the synthetic scenes' ground truth."""
     register_model("grounder", "sim", _grounder, syntax=SYNTAX, simulated=True)
     register_model("segmenter", "sim", _segmenter, syntax=SYNTAX, simulated=True)
+    register_model(
+        "segmenter", "sim-concept", _concept_segmenter, syntax="sim-concept[:KEY=VALUE,...]", simulated=True
+    )
     register_model("masks", "sim", _masks, syntax="sim[:seed=S,...]", simulated=True)
     register_ground_truth(scene_oracle)
 
