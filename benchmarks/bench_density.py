@@ -12,24 +12,17 @@ boundaries (the 10x room's own held-out id maps match the 1x room's at best-matc
 objects and the painting's edges), which ``--reference base`` (one set of maps and masks, rendered from the
 1x scene, as the earlier sweeps) counts as a loss of the field. The held-out IoU against the 1x maps is
 reported in both cases ("IoU vs 1x GT"). Per density:
-association (``realm.field.associate``; ``--modes``: absolute and/or density-relative thresholds, the
-latter with ``--fill-votes`` / ``--view-unit``), training (``FieldTrainConfig`` with ``--steps``), held-out
-best-match IoU per GT instance, the same IoU of the association's labels rendered without a field
-("labels IoU": association losses apart from training losses), and the number of ids against the
+the lifting with its default settings (``realm.field.lift_masks``, blend weights per mask), the held-out
+best-match IoU per GT instance of the field (the labels rendered), and the number of ids against the
 number of GT instances the training views show.
 
 Target (issue: real-scene statistics): IoU at 10x within 0.03 of 1x, ids within 10 % of the instances.
 
-The training's bank loss (``--bank-weight``: ``FieldTrainConfig.bank_weight``) lets the field follow the
-association's per-Gaussian ids where the id maps train it poorly (dense scenes; docs/BENCHMARKS.md).
-
-CPU (small preset, 1x/3x/10x; about 8 minutes per mode on a loaded 2-core machine, one thread):
-    PYTHONPATH=src python benchmarks/bench_density.py --threads 1 --modes relative --fill-votes 2 \
-        --view-unit 0.2 --bank-weight 1
+CPU (small preset, 1x/3x/10x, one thread):
+    PYTHONPATH=src python benchmarks/bench_density.py --threads 1
 GPU (the default room, 1x/3x/10x = 52k/157k/525k Gaussians):
     source .gpu/setup.sh && PYTHONPATH=src:$PYTHONPATH python benchmarks/bench_density.py --device cuda \
-        --preset default --steps 1500 --modes relative --fill-votes 2 --view-unit 0.2 --bank-weight 1 \
-        --json density.json
+        --preset default --json density.json
 """
 
 from __future__ import annotations
@@ -67,28 +60,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="small", help="realm.sim preset (default 'small')")
     ap.add_argument("--factors", type=float, nargs="+", default=[1, 3, 10], help="density multiples")
-    ap.add_argument("--steps", type=int, default=300, help="identity-field training steps (default 300)")
     ap.add_argument("--views", type=int, default=0, help="training views (0: the preset's)")
     ap.add_argument("--test-views", type=int, default=0, help="held-out views (0: the preset's)")
-    ap.add_argument(
-        "--modes",
-        nargs="+",
-        default=["absolute", "relative"],
-        choices=["absolute", "relative"],
-        help="association thresholds: AssociationConfig(density_relative=False / True); default both",
-    )
-    ap.add_argument(
-        "--fill-votes", type=int, default=0, help="relative mode: AssociationConfig.fill_votes (default 0)"
-    )
-    ap.add_argument(
-        "--view-unit", type=float, default=0.0, help="relative mode: AssociationConfig.view_unit (default 0)"
-    )
-    ap.add_argument(
-        "--bank-weight",
-        type=float,
-        default=0.0,
-        help="FieldTrainConfig.bank_weight (default 0: id maps only)",
-    )
     ap.add_argument(
         "--reference",
         default="own",
@@ -135,39 +108,6 @@ def base_scene(args: argparse.Namespace, dev: torch.device) -> BigScene:
     )
 
 
-def association_config(args: argparse.Namespace, mode: str) -> Any:
-    """The sweep's ``AssociationConfig`` for ``mode`` ('absolute' or 'relative')."""
-    from realm.field import AssociationConfig
-
-    if mode == "absolute":
-        return AssociationConfig()
-    return AssociationConfig(density_relative=True, fill_votes=args.fill_votes, view_unit=args.view_unit)
-
-
-def label_iou(
-    scene: Any, assoc: Any, test: Any, gt_test: list[np.ndarray], *, batch: int, backend: str
-) -> float:
-    """Held-out best-match IoU of the association's own labels, no field trained: each Gaussian's id as
-    a one-hot feature (a class for 'no id'), alpha-blended, argmax per pixel (0 where opacity < 0.5 or
-    'no id' wins). Against the field's IoU it tells association losses from training losses."""
-    from realm.field import best_match_iou
-    from realm.render import render
-
-    n = scene.num_gaussians
-    lab = torch.zeros(n, dtype=torch.int64)
-    for k, members in assoc.gaussian_sets.items():
-        lab[torch.as_tensor(members, dtype=torch.int64)] = k
-    onehot = torch.nn.functional.one_hot(lab, assoc.num_objects + 1).to(scene.device, torch.float32)
-    preds = []
-    for s in range(0, len(test), batch):
-        out = render(scene, test[s : s + batch], features=onehot, rgb=False, depth="none", backend=backend)
-        ids = out.features.argmax(-1)
-        ids[out.alpha[..., 0] < 0.5] = 0
-        preds.extend(ids.cpu().numpy())
-    per = best_match_iou(preds, gt_test)
-    return float(np.mean(list(per.values()))) if per else 0.0
-
-
 def simulated_masks(big: BigScene, gt_train: list[np.ndarray], small: Any, seed: int) -> list[np.ndarray]:
     """SIMULATED masks (an evaluation tool) of the training views from their ground-truth id maps,
     at the training resolution of ``small``."""
@@ -205,45 +145,25 @@ def run_density(
     factor: float,
     base_gt: tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]],
     args: argparse.Namespace,
-    mode: str,
 ) -> dict[str, Any]:
-    """Association (``mode``: 'absolute' or 'relative' thresholds) + training + held-out quality of
-    ``big`` resampled to ``factor`` x its Gaussians; ``base_gt``: the 1x scene's (train id maps,
-    held-out id maps, masks), used as they are with ``--reference base``."""
+    """Lifting (default settings) + held-out quality of ``big`` resampled to ``factor`` x its Gaussians;
+    ``base_gt``: the 1x scene's (train id maps, held-out id maps, masks), used as they are with
+    ``--reference base``."""
     from bench_field import _quality
-    from realm.field import FieldTrainConfig, associate, best_match_iou, train_field
-    from realm.field._train import training_cameras
+    from realm.field import LiftConfig, best_match_iou, labels_field, lift_masks
+    from realm.field._build import fit_max_side
 
     n = max(1, round(big.scene.num_gaussians * factor))
     scene = resample_gaussians(big.scene, n, seed=args.seed)
     dense = dataclasses.replace(big, scene=scene)
-    tcfg = FieldTrainConfig(steps=args.steps, seed=args.seed, bank_weight=args.bank_weight)
-    small = training_cameras(big.train, tcfg.max_side)
+    cfg = LiftConfig()
+    small = fit_max_side(big.train, cfg.max_side)
     gt_train, gt_test, masks = reference_maps(big, scene, base_gt, small, args)
-    dev = scene.device
-    weights = None
     t0 = time.perf_counter()
-    if dev.type != "cuda":
-        from realm.render._weights import blend_weights
-
-        weights = blend_weights(scene, small)
-    kw = {} if weights is None else {"weights": weights}
+    lifting = lift_masks(scene, small, masks, cfg=cfg, backend=args.backend)
     t1 = time.perf_counter()
-    assoc = associate(
-        scene,
-        small,
-        masks,
-        cfg=association_config(args, mode),
-        backend=args.backend,
-        **kw,
-    )
-    t2 = time.perf_counter()
-    maps, k = assoc.id_maps, assoc.num_objects
-    opts = {"backend": args.backend, "checkpoint": None, "bank": assoc.gaussian_sets, **kw}
-    field = train_field(scene, small, maps, k, cfg=tcfg, **opts)
-    t3 = time.perf_counter()
+    field = labels_field(lifting, sharpness=cfg.sharpness)
     q = _quality(field, dense, gt_test, batch=args.gt_batch, backend=args.backend)
-    q["labels_iou"] = label_iou(scene, assoc, big.test, gt_test, batch=args.gt_batch, backend=args.backend)
     preds = [
         field.render_ids(scene, big.test[s : s + 1], backend=args.backend)[0].cpu().numpy()
         for s in range(len(big.test))
@@ -253,27 +173,26 @@ def run_density(
     seen = {int(i) for g in gt_train for i in np.unique(g) if i > 0}
     return {
         "factor": factor,
-        "mode": mode,
         "gaussians": n,
-        "ids": int(assoc.num_objects),
+        "ids": int(lifting.num_objects),
         "instances_in_train_views": len(seen),
-        "seconds": {"weights": t1 - t0, "association": t2 - t1, "training": t3 - t2},
+        "seconds": {"lifting": t1 - t0},
         "quality": q,
     }
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from realm.field import FieldTrainConfig
-    from realm.field._train import training_cameras
+    from realm.field import LiftConfig
+    from realm.field._build import fit_max_side
 
     dev = resolve(args.device)
     backend = render_backend(args.backend, dev)
     big = base_scene(args, dev)
     gt_train = render_gt_maps(big.scene, big.train, batch=args.gt_batch, backend=args.backend)
     gt_test = render_gt_maps(big.scene, big.test, batch=args.gt_batch, backend=args.backend)
-    small = training_cameras(big.train, FieldTrainConfig().max_side)
+    small = fit_max_side(big.train, LiftConfig().max_side)
     base_gt = (gt_train, gt_test, simulated_masks(big, gt_train, small, args.seed))
-    rows = [run_density(big, f, base_gt, args, m) for m in args.modes for f in args.factors]
+    rows = [run_density(big, f, base_gt, args) for f in args.factors]
     return {
         "benchmark": "identity-field density sweep",
         "device": device_name(dev),
@@ -281,10 +200,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "scene": big.source,
         "train_views": len(big.train),
         "test_views": len(big.test),
-        "steps": args.steps,
         "reference": args.reference,
-        "bank_weight": args.bank_weight,
-        "relative_options": {"fill_votes": args.fill_votes, "view_unit": args.view_unit},
         "instances": [i.name for i in big.instances],
         "densities": rows,
     }
@@ -293,48 +209,41 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def print_report(r: dict[str, Any]) -> None:
     print(f"\nidentity-field density sweep on {r['device']}, render backend {r['render_backend']!r}")
     print(
-        f"scene: {r['scene']}; {r['train_views']} train + {r['test_views']} held-out views, {r['steps']} steps"
-        f", bank weight {r.get('bank_weight', 0.0):g}"
+        f"scene: {r['scene']}; {r['train_views']} train + {r['test_views']} held-out views, default lifting"
     )
     print("masks are SIMULATED from ground truth (realm.sim, an evaluation tool), not SAM")
     ref = r.get("reference", "base")
     print(f"ground truth and masks per density: {'its own scene' if ref == 'own' else 'the 1x scene'}")
     rows = []
-    base = {}
+    base = None
     for d in r["densities"]:
         q = d["quality"]
-        mode = d.get("mode", "absolute")
-        base.setdefault(mode, q["best_match_iou_mean_all"])
+        base = q["best_match_iou_mean_all"] if base is None else base
         inst = d["instances_in_train_views"]
         rows.append(
             (
                 f"{d['factor']:g}x",
-                mode,
                 str(d["gaussians"]),
                 f"{q['best_match_iou_mean_all']:.4f}",
-                f"{q['best_match_iou_mean_all'] - base[mode]:+.4f}",
-                f"{q.get('labels_iou', float('nan')):.4f}",
+                f"{q['best_match_iou_mean_all'] - base:+.4f}",
                 f"{q.get('iou_vs_base_gt', float('nan')):.4f}",
                 f"{q['best_match_iou_mean_objects']:.4f}",
                 f"{d['ids']} / {inst}",
                 f"{(d['ids'] - inst) / max(inst, 1):+.0%}",
-                f"{d['seconds']['association']:.1f}",
-                f"{d['seconds']['training']:.1f}",
+                f"{d['seconds']['lifting']:.1f}",
             )
         )
     header = (
         "density",
-        "thresholds",
         "Gaussians",
         "held-out IoU",
         "vs 1x",
-        "labels IoU",
         "IoU vs 1x GT",
         "objects IoU",
         "ids / instances",
         "ids off",
     )
-    print_table("held-out best-match IoU and ids per density", rows, header + ("assoc s", "train s"))
+    print_table("held-out best-match IoU and ids per density", rows, header + ("lifting s",))
     names = sorted({k for d in r["densities"] for k in d["quality"]["best_match_iou_per_instance"]})
     per = [
         (
@@ -349,7 +258,7 @@ def print_report(r: dict[str, Any]) -> None:
     print_table(
         "held-out best-match IoU per instance",
         per,
-        ("instance", *(f"{d['factor']:g}x {d.get('mode', 'absolute')}" for d in r["densities"])),
+        ("instance", *(f"{d['factor']:g}x" for d in r["densities"])),
     )
 
 

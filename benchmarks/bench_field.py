@@ -1,4 +1,4 @@
-"""Identity-field build benchmark: simulated masks -> association -> training -> held-out quality.
+"""Identity-field build benchmark: simulated masks -> lifting -> held-out quality.
 
 The scene is realm.sim's procedural room (``generate_scene``) resampled to ``--gaussians`` Gaussians
 (benchmarks/_bigscene.py) with ``--views`` training and ``--test-views`` held-out cameras; ground-truth
@@ -7,18 +7,15 @@ Stages timed (CUDA synchronised before every clock read), as ``realm field build
 
 * masks: ``realm.sim.simulate_instance_masks`` on every training view's GT map (an EVALUATION TOOL:
   SAM-like errors drawn from ground truth), resized to the training resolution;
-* blend weights (CPU only, when ``FieldTrainConfig.renderer`` resolves to 'weights'): each view's sparse
-  blend weights, computed once and shared by association and training, as ``build_field`` does;
-* association: ``realm.field.associate`` (per-view masks -> global ids through the Gaussians);
-* training: ``realm.field.train_field`` with the default ``FieldTrainConfig`` (``--steps`` / ``--max-side``
-  override its ``steps`` / ``max_side``), no checkpoint file;
+* lifting: ``realm.field.lift_masks`` (one render and backward pass per view for the blend weight of
+  every Gaussian in every mask, masks matched across views, a label per Gaussian) and
+  ``realm.field.labels_field``; ``--max-side`` overrides ``LiftConfig.max_side``;
 * quality: rendered id maps on the held-out views vs ground truth (``realm.field.best_match_iou``, mean
   over GT instances, and over queryable objects only) and per-Gaussian ``label_purity``.
 
 Diagnostics (untimed): the associated training masks against GT (best-match IoU on the training views),
-and with ``--reference`` (default on, off with --quick) the same training on the GT ids themselves,
-i.e. with perfect masks and association: the gap between the two held-out IoUs is what masks +
-association cost. ``--masks perfect`` feeds the association the GT ids renumbered at random per view
+and with ``--reference`` (default on, off with --quick) the GT ids themselves lifted as associated
+masks: the gap between the two held-out IoUs is what the masks and their matching cost. ``--masks perfect`` feeds the association the GT ids renumbered at random per view
 instead of simulated masks, which isolates the association's own errors.
 
 GPU (goal: build under 5 minutes on an H100 for >= 500k Gaussians and 150 views):
@@ -56,15 +53,12 @@ from _bigscene import (  # noqa: E402
     resolve,
 )
 
-QUICK = dict(
-    gaussians=5000, views=12, test_views=3, steps=20, preset="small", width=64, height=48, device="cpu"
-)
+QUICK = dict(gaussians=5000, views=12, test_views=3, preset="small", width=64, height=48, device="cpu")
 """``--quick``: a tiny CPU scene (values for options left at their defaults)."""
 DEFAULTS = dict(
     gaussians=500_000,
     views=150,
     test_views=12,
-    steps=None,
     preset="default",
     width=320,
     height=240,
@@ -77,12 +71,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--gaussians", type=int, default=None, help="Gaussians in the scene (default 500000)")
     ap.add_argument("--views", type=int, default=None, help="training views (default 150)")
     ap.add_argument("--test-views", type=int, default=None, help="held-out views (default 12)")
-    ap.add_argument(
-        "--steps", type=int, default=None, help="training steps (default: FieldTrainConfig().steps)"
-    )
-    ap.add_argument(
-        "--max-side", type=int, default=None, help="training render size (default: FieldTrainConfig)"
-    )
+    ap.add_argument("--max-side", type=int, default=None, help="lifting resolution (default: LiftConfig)")
     ap.add_argument("--width", type=int, default=None, help="native image width (default 320)")
     ap.add_argument("--height", type=int, default=None, help="native image height (default 240)")
     ap.add_argument("--preset", default=None, help="realm.sim preset (default 'default')")
@@ -97,14 +86,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="'sim': simulated SAM-like masks; 'perfect': GT ids renumbered at random per view (isolates "
         "the association's own errors)",
     )
-    ap.add_argument("--progress", action="store_true", help="show the training progress bar")
     ap.add_argument(
         "--reference",
         action=argparse.BooleanOptionalAction,
         default=None,
         help="also train a field on the GT ids (perfect masks + association), untimed (default: on, off with --quick)",
     )
-    ap.add_argument("--quick", action="store_true", help="tiny CPU scene (5k Gaussians, 12 views, 20 steps)")
+    ap.add_argument("--quick", action="store_true", help="tiny CPU scene (5k Gaussians, 12 views)")
     ap.add_argument(
         "--threads", type=int, default=None, help="torch CPU threads (default: torch's; 1 with --quick)"
     )
@@ -121,24 +109,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         if getattr(args, k) is None:
             setattr(args, k, v)
     if args.max_side is None:
-        from realm.field import FieldTrainConfig
+        from realm.field import LiftConfig
 
-        args.max_side = 64 if args.quick else FieldTrainConfig().max_side
+        args.max_side = 64 if args.quick else LiftConfig().max_side
     return args
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Run the benchmark; returns the report (also printed by :func:`main`)."""
     from realm._io import resize_nearest
-    from realm.field import (
-        AssociationConfig,
-        FieldTrainConfig,
-        associate,
-        best_match_iou,
-        compact_ids,
-        train_field,
-    )
-    from realm.field._train import training_cameras
+    from realm.field import LiftConfig, best_match_iou, labels_field, lift_masks
+    from realm.field._build import fit_max_side, peak_rss_mb
 
     dev = resolve(args.device)
     backend = render_backend(args.backend, dev)
@@ -160,10 +141,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         gt_train = render_gt_maps(scene, big.train, batch=args.gt_batch, backend=args.backend)
         gt_test = render_gt_maps(scene, big.test, batch=args.gt_batch, backend=args.backend)
 
-    tcfg = dataclasses.replace(FieldTrainConfig(), max_side=args.max_side)
-    if args.steps is not None:
-        tcfg = dataclasses.replace(tcfg, steps=args.steps)
-    small = training_cameras(big.train, tcfg.max_side)
+    cfg = LiftConfig(max_side=args.max_side)
+    small = fit_max_side(big.train, cfg.max_side)
 
     with clock("masks (simulated)"):
         masks = [
@@ -172,35 +151,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             )
             for i, g in enumerate(gt_train)
         ]
-    # as build_field does: on the CPU (FieldTrainConfig.renderer 'auto') the views' sparse blend weights are
-    # computed once and shared by association and training; on CUDA association takes the per-mask
-    # weight masses from gsplat backward passes and training uses FrozenRaster
-    renderer = getattr(tcfg, "renderer", "render")
-    weights = None
-    if renderer == "weights" or (renderer == "auto" and dev.type != "cuda"):
-        from realm.render._weights import blend_weights
-
-        with clock("blend weights (CPU path)"):
-            weights = blend_weights(scene, small)
-    kw = {} if weights is None else {"weights": weights}
-    with clock("association"):
-        assoc = associate(scene, small, masks, cfg=AssociationConfig(), backend=args.backend, **kw)
-    with clock("training"):
-        field = train_field(
-            scene,
-            small,
-            assoc.id_maps,
-            assoc.num_objects,
-            cfg=tcfg,
-            backend=args.backend,
-            checkpoint=None,
-            progress=args.progress,
-            **kw,
-        )
+    with clock("lifting (blend weights per mask, matching, labels)"):
+        assoc = lift_masks(scene, small, masks, cfg=cfg, backend=args.backend)
+        field = labels_field(assoc, sharpness=cfg.sharpness)
     with clock("quality (held-out renders + IoU + purity)"):
         quality = _quality(field, big, gt_test, batch=args.gt_batch, backend=args.backend)
-    # diagnostics, not timed: the associated training masks against GT, and (--reference) a field
-    # trained on the GT ids themselves (perfect masks and association: what training alone can reach)
+    # diagnostics, not timed: the associated training masks against GT, and (--reference) the lifting
+    # of the GT ids themselves (perfect masks, already associated: what the geometry allows)
     gt_small = [
         resize_nearest(g, height=int(small.height[i]), width=int(small.width[i]))
         for i, g in enumerate(gt_train)
@@ -212,14 +169,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     reference = None
     if args.reference:
         t0 = time.perf_counter()
-        ref_maps, ref_k, _ = compact_ids(gt_small)
-        ref = train_field(scene, small, ref_maps, ref_k, cfg=tcfg, backend=args.backend, progress=False, **kw)
+        ref = labels_field(
+            lift_masks(scene, small, gt_small, cfg=cfg, backend=args.backend, associated=True),
+            sharpness=cfg.sharpness,
+        )
         reference = _quality(ref, big, gt_test, batch=args.gt_batch, backend=args.backend)
         reference["seconds"] = time.perf_counter() - t0
 
     st = clock.seconds
     build = sum(v for k, v in st.items() if not k.startswith("quality"))
-    loop = float(field.provenance.get("train_seconds", float("nan")))
     report: dict[str, Any] = {
         "benchmark": "identity-field build",
         "device": device_name(dev),
@@ -231,14 +189,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "test_views": len(big.test),
         "native_resolution": [int(big.train.width[0]), int(big.train.height[0])],
         "train_resolution": [int(small.width[0]), int(small.height[0])],
-        "train_config": dataclasses.asdict(tcfg),
+        "lift_config": dataclasses.asdict(cfg),
         "setup_s": dict(setup.seconds),
         "stages_s": dict(st),
         "build_total_s": build,
         "build_plus_quality_s": build + st["quality (held-out renders + IoU + purity)"],
-        "training_loop_s": loop,
-        "training_setup_s": st["training"] - loop,
-        "train_steps_per_s": tcfg.steps / loop if loop > 0 else float("nan"),
+        "peak_rss_mb": peak_rss_mb(),
         "gt_instances_in_scene": int(len(big.instances)),
         "associated_ids": int(assoc.num_objects),
         "quality": quality,
@@ -284,9 +240,8 @@ def print_report(r: dict[str, Any]) -> None:
     print(f"\nidentity-field build benchmark on {r['device']}, render backend {r['render_backend']!r}")
     print(f"scene: {r['scene']}; {r['train_views']} train + {r['test_views']} held-out views")
     print(
-        f"native {r['native_resolution'][0]}x{r['native_resolution'][1]}, training renders "
-        f"{r['train_resolution'][0]}x{r['train_resolution'][1]}, {r['train_config']['steps']} steps x "
-        f"{r['train_config']['views_per_step']} views (FieldTrainConfig defaults otherwise)"
+        f"native {r['native_resolution'][0]}x{r['native_resolution'][1]}, lifted at "
+        f"{r['train_resolution'][0]}x{r['train_resolution'][1]} (LiftConfig defaults otherwise)"
     )
     if r["masks"] == "sim":
         print("masks are SIMULATED from ground truth (realm.sim, an evaluation tool), not SAM")
@@ -295,8 +250,6 @@ def print_report(r: dict[str, Any]) -> None:
     print_table("setup (not part of the build)", [(k, f"{v:.3f}") for k, v in r["setup_s"].items()])
     rows = [(k, f"{v:.3f}") for k, v in r["stages_s"].items()]
     rows += [
-        ("  training: set-up before the loop (kNN, targets, optimiser)", f"{r['training_setup_s']:.3f}"),
-        ("  training: optimisation loop", f"{r['training_loop_s']:.3f}"),
         ("**build total (all stages above but quality)**", f"**{r['build_total_s']:.3f}**"),
         ("build + quality", f"{r['build_plus_quality_s']:.3f}"),
     ]
@@ -304,7 +257,7 @@ def print_report(r: dict[str, Any]) -> None:
     q = r["quality"]
     print(
         f"\nassociated ids: {r['associated_ids']} (GT instances in the scene: {r['gt_instances_in_scene']}); "
-        f"{r['train_steps_per_s']:.1f} training steps/s"
+        f"peak resident memory {r['peak_rss_mb']:.0f} MB"
     )
     print(
         f"held-out best-match IoU (mean over GT instances, {q['held_out_views']} views): {q['best_match_iou_mean_all']:.4f}"
@@ -320,7 +273,7 @@ def print_report(r: dict[str, Any]) -> None:
     ref = r.get("reference_gt_ids")
     if ref is not None:
         print(
-            f"reference, same training on the GT ids (perfect masks + association; untimed, "
+            f"reference, the GT ids lifted (perfect masks, already associated; untimed, "
             f"{ref['seconds']:.1f} s): held-out best-match IoU {ref['best_match_iou_mean_all']:.4f} "
             f"(objects {ref['best_match_iou_mean_objects']:.4f}), label purity {ref['label_purity']:.4f}"
         )

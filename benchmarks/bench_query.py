@@ -12,10 +12,9 @@ Scene: realm.sim's procedural room resampled to ``--gaussians`` (benchmarks/_big
 training cameras (the K-means pool). Identity field (``--field``):
 
 * ``gt`` (default): built directly from ground truth, no training: Gaussian i's feature is
-  ``E[id_i - 1] + noise`` with E (K, 16) seeded random unit vectors (16 = FieldTrainConfig().feature_dim, so
-  renders cost what a trained field's do), noise N(0, ``--gt-noise``^2) per channel, classifier weight
+  ``E[id_i - 1] + noise`` with E (K, 16) seeded random unit vectors (16 channels), noise N(0, ``--gt-noise``^2) per channel, classifier weight
   ``--gt-scale * E``, bias 0;
-* ``train``: ``realm.field.train_field`` for ``--train-steps`` steps on ground-truth id maps of the
+* ``train``: ``realm.field.lift_masks`` of the ground-truth id maps of the
   training views (already associated, so no mask simulation / association).
 
 Per device: the first query of the process ('first': imports, kernel loads), then on a FRESH engine the
@@ -94,7 +93,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--queries", type=int, default=None, help="warm queries (default: 8 cuda, 3 cpu)")
     ap.add_argument("--preset", default=None, help="realm.sim preset (default: 'default' cuda, 'small' cpu)")
     ap.add_argument("--field", choices=["gt", "train"], default="gt", help="how the identity field is made")
-    ap.add_argument("--train-steps", type=int, default=300, help="steps for --field train")
     ap.add_argument("--gt-noise", type=float, default=0.05, help="feature noise std for --field gt")
     ap.add_argument("--gt-scale", type=float, default=10.0, help="classifier scale for --field gt")
     ap.add_argument("--grounder", default="sim", help="simulated grounder spec (realm.sim), e.g. 'sim:p=0.3'")
@@ -165,10 +163,10 @@ class TimedOracle:
 
 def gt_field(big: BigScene, *, noise: float, scale: float, seed: int) -> Any:
     """An IdentityField made from ground truth (see the module docstring), no training."""
-    from realm.field import FieldTrainConfig, IdentityField
+    from realm.field import IdentityField
 
     k = len(big.instances)
-    d = FieldTrainConfig().feature_dim
+    d = 16  # a learned field's feature size
     gen = torch.Generator(device="cpu").manual_seed(seed)
     emb = torch.randn(k, d, generator=gen)
     emb = emb / emb.norm(dim=1, keepdim=True)
@@ -183,23 +181,23 @@ def gt_field(big: BigScene, *, noise: float, scale: float, seed: int) -> Any:
     )
 
 
-def trained_field(big: BigScene, *, steps: int, backend: str, seed: int) -> Any:
-    """train_field on ground-truth id maps of the training views (already associated)."""
-    from realm.field import FieldTrainConfig, compact_ids, train_field
-    from realm.field._train import training_cameras
+def lifted_field(big: BigScene, *, backend: str) -> Any:
+    """The lifting of the training views' ground-truth id maps (already associated), as the field."""
+    from realm.field import LiftConfig, labels_field, lift_masks
+    from realm.field._build import fit_max_side
 
-    cfg = dataclasses.replace(FieldTrainConfig(), steps=steps, seed=seed)
-    small = training_cameras(big.train, cfg.max_side)
+    cfg = LiftConfig()
+    small = fit_max_side(big.train, cfg.max_side)
     maps = render_gt_maps(big.scene, small, backend=backend)
-    maps, k, mapping = compact_ids(maps)
-    f = train_field(big.scene, small, maps, k, cfg=cfg, backend=backend, progress=False)
-    # class j predicts compact id j + 1; map back to the GT ids the oracle/grounder use
-    inv = {new: old for old, new in mapping.items()}
     top = len(big.instances)
+    lifting = lift_masks(big.scene, small, maps, cfg=cfg, backend=backend, associated=True)
+    f = labels_field(lifting, sharpness=10)
+    # class k - 1 predicts lifted object k; map it to the ground-truth id its masks carry
+    gt_of = {k: gt for a in lifting.mask_assignment for gt, k in a.items() if k > 0}
     w = torch.zeros(top, f.feature_dim, device=f.weight.device)
     b = torch.full((top,), -1e4, device=f.bias.device)
-    for new, old in inv.items():
-        w[old - 1], b[old - 1] = f.weight[new - 1], f.bias[new - 1]
+    for k, gt in gt_of.items():
+        w[gt - 1], b[gt - 1] = f.weight[k - 1], f.bias[k - 1]
     return dataclasses.replace(f, weight=w, bias=b)
 
 
@@ -239,8 +237,8 @@ def run_device(args: argparse.Namespace, dev: torch.device, sizes: dict[str, Any
             f"from ground truth (E[id] + N(0, {args.gt_noise}^2), classifier {args.gt_scale} E; no training)"
         )
     else:
-        field = trained_field(big, steps=args.train_steps, backend=args.backend, seed=args.seed)
-        field_how = f"train_field, {args.train_steps} steps on ground-truth id maps"
+        field = lifted_field(big, backend=args.backend)
+        field_how = "lift_masks of the ground-truth id maps (already associated)"
     _sync(dev)
     setup["identity field"] = time.perf_counter() - t0
     purity = float((field.gaussian_labels().cpu() == big.gt_ids.cpu()).float().mean())

@@ -43,9 +43,7 @@ GROUPS = ("category", "lookalike", "pair", "absent", "all present", "present, ta
 targets all have an identity-field id (the rest no method can answer in full on that field)."""
 
 
-def suite_config(
-    suite: str, *, scenes: list[str] | None, train_steps: int, train_views: int, test_views: int, steps: int
-):
+def suite_config(suite: str, *, scenes: list[str] | None, train_views: int, test_views: int, steps: int):
     """The accuracy suite's configuration (``AccuracyConfig.quick()`` or the full ``AccuracyConfig()``),
     with the given overrides (0 / None: the suite's own)."""
     from realm.bench import AccuracyConfig
@@ -54,8 +52,6 @@ def suite_config(
     changes: dict[str, Any] = {}
     if scenes:
         changes["scenes"] = tuple(scenes)
-    if train_steps > 0:
-        changes["train_steps"] = train_steps
     if train_views > 0:
         changes["train_views"] = train_views
     if test_views > 0:
@@ -211,7 +207,6 @@ def main() -> None:
     ap.add_argument("--backend", default="auto", help="render backend (auto: gsplat on CUDA)")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: torch's default)")
     ap.add_argument("--max-queries", type=int, default=0, help="at most this many queries per scene (0: all)")
-    ap.add_argument("--train-steps", type=int, default=0, help="field training steps (0: the suite's)")
     ap.add_argument("--train-views", type=int, default=0, help="training views per scene (0: the suite's)")
     ap.add_argument("--test-views", type=int, default=0, help="held-out views per scene (0: the suite's)")
     ap.add_argument("--steps", type=int, default=0, help="refinement steps per target (0: the suite's)")
@@ -233,7 +228,6 @@ def main() -> None:
     cfg = suite_config(
         a.suite,
         scenes=a.scenes,
-        train_steps=a.train_steps,
         train_views=a.train_views,
         test_views=a.test_views,
         steps=a.steps,
@@ -245,7 +239,7 @@ def main() -> None:
         torch.cuda.get_device_name(a.device) if a.device.startswith("cuda") else f"CPU, {a.threads} thread(s)"
     )
     print(
-        f"\nsuite {a.suite} ({cfg.preset} preset, {cfg.train_steps} field steps, {cfg.query.steps} refinement "
+        f"\nsuite {a.suite} ({cfg.preset} preset, field lifted at {cfg.field_max_side} px, {cfg.query.steps} refinement "
         f"steps); absent_answer_rate {a.absent_answer_rate}; seed {a.seed}; {where}; {wall:.0f} s in all; "
         f"SIMULATED models; {a.sets}"
     )

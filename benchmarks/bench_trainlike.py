@@ -38,28 +38,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--out", type=Path, default=Path("bench_trainlike_out"), help="output folder")
     ap.add_argument("--preset", default="default", help="realm.sim preset (default 'default')")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--steps", type=int, default=1500, help="identity-field training steps")
     ap.add_argument("--p", type=float, default=0.3, help="simulated-MLLM error rate")
     ap.add_argument("--queries-per-kind", type=int, default=1, help="queries per object and kind (0: all)")
     ap.add_argument("--tracks", nargs="+", default=["clean", "trainlike"], choices=["clean", "trainlike"])
-    ap.add_argument(
-        "--modes",
-        nargs="+",
-        default=["absolute", "relative"],
-        choices=["absolute", "relative"],
-        help="association thresholds: AssociationConfig(density_relative=False / True); default both",
-    )
     ap.add_argument("--far", type=float, default=0.1, help="distance (m) beyond which a mask splat is 'far'")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--backend", default="auto")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--rebuild", action="store_true", help="rebuild fields even when present")
-    ap.add_argument(
-        "--spatial-core",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="QueryConfig.spatial_core: keep only the 3D masks' spatial core (default on here)",
-    )
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     if args.threads is not None:
@@ -98,23 +84,59 @@ def far_splats(mask3d: np.ndarray, means: np.ndarray, gt: np.ndarray, obj_id: in
     return int((d > far).sum())
 
 
-def run_track(name: str, root: Path, args: argparse.Namespace, mode: str) -> dict[str, Any]:
-    """Field (``mode``: 'absolute' or 'relative' association thresholds) and queries on scene ``root``."""
+def ceilings(engine, ds, root: Path, gt: np.ndarray, name_to_id: dict[str, int]) -> dict[str, float]:
+    """What the scene's geometry allows: its exact per-Gaussian ids (``gaussian_ids.npy``) rendered as the
+    field (held-out best-match IoU against ``gt_ids/``) and, per queried object, its ground-truth
+    Gaussians rendered as the 3D mask (query mIoU, scored like the queries)."""
+    from realm._io import read_id_map, view_stem
+    from realm.eval._metrics import aggregate, score_view
+    from realm.eval._runner import _test_truth, render_mask
+    from realm.field import best_match_iou
+    from realm.field._build import split_cameras
+    from realm.render import render_id_map
+    from realm.scene import load_scene
+
+    loaded = load_scene(root)
+    _, test = split_cameras(loaded.cameras, root)
+    preds, gts = [], []
+    for i in range(len(test) if test is not None else 0):
+        g = read_id_map(root / "gt_ids" / f"{view_stem(test.names[i])}.png")
+        cam = test[i].resized_to(g.shape[1], g.shape[0])
+        ids = torch.as_tensor(gt, device=engine.scene.device)
+        preds.append(
+            render_id_map(engine.scene, cam, ids, background=0, backend=engine.backend)[0].cpu().numpy()
+        )
+        gts.append(g)
+    per = best_match_iou(preds, gts)
+    truth, cams = _test_truth(ds)
+    records = []
+    for obj in {o for o, _ in ds.queries()}:
+        views = [v for v in ds.test_views if (v, obj) in truth]
+        if not views or cams is None:
+            continue
+        sub = cams[[ds.test_views.index(v) for v in views]]
+        for v, p in zip(views, render_mask(engine, gt == name_to_id[obj], sub), strict=True):
+            records.append(score_view(p, truth[(v, obj)], obj=obj, view=v))
+    return {
+        "field_ceiling": float(np.mean(list(per.values()))) if per else float("nan"),
+        "query_ceiling": aggregate(records).miou if records else float("nan"),
+    }
+
+
+def run_track(name: str, root: Path, args: argparse.Namespace) -> dict[str, Any]:
+    """Field (default settings) and queries on scene ``root``."""
     from realm.agent import Agent
     from realm.eval import read_dataset
     from realm.eval._runner import evaluate
-    from realm.field import AssociationConfig, FieldTrainConfig
     from realm.field._build import build_field
 
-    field_dir = args.out / f"field_{name}_{mode}"
+    field_dir = args.out / f"field_{name}"
     t0 = time.perf_counter()
     if args.rebuild or not (field_dir / "field.json").is_file():
         build_field(
             root,
             f"sim:seed={args.seed}",
             field_dir,
-            train=FieldTrainConfig(steps=args.steps, seed=args.seed),
-            assoc=AssociationConfig(density_relative=mode == "relative"),
             device=args.device,
             backend=args.backend,
             progress=False,
@@ -123,12 +145,9 @@ def run_track(name: str, root: Path, args: argparse.Namespace, mode: str) -> dic
     t_field = time.perf_counter() - t0
     meta = json.loads((field_dir / "field.json").read_text())
     quality = meta.get("provenance", {}).get("quality") or {}
-    from realm.agent import QueryConfig
-
     session = Agent(
         root,
         field_dir,
-        cfg=QueryConfig(spatial_core=args.spatial_core),
         grounder=f"sim:p={args.p},seed={args.seed}",
         segmenter=f"sim:seed={args.seed}",
         device=args.device,
@@ -176,6 +195,7 @@ def run_track(name: str, root: Path, args: argparse.Namespace, mode: str) -> dic
         "scene": str(root),
         "gaussians": int(engine.scene.num_gaussians),
         "field_held_out_iou": quality.get("best_match_iou_mean"),
+        **ceilings(engine, ds, root, gt, name_to_id),
         "field_ids": meta.get("num_ids"),
         "miou": ev.table.miou,
         "coarse_miou": ev.coarse_table.miou,
@@ -202,6 +222,8 @@ def print_report(r: dict[str, Any]) -> None:
         ("Gaussians", lambda t: str(t["gaussians"])),
         ("field ids", lambda t: str(t["field_ids"])),
         ("field held-out IoU", lambda t: f"{t['field_held_out_iou']:.3f}"),
+        ("field ceiling (exact ids rendered)", lambda t: f"{t['field_ceiling']:.3f}"),
+        ("query ceiling (GT Gaussians rendered)", lambda t: f"{100 * t['query_ceiling']:.1f}"),
         ("query mIoU", lambda t: f"{100 * t['miou']:.1f}"),
         ("coarse mIoU", lambda t: f"{100 * t['coarse_miou']:.1f}"),
         ("far splats (sum over queries)", lambda t: str(sum(q["far"] for q in t["queries"]))),
@@ -225,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     report = {
         "device": device_name(resolve(args.device)),
         "p": args.p,
-        "tracks": {f"{t} {m}": run_track(t, dirs[t], args, m) for t in args.tracks for m in args.modes},
+        "tracks": {t: run_track(t, dirs[t], args) for t in args.tracks},
     }
     return finish_report(report, t0=t0, print_report=print_report, json_path=args.json)
 

@@ -132,7 +132,7 @@ def tiny_synth_world(tmp_path_factory):
     """(root, scene, field): a tiny synthetic scene (small preset, seed 1, 4 objects in two look-alike
     pairs, 32 training views) and its identity field from SIMULATED masks, built once per session for
     the tests that run queries end to end."""
-    from realm.field import FieldTrainConfig
+    from realm.field import LiftConfig
     from realm.field._build import build_field
     from realm.sim import SynthConfig, generate_scene, write_scene
 
@@ -145,7 +145,7 @@ def tiny_synth_world(tmp_path_factory):
         scene,
         "sim:seed=0",
         field,
-        train=FieldTrainConfig(steps=200, max_side=160, seed=0),
+        lift=LiftConfig(max_side=160),
         device="cpu",
         backend="torch",
         progress=False,

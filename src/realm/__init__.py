@@ -6,10 +6,9 @@ models (evaluation tools reading its ground truth; real ones are ``grounder="htt
 and ``segmenter="sam:DIR"``, masks ``"sam:DIR"``)::
 
     import realm
-    from realm.field import FieldTrainConfig
 
     scene = realm.load_scene("room")
-    field = realm.build_field(scene, masks="sim", out="room_field", train=FieldTrainConfig(steps=200))
+    field = realm.build_field(scene, masks="sim", out="room_field")
     agent = realm.Agent(scene, field, grounder="sim:p=0.1", segmenter="sim")
     result = agent.query("the green apple")
     edited = realm.edit.remove(agent.scene, result)

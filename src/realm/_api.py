@@ -6,7 +6,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from realm.errors import ConfigError
-from realm.field import AssociationConfig, FieldTrainConfig, IdentityField
+from realm.field import IdentityField, LiftConfig
 from realm.scene import LoadedScene
 
 
@@ -15,20 +15,17 @@ def build_field(
     *,
     masks: str | None = None,
     out: str | Path,
-    assoc: AssociationConfig = AssociationConfig(),
-    train: FieldTrainConfig = FieldTrainConfig(),
+    lift: LiftConfig = LiftConfig(),
     device: str = "auto",
     backend: str = "auto",
-    resume: bool = False,
     progress: bool = True,
     log: Callable[[str], object] = print,
 ) -> IdentityField:
     """Build, save to ``out`` and return the identity field of ``scene`` (a path or
     :func:`realm.load_scene`'s result) from the 2D masks ``masks`` (required): ``'sam:DIR'`` (SAM
     automatic masks), a folder of masks, or a kind a plugin registered (``'sim[:seed=S]'``: SIMULATED
-    masks, an evaluation tool reading a synthetic scene's ground truth). ``assoc`` and ``train``
-    configure the association and the training; ``resume`` continues an interrupted build from its
-    checkpoint; ``log`` receives one line per step. The provenance (mask source, timings, held-out
+    masks, an evaluation tool reading a synthetic scene's ground truth), lifted onto the Gaussians by
+    blend weight as ``lift`` says; ``log`` receives one line per step. The provenance (mask source, timings, held-out
     quality) is in ``field.provenance``."""
     from realm.field._build import build_field as _build
     from realm.models import model_choices
@@ -39,11 +36,9 @@ def build_field(
         scene,
         masks,
         out,
-        assoc=assoc,
-        train=train,
+        lift=lift,
         device=device,
         backend=backend,
-        resume=resume,
         progress=progress,
         log=log,
     )

@@ -14,8 +14,7 @@ from _scenes import COLORS, orbit, spheres_scene  # noqa: E402
 
 from realm.agent import GroundTruthOracle, QueryConfig, QueryEngine, lmseg  # noqa: E402
 from realm.bench._accuracy import CachedOracle  # noqa: E402
-from realm.field import FieldTrainConfig, associate, train_field  # noqa: E402
-from realm.render._weights import blend_weights  # noqa: E402
+from realm.field import labels_field, lift_masks  # noqa: E402
 from realm.sim import make_simulated_grounder, make_simulated_segmenter, simulate_instance_masks  # noqa: E402
 
 NAMES = ["red", "green", "blue", "yellow", "magenta", "cyan", "orange", "violet"]
@@ -31,11 +30,7 @@ def world():
     masks = [
         simulate_instance_masks(g, seed=0, view_key=n) for g, n in zip(gt_train, train.names, strict=True)
     ]
-    w = blend_weights(scene, train)
-    a = associate(scene, train, masks, weights=w)
-    field = train_field(
-        scene, train, a.id_maps, a.num_objects, cfg=FieldTrainConfig(steps=400), progress=False, weights=w
-    )
+    field = labels_field(lift_masks(scene, train, masks, backend="torch"), sharpness=10.0)
     instances = [{"id": 1, "name": "ground", "category": "floor", "kind": "room", "color": [0.5] * 3}]
     prompts = {}
     for k, nm in enumerate(NAMES):

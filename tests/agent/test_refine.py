@@ -128,7 +128,9 @@ def test_a_field_sure_of_every_candidate_refines_nothing_and_renders_nothing(wor
 
     scene, field, ids, big = world
     job, _ = _job(scene, ids, big[0], seed=0)
-    sure = dataclasses.replace(field, weight=1e4 * field.weight, bias=1e4 * field.bias)
+    feats = field.features.clone()
+    feats[feats.abs().sum(1) == 0, 0] = 1.0  # every Gaussian labelled: the field is sure of each
+    sure = dataclasses.replace(field, features=feats)
     job = dataclasses.replace(job, target_id=1)
     cfg = dataclasses.replace(CFG, refine_confidence=0.9)
     unsure = refine_masks(scene.gaussians, field, [job], cfg=dataclasses.replace(cfg, refine_confidence=1.0))

@@ -27,7 +27,7 @@ from realm.bench._accuracy import (
 )
 from realm.sim._scene_gen import SMALL_CATEGORIES
 
-TINY = dataclasses.replace(AccuracyConfig.quick(), train_steps=150, train_views=24, test_views=3)
+TINY = dataclasses.replace(AccuracyConfig.quick(), train_views=24, test_views=3)
 """The quick suite (one 8-object scene, p in {0, 0.3}, three ablations) with half its field training and
 half its training and test views (the small preset's 48 and 6)."""
 
@@ -138,8 +138,8 @@ def test_reuses_scene_field_and_runs(bench):
     info = prepare_scene("standard", TINY, out, device="cpu", log=lambda s: None)
     assert info.reused_scene and info.reused_field
     assert {p: p.stat().st_mtime_ns for p in (out / "fields/standard").iterdir()} == mtimes
-    # another training config is another field
-    other = dataclasses.replace(TINY, train_steps=TINY.train_steps + 1)
+    # another lifting resolution is another field
+    other = dataclasses.replace(TINY, field_max_side=TINY.field_max_side + 1)
     assert not _field_matches(out / "fields/standard", _field_record(out / "scenes/standard", other))
     assert _scene_matches(out / "scenes/standard", synth_config("standard", other))
     assert not _scene_matches(

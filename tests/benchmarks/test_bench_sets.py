@@ -61,15 +61,14 @@ def test_rows_group_queries_and_pool_scenes():
 
 def test_suite_switch_picks_the_accuracy_suites_scenes():
     b = _bench_sets()
-    quick = b.suite_config("quick", scenes=None, train_steps=0, train_views=0, test_views=0, steps=0)
-    full = b.suite_config("full", scenes=None, train_steps=0, train_views=0, test_views=0, steps=0)
+    quick = b.suite_config("quick", scenes=None, train_views=0, test_views=0, steps=0)
+    full = b.suite_config("full", scenes=None, train_views=0, test_views=0, steps=0)
     assert quick.scenes == ("standard",) and quick.preset == "small"
     assert full.scenes == ("easy", "cluttered", "lookalikes", "small-objects") and full.preset == "default"
-    assert full.query.steps == 50 and full.train_steps == 1500 and not full.mask_options
-    small = b.suite_config("full", scenes=["easy"], train_steps=20, train_views=12, test_views=2, steps=5)
-    assert (small.scenes, small.train_steps, small.train_views, small.test_views, small.query.steps) == (
+    assert full.query.steps == 50 and full.field_max_side == 320 and not full.mask_options
+    small = b.suite_config("full", scenes=["easy"], train_views=12, test_views=2, steps=5)
+    assert (small.scenes, small.train_views, small.test_views, small.query.steps) == (
         ("easy",),
-        20,
         12,
         2,
         5,

@@ -52,14 +52,13 @@ def test_bench_field_quick(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert bench.main(["--quick", "--json", str(out)]) == 0
     text = capsys.readouterr().out
     r = json.loads(out.read_text())
-    assert r["gaussians"] == 5000 and r["train_views"] == 12 and r["train_config"]["steps"] == 20
+    assert r["gaussians"] == 5000 and r["train_views"] == 12 and r["lift_config"]["max_side"] > 0
     assert r["device"].startswith("cpu")
 
     rows = _table_rows(text, "identity-field build")
     for stage in (
         "masks (simulated)",
-        "association",
-        "training",
+        "lifting (blend weights per mask, matching, labels)",
         "quality (held-out renders + IoU + purity)",
     ):
         t = _num(rows[stage][0])
@@ -67,8 +66,7 @@ def test_bench_field_quick(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
         assert t == pytest.approx(r["stages_s"][stage], abs=1e-3)
     total = _num(rows["**build total (all stages above but quality)**"][0])
     parts = [v for k, v in r["stages_s"].items() if not k.startswith("quality")]
-    assert total == pytest.approx(sum(parts), abs=3e-3) and len(parts) >= 3
-    assert 0 < r["training_loop_s"] <= r["stages_s"]["training"]
+    assert total == pytest.approx(sum(parts), abs=3e-3) and len(parts) >= 2
 
     q = r["quality"]
     assert q["held_out_views"] == 3
@@ -181,23 +179,30 @@ def test_density_reference_is_the_dense_scenes_own_truth() -> None:
     views (its own ground truth), while the 1x scene's maps, which the resampling's moved boundaries no
     longer fit, score it below 1; ``--reference base`` keeps the 1x maps and masks."""
     bench = _load("bench_density")
-    from realm.field import Association, FieldTrainConfig
-    from realm.field._train import training_cameras
+    from realm.field import LiftConfig, Lifting, best_match_iou, labels_field
+    from realm.field._build import fit_max_side
 
     args = bench.parse_args(["--views", "3", "--test-views", "2", "--threads", "1"])
     big = bench.base_scene(args, torch.device("cpu"))
     gt_train = bench.render_gt_maps(big.scene, big.train)
     gt_test = bench.render_gt_maps(big.scene, big.test)
-    small = training_cameras(big.train, FieldTrainConfig().max_side)
+    small = fit_max_side(big.train, LiftConfig().max_side)
     base_gt = (gt_train, gt_test, bench.simulated_masks(big, gt_train, small, args.seed))
     dense = bench.resample_gaussians(big.scene, 3 * big.scene.num_gaussians, seed=0)
     own = bench.reference_maps(big, dense, base_gt, small, args)
     assert len(own[0]) == len(own[2]) == 3 and len(own[1]) == 2
     assert not all(np.array_equal(a, b) for a, b in zip(own[1], gt_test, strict=True))
     ids = dense.attributes["instance_id"].numpy()
-    perfect = Association([], int(ids.max()), {k: np.nonzero(ids == k)[0] for k in np.unique(ids)}, [])
-    assert bench.label_iou(dense, perfect, big.test, own[1], batch=2, backend="auto") == pytest.approx(1.0)
-    assert bench.label_iou(dense, perfect, big.test, gt_test, batch=2, backend="auto") < 0.99
+    perfect = labels_field(
+        Lifting([], int(ids.max()), ids.astype(np.int64), np.zeros((0, 0)), []), sharpness=10
+    )
+    pred = list(perfect.render_ids(dense, big.test).numpy())
+
+    def iou(gt):
+        return float(np.mean(list(best_match_iou(pred, gt).values())))
+
+    assert iou(own[1]) == pytest.approx(1.0)
+    assert iou(gt_test) < 0.99
     base = bench.reference_maps(big, dense, base_gt, small, bench.parse_args(["--reference", "base"]))
     assert base is base_gt
     assert bench.reference_maps(big, big.scene, base_gt, small, args) is base_gt

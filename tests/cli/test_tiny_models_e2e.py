@@ -35,12 +35,7 @@ def test_sam3_masks_build_a_field_and_qwen3_or_sam3_answer_queries(tiny_synth_wo
     sam3, qwen3 = tiny
     field = tmp_path / "field"
     build = ["field", "build", str(scene), "--masks", f"sam3:{sam3}#table,red mug", "--out", str(field)]
-    assert (
-        main(
-            [*build, "--train.steps", "20", "--train.max-side", "96", "--device", "cpu", "--backend", "torch"]
-        )
-        == 0
-    )
+    assert main([*build, "--lift.max-side", "96", "--device", "cpu", "--backend", "torch"]) == 0
     said = capsys.readouterr().out
     assert "note: --masks sim" not in said and f"wrote {field}" in said and "from 32 views" in said
     doc = json.loads((field / "field.json").read_text())

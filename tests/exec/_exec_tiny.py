@@ -15,9 +15,9 @@ SCENE_NAMES = ("scene_a", "scene_b", "scene_c")
 def tiny_specs():
     from realm.agent._config import QueryConfig
     from realm.exec import EvalSpec, FieldSpec
-    from realm.field import FieldTrainConfig
+    from realm.field import LiftConfig
 
-    field = FieldSpec(masks="sim:seed=0", train=FieldTrainConfig(steps=20, max_side=64, seed=0))
+    field = FieldSpec(masks="sim:seed=0", lift=LiftConfig(max_side=64))
     query = QueryConfig(steps=5, n_cluster=4, n_global=2, fallback_views=1, max_local_views=2, n_closeups=1)
     return field, EvalSpec(mllm="sim:p=0.3", kinds=("explicit",), query=query)
 

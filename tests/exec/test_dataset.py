@@ -98,7 +98,7 @@ def test_bad_scene_fails_with_its_line_the_others_are_kept(serial_run, tiny_data
     assert "1 of 3 scenes" in table and f"| broken | failed: {by['broken'].error} |" in table
 
 
-FIELD_ARGS = ["--masks", "sim:seed=0", "--train.steps", "20", "--train.max-side", "64", "--device", "cpu"]
+FIELD_ARGS = ["--masks", "sim:seed=0", "--lift.max-side", "64", "--device", "cpu"]
 EVAL_ARGS = ["--mllm", "sim:p=0.3", "--kind", "explicit", "--cfg.steps", "5", "--cfg.n-cluster", "4"]
 EVAL_ARGS += [
     "--cfg.n-global",
@@ -299,8 +299,7 @@ def test_accuracy_suite_on_ray_equals_in_process(cluster, tmp_path):
         n_global_sweep=(),
         steps_sweep=(),
         kinds=("explicit",),
-        train_steps=20,
-        train_max_side=64,
+        field_max_side=64,
         query=QueryConfig(
             steps=5, n_cluster=4, n_global=2, fallback_views=1, max_local_views=2, n_closeups=1
         ),

@@ -1,4 +1,4 @@
-"""Identity field: association of simulated masks through the Gaussians, training, quality, I/O."""
+"""Identity field: lifting simulated masks onto the Gaussians by blend weight, quality, I/O."""
 
 from __future__ import annotations
 
@@ -9,24 +9,22 @@ from _scenes import simulated_views
 
 from realm.errors import SceneFormatError
 from realm.field import (
-    AssociationConfig,
-    FieldTrainConfig,
     IdentityField,
-    associate,
+    LiftConfig,
     best_match_iou,
-    compact_ids,
     label_purity,
-    train_field,
+    labels_field,
+    lift_masks,
 )
-from realm.field._association import surface_from_render, surface_from_weights
+from realm.field._lifting import view_evidence
 from realm.render._weights import blend_weights
 
 
 @pytest.fixture(scope="module")
 def world():
     scene, gid, train, test, gt_train, gt_test, masks = simulated_views()
-    weights = blend_weights(scene, train)
-    return scene, gid, train, test, gt_train, gt_test, masks, weights
+    lifting = lift_masks(scene, train, masks, backend="torch")
+    return scene, gid, train, test, gt_train, gt_test, masks, lifting
 
 
 def test_blend_weights_reproduce_the_renderer(world):
@@ -40,134 +38,94 @@ def test_blend_weights_reproduce_the_renderer(world):
     torch.testing.assert_close(w.alpha(), out.alpha[0, ..., 0], atol=2e-4, rtol=1e-4)
 
 
-def test_association_recovers_every_instance_purely(world):
-    scene, gid, train, _, _, _, masks, weights = world
+def test_view_evidence_is_the_blend_weight_inside_each_mask(world):
+    """One render and one backward pass give, per Gaussian and mask, the sum of its compositing
+    weights over the mask's pixels: the same as summing the sparse weights of the reference rasteriser."""
+    scene, _, train, _, _, _, masks, _ = world
+    v = 5
+    ev = view_evidence(scene, train[[v]], masks[v], backend="torch")
+    w = blend_weights(scene, train[[v]], min_weight=0.0)[0]
+    lab = torch.as_tensor(masks[v].reshape(-1).astype(np.int64))[w.rows]
+    for j, m in enumerate(ev.masks):
+        want = torch.zeros(scene.num_gaussians).index_add_(0, w.cols[lab == m], w.vals[lab == m])
+        got = torch.as_tensor(ev.mass[:, j].toarray().ravel(), dtype=torch.float32)
+        torch.testing.assert_close(got, want, atol=2e-4, rtol=1e-3)
+    unmasked = torch.zeros(scene.num_gaussians).index_add_(0, w.cols[lab == 0], w.vals[lab == 0])
+    torch.testing.assert_close(torch.as_tensor(ev.unmasked), unmasked, atol=2e-4, rtol=1e-3)
+
+
+def test_lifting_recovers_every_instance_purely(world):
+    _, gid, _, _, _, _, masks, lifting = world
     # the simulated masks shuffle ids per view, so the raw ids are inconsistent across views
     assert not all(np.array_equal(np.unique(masks[0]), np.unique(m)) for m in masks[1:3])
-    a = associate(scene, train, masks, weights=weights)
-    assert a.num_objects == 9
+    assert lifting.num_objects == 9
     majority = {}
-    for k, members in a.gaussian_sets.items():
+    for k, members in lifting.gaussian_sets.items():
         ids, counts = np.unique(gid[members], return_counts=True)
         assert counts.max() / counts.sum() > 0.85, (k, dict(zip(ids, counts, strict=True)))
         majority[k] = int(ids[counts.argmax()])
     assert sorted(majority.values()) == list(range(1, 10))  # one object per instance, none twice
+    # each view's masks take the object of their Gaussians: the id maps agree with the ground truth
+    for gm, m in zip(world[4][:4], lifting.id_maps[:4], strict=True):
+        on = m > 0
+        agree = np.mean([majority.get(int(a), -1) == int(b) for a, b in zip(m[on], gm[on], strict=True)])
+        # measured 0.83 on views 0-3: masks of no object and merged masks are not counted, but a
+        # mask whose cluster won the wrong sphere's Gaussians is (a defect of the matching left open)
+        assert agree > 0.8, agree
 
 
-def test_render_gradient_surfaces_equal_sparse_weight_surfaces(world):
-    """The GPU path (per-mask weight masses from one backward pass) labels the same Gaussians."""
-    scene, _, train, _, _, _, masks, weights = world
-    for v in (0, 7):
-        a = surface_from_weights(weights[v], masks[v])
-        b = surface_from_render(scene, train[[v]], masks[v], backend="torch")
-        assert len(a.gaussians) > 500
-        ia, ib = dict(zip(a.gaussians, a.labels, strict=True)), dict(zip(b.gaussians, b.labels, strict=True))
-        same = sum(ib.get(g) == lab for g, lab in ia.items())
-        # weights below the sparse extraction's floor make the rare borderline difference
-        assert same >= 0.995 * max(len(ia), len(ib)), (same, len(ia), len(ib))
-
-
-def test_association_without_precomputed_weights_matches(world):
-    scene, gid, train, _, _, _, masks, weights = world
-
-    def purity(a):
-        return label_purity(
-            np.concatenate([np.full(len(m), k) for k, m in a.gaussian_sets.items()]),
-            np.concatenate([gid[m] for m in a.gaussian_sets.values()]),
-        )
-
-    a = associate(scene, train, masks, backend="torch")
-    b = associate(scene, train, masks, weights=weights)
-    assert a.num_objects == b.num_objects == 9
-    assert abs(purity(a) - purity(b)) < 0.01, (purity(a), purity(b))
-
-
-def test_association_with_depth_surfaces_also_separates_objects(world):
-    scene, gid, train, _, _, _, masks, _ = world
-    a = associate(scene, train, masks, cfg=AssociationConfig(surface="depth"), backend="torch")
-    purity = label_purity(
-        np.concatenate([np.full(len(m), k) for k, m in a.gaussian_sets.items()]),
-        np.concatenate([gid[m] for m in a.gaussian_sets.values()]),
-    )
-    assert a.num_objects >= 8 and purity > 0.9
-
-
-def test_trained_field_matches_ground_truth_on_held_out_views(world, tmp_path):
-    scene, gid, train, test, _, gt_test, masks, weights = world
-    a = associate(scene, train, masks, weights=weights)
-    field = train_field(
-        scene,
-        train,
-        a.id_maps,
-        a.num_objects,
-        cfg=FieldTrainConfig(steps=400),
-        progress=False,
-        weights=weights,
-    )
+def test_labels_field_matches_ground_truth_on_held_out_views(world, tmp_path):
+    scene, gid, train, test, _, gt_test, masks, lifting = world
+    field = labels_field(lifting, sharpness=10.0)
     pred = field.render_ids(scene, test, backend="torch").numpy()
     per = best_match_iou(list(pred), list(gt_test))
     assert len(per) == 9
     assert np.mean(list(per.values())) >= 0.85, per
-    assert label_purity(field.gaussian_labels().numpy(), gid) > 0.8
+    labels = field.gaussian_labels().numpy()
+    assert np.array_equal(labels, lifting.labels)  # unlabelled Gaussians have label 0
+    on = labels > 0
+    assert label_purity(labels[on], gid[on]) > 0.9
     # save / load round trip
     field.ids = [{"id": k} for k in range(1, field.num_ids + 1)]
     field.save(tmp_path / "f")
     back = IdentityField.load(tmp_path / "f")
     assert torch.equal(back.features, field.features) and torch.equal(back.weight, field.weight)
-    assert back.ids == field.ids
+    assert back.ids == field.ids and back.kind == "labels"
 
 
-def test_training_is_deterministic_and_resumable(world, tmp_path):
-    scene, _, train, _, _, _, masks, weights = world
-    ids, k, _ = compact_ids(masks[:6])
-    cfg = FieldTrainConfig(steps=20, checkpoint_every=10, seed=3)
-    a = train_field(scene, train[list(range(6))], ids, k, cfg=cfg, progress=False, weights=weights[:6])
-    b = train_field(scene, train[list(range(6))], ids, k, cfg=cfg, progress=False, weights=weights[:6])
-    assert torch.equal(a.features, b.features)
-    ck = tmp_path / "ck.pt"
-    train_field(
-        scene,
-        train[list(range(6))],
-        ids,
-        k,
-        cfg=FieldTrainConfig(steps=10, checkpoint_every=10, seed=3),
-        progress=False,
-        weights=weights[:6],
-        checkpoint=ck,
-    )
-    c = train_field(
-        scene,
-        train[list(range(6))],
-        ids,
-        k,
-        cfg=cfg,
-        progress=False,
-        weights=weights[:6],
-        checkpoint=ck,
-        resume=True,
-    )
-    assert c.provenance["resumed_from"] == 10
-    torch.testing.assert_close(c.features, a.features)
+def test_lifting_is_deterministic(world):
+    scene, _, train, _, _, _, masks, lifting = world
+    again = lift_masks(scene, train, masks, backend="torch")
+    assert np.array_equal(again.labels, lifting.labels)
+    assert again.mask_assignment == lifting.mask_assignment
 
 
-def test_training_is_bitwise_reproducible_on_several_threads(world):
-    """Two trainings with the same seed give the same field when torch uses two CPU threads (the
-    neighbour regulariser's gather must not accumulate its gradient in a thread-dependent order)."""
-    scene, _, train, _, _, _, masks, weights = world
-    ids, k, _ = compact_ids(masks[:4])
-    cfg = FieldTrainConfig(steps=12, seed=5, reg_every=1, reg_samples=8192)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        runs = [
-            train_field(scene, train[[0, 1, 2, 3]], ids, k, cfg=cfg, progress=False, weights=weights[:4])
-            for _ in range(3)
-        ]
-    finally:
-        torch.set_num_threads(threads)
-    for r in runs[1:]:
-        assert torch.equal(r.features, runs[0].features)
-        assert torch.equal(r.weight, runs[0].weight)
+def test_associated_masks_keep_their_ids(world):
+    """Masks already consistent across views (ground-truth ids) are not matched: each id is an object."""
+    scene, gid, train, _, gt_train, *_ = world
+    lifting = lift_masks(scene, train, gt_train, backend="torch", associated=True)
+    assert lifting.num_objects == 9
+    on = lifting.labels > 0
+    assert on.mean() > 0.5
+    # sphere Gaussians whose footprint lies mostly on ground pixels vote for the ground
+    assert label_purity(lifting.labels[on], gid[on]) > 0.93
+
+
+def test_a_mask_two_objects_were_merged_into_opens_no_object(world):
+    """A mask covering two touching spheres in every view (the segmenter merges them everywhere) is one
+    object; merged in a few views only, the merge is outvoted and both spheres keep their own id."""
+    scene, gid, train, _, gt_train, *_ = world
+    merged = [g.copy() for g in gt_train]
+    for i in range(0, len(merged), 6):  # every sixth view merges spheres 8 and 9
+        merged[i][merged[i] == 9] = 8
+    lifting = lift_masks(scene, train, merged, backend="torch")
+    owners = {int(np.bincount(lifting.labels[gid == k]).argmax()) for k in (8, 9)}
+    assert len(owners) == 2 and 0 not in owners, owners
+
+
+def test_thresholds_are_checked_by_config():
+    cfg = LiftConfig()
+    assert 0 < cfg.label_share < 1 and 0 < cfg.link_affinity < 1 and cfg.min_views >= 1
 
 
 def test_metrics_by_hand():

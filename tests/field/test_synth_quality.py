@@ -12,8 +12,7 @@ import pytest
 import torch
 
 from realm.agent import GroundTruthOracle
-from realm.field import FieldTrainConfig, associate, best_match_iou, train_field
-from realm.render._weights import blend_weights
+from realm.field import best_match_iou, labels_field, lift_masks
 
 sim = pytest.importorskip("realm.sim")
 
@@ -27,12 +26,9 @@ def test_field_from_simulated_masks_reaches_085_held_out_best_match_iou():
     masks = [
         sim.simulate_instance_masks(g, seed=0, view_key=n) for g, n in zip(gt_train, train.names, strict=True)
     ]
-    weights = blend_weights(scene, train)
-    a = associate(scene, train, masks, weights=weights)
+    a = lift_masks(scene, train, masks, backend="torch")
     assert a.num_objects >= 14, a.num_objects  # 16 instances; the smallest may never show in a mask
-    field = train_field(
-        scene, train, a.id_maps, a.num_objects, cfg=FieldTrainConfig(), weights=weights, progress=False
-    )
+    field = labels_field(a, sharpness=10.0)
     pred = field.render_ids(scene, test, backend="torch").numpy()
     per = best_match_iou(list(pred), list(gt_test))
     assert len(per) >= 14, per

@@ -5,10 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -136,7 +132,7 @@ def test_edit_remove_everything_then_rerun_and_interrupt(tmp_path, monkeypatch):
 # ------------------------------------------------------------------------------- query and field build
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
-    from realm.field import FieldTrainConfig
+    from realm.field import LiftConfig
     from realm.field._build import build_field
     from realm.sim import SynthConfig, generate_scene, write_scene
 
@@ -149,7 +145,7 @@ def synth(tmp_path_factory):
         root / "scene",
         "sim:seed=0",
         root / "field",
-        train=FieldTrainConfig(steps=5, max_side=48, seed=0),
+        lift=LiftConfig(max_side=48),
         device="cpu",
         backend="torch",
         progress=False,
@@ -205,12 +201,12 @@ def test_query_rerun_and_interrupt_leave_whole_sets(synth, monkeypatch):
     assert snapshot(out) == before and no_staging_left(root)
 
 
-def test_field_build_interrupt_and_resume_checks(synth, monkeypatch):
+def test_an_interrupted_field_build_leaves_the_old_field(synth, monkeypatch):
     root, _ = synth
     out = root / "field"
     before = snapshot(out)
     args = ["field", "build", root / "scene", "--out", out, "--device", "cpu", "--backend", "torch"]
-    args += ["--train.steps", "5", "--train.max-side", "48"]
+    args += ["--lift.max-side", "48"]
 
     import realm.field._build as b
 
@@ -220,49 +216,7 @@ def test_field_build_interrupt_and_resume_checks(synth, monkeypatch):
     monkeypatch.setattr(b, "held_out_quality", interrupted)
     ran = run_cli(args)
     assert ran.rc == 130 and snapshot(out) == before and no_staging_left(root)
-    ckpt = b.checkpoint_path(out)
-    assert ckpt.is_file()  # the finished training is resumable, beside the field, not inside it
     monkeypatch.undo()
-    ran = run_cli([*args, "--resume", "--train.lr-features", "0.5"])
-    assert ran.rc == 1 and "belongs to another scene, mask source or training config" in ran.err
-    assert snapshot(out) == before
-    ran = run_cli([*args, "--resume"])
+    ran = run_cli(args)
     assert ran.rc == 0, ran.err
-    assert not ckpt.exists()
-
-
-def test_sigint_to_a_field_build_leaves_nothing(synth):
-    root, _ = synth
-    out = root / "field_sigint"
-    env = {
-        **os.environ,
-        "PYTHONPATH": str(Path(__file__).resolve().parents[2] / "src"),
-        "PYTHONUNBUFFERED": "1",
-    }
-    cmd = [sys.executable, "-m", "realm.cli", "field", "build", str(root / "scene"), "--out", str(out)]
-    cmd += ["--device", "cpu", "--backend", "torch", "--train.steps", "1000000", "--train.max-side", "48"]
-    # the child gets SIGINT's default action, as from a shell: a pytest-xdist worker may run with SIGINT
-    # ignored, which a child inherits (and then Python installs no KeyboardInterrupt handler)
-    p = subprocess.Popen(
-        cmd,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )
-    try:
-        t0 = time.monotonic()
-        while p.poll() is None and time.monotonic() - t0 < 60:
-            line = p.stdout.readline()
-            if line.startswith("masks:"):  # training has begun
-                break
-        time.sleep(1.0)
-        p.send_signal(signal.SIGINT)
-        _, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 130, err[-2000:]
-    assert "Traceback" not in err
-    assert not out.exists() and no_staging_left(root)
+    assert (out / "field.json").is_file() and no_staging_left(root)

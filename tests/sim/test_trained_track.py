@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 from realm.agent import Agent, GroundTruthOracle
-from realm.field import FieldTrainConfig
 from realm.field._build import build_field
 from realm.scene import load_scene, read_ply
 from realm.sim import (
@@ -80,7 +79,6 @@ def _field(out: Path) -> Path:
             out,
             "sim:seed=0",
             field,
-            train=FieldTrainConfig(steps=60, seed=0),
             device="cpu",
             backend="torch",
             progress=False,

@@ -245,8 +245,7 @@ class QueryEngine:
                 backend=self.backend,
             )
             assert out.features is not None and out.colors is not None
-            lab = self.field.classify(out.features).argmax(-1) + 1
-            lab[out.alpha[..., 0] < cfg.min_alpha] = 0
+            lab = self.field.pixel_ids(out.features, out.alpha[..., 0], min_alpha=cfg.min_alpha)
             rgb = (out.colors.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
             lab_np = lab.cpu().numpy().astype(np.int32)
             for j, i in enumerate(idx):

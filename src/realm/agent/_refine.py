@@ -151,7 +151,7 @@ def _setup(
     sure = torch.zeros(len(cand), dtype=torch.bool, device=dev)
     if cfg.refine_confidence < 1.0 and job.target_id is not None:
         with torch.no_grad():
-            prob = field.classify(field.features[cand]).softmax(-1)[:, job.target_id - 1]
+            prob = field.target_probability(cand, job.target_id)
         sure = (prob >= cfg.refine_confidence) | (prob <= 1.0 - cfg.refine_confidence)
         if bool(sure.all()):  # the field is sure of every candidate: nothing moves, no weights needed
             return None

@@ -274,14 +274,11 @@ def _scene_ply(scene_dir: Path) -> Path:
 
 
 def _field_record(scene_dir: Path, cfg: AccuracyConfig) -> dict[str, Any]:
-    from realm.field import AssociationConfig
-
     return _jsonable(
         {
             "scene_sha256": file_sha256(_scene_ply(scene_dir)),
             "masks": _mask_spec(cfg),
-            "association": asdict(AssociationConfig()),
-            "train": asdict(_train_config(cfg)),
+            "lift": asdict(_lift_config(cfg)),
         }
     )
 
@@ -290,10 +287,10 @@ def _mask_spec(cfg: AccuracyConfig) -> str:
     return f"sim:seed={cfg.seed}" + (f",{cfg.mask_options}" if cfg.mask_options else "")
 
 
-def _train_config(cfg: AccuracyConfig):
-    from realm.field import FieldTrainConfig
+def _lift_config(cfg: AccuracyConfig):
+    from realm.field import LiftConfig
 
-    return FieldTrainConfig(steps=cfg.train_steps, max_side=cfg.train_max_side, seed=cfg.seed)
+    return LiftConfig(max_side=cfg.field_max_side)
 
 
 def _field_matches(field_dir: Path, record: dict[str, Any]) -> bool:
@@ -348,12 +345,12 @@ def prepare_scene(
         reused_scene = _trained_scene(surfel_dir, scene_dir, cfg, reused_scene, device=device, log=log)
     synth_s = 0.0 if reused_scene else time.perf_counter() - t0
 
-    on_step(f"field {name}: SIMULATED masks + {cfg.train_steps} training steps")
+    on_step(f"field {name}: SIMULATED masks lifted by blend weight")
     t0 = time.perf_counter()
     record = _field_record(scene_dir, cfg)
     reused_field = _field_matches(field_dir, record)
     if reused_field:
-        log(f"field {name}: reusing {field_dir} (same scene, masks and training config)")
+        log(f"field {name}: reusing {field_dir} (same scene, masks and lifting config)")
     else:
         if field_dir.exists():
             shutil.rmtree(field_dir)
@@ -361,7 +358,7 @@ def prepare_scene(
             scene_dir,
             _mask_spec(cfg),
             field_dir,
-            train=_train_config(cfg),
+            lift=_lift_config(cfg),
             device=device,
             backend=backend,
             progress=False,

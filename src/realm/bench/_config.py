@@ -148,10 +148,8 @@ class AccuracyConfig:
     """Query kinds run (the scenes' prompts.json holds both)."""
     queries_per_kind: int = 1
     """At most this many queries per object and kind, in prompts.json order (0: all)."""
-    train_steps: int = 1500
-    """Identity-field training steps per scene."""
-    train_max_side: int = 320
-    """Identity-field training renders have at most this many pixels on the longer side."""
+    field_max_side: int = 320
+    """The identity field lifts the masks at a resolution of at most this many pixels on the longer side."""
     correct_iou: float = 0.5
     """Reported alongside mIoU: share of queries whose mean test-view IoU is at least this."""
     reuse_runs: bool = True
@@ -196,9 +194,9 @@ class AccuracyConfig:
             raise ConfigError(f"oracle_cache_views={self.oracle_cache_views} must be >= 0")
         if self.train_views < 0 or self.test_views < 0:
             raise ConfigError(f"train_views={self.train_views}, test_views={self.test_views} must be >= 0")
-        if self.queries_per_kind < 0 or self.train_steps < 1:
+        if self.queries_per_kind < 0 or self.field_max_side < 8:
             raise ConfigError(
-                f"queries_per_kind={self.queries_per_kind} must be >= 0 and train_steps={self.train_steps} >= 1"
+                f"queries_per_kind={self.queries_per_kind} must be >= 0 and field_max_side={self.field_max_side} >= 8"
             )
         if any(v < 1 for v in (*self.n_cluster_sweep, *self.n_global_sweep)) or any(
             v < 0 for v in self.steps_sweep
@@ -208,7 +206,7 @@ class AccuracyConfig:
     @staticmethod
     def quick() -> AccuracyConfig:
         """The CI-sized suite (minutes on 2 CPU cores): one small 8-object scene, error rates 0 and
-        0.3, three ablations at 0.3, the routed path at 0.3, one explicit query per object, a short field training, and half the
+        0.3, three ablations at 0.3, the routed path at 0.3, one explicit query per object, the field lifted at 160 px, and half the
         paper's refinement steps (``QUICK_QUERY``)."""
         return AccuracyConfig(
             scenes=("standard",),
@@ -221,8 +219,7 @@ class AccuracyConfig:
             steps_sweep=(),
             kinds=("explicit",),
             queries_per_kind=1,
-            train_steps=300,
-            train_max_side=160,
+            field_max_side=160,
             query=QUICK_QUERY,
         )
 

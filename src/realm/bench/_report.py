@@ -188,7 +188,7 @@ def _query_line(cfg) -> str:
     ]
     return (
         f"Full method: QueryConfig {'as in the paper' if not diff else 'with ' + ', '.join(diff)}; identity "
-        f"field: {cfg.train_steps} training steps at <= {cfg.train_max_side} px, simulated masks seed {cfg.seed}."
+        f"field: simulated masks seed {cfg.seed} lifted at <= {cfg.field_max_side} px."
     )
 
 

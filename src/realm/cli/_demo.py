@@ -22,7 +22,6 @@ def demo(
     objects: int = 8,
     seed: int = 0,
     p: float = 0.3,
-    steps: int = 600,
     train_steps: int = 500,
     train_data_factor: int = 2,
     device: str = "auto",
@@ -36,7 +35,6 @@ def demo(
         objects: number of queryable objects in the scene.
         seed: seed of the scene, the masks and the simulated models.
         p: error rate of the simulated grounder (share of answers naming a wrong object).
-        steps: identity-field training steps.
         train_steps: 3DGS training steps on the synthetic capture.
         train_data_factor: the 3DGS trains on the capture's images downscaled by this factor.
         device: 'auto', 'cpu' or 'cuda'.
@@ -48,7 +46,6 @@ def demo(
     from realm.agent import Agent, QueryConfig
     from realm.agent._output import write_query_outputs
     from realm.edit import recolour, remove, write_edit
-    from realm.field import FieldTrainConfig
     from realm.field._build import build_field
     from realm.sim import (
         SynthConfig,
@@ -96,7 +93,6 @@ def demo(
         scene_dir,
         f"sim:seed={seed}",
         out / "field",
-        train=FieldTrainConfig(steps=steps, seed=seed),
         device=device,
         backend=backend,
         log=lambda s: con.print("      " + s),

@@ -10,7 +10,7 @@ import tyro
 from realm.agent._config import QueryConfig
 from realm.agent._sets import SetConfig
 from realm.exec import ExecConfig
-from realm.field._config import AssociationConfig, FieldTrainConfig
+from realm.field._config import LiftConfig
 
 
 def eval_cmd(
@@ -31,8 +31,7 @@ def eval_cmd(
     device: str = "auto",
     backend: str = "auto",
     masks: str = "sim",
-    assoc: AssociationConfig = AssociationConfig(),
-    train: FieldTrainConfig = FieldTrainConfig(),
+    lift: LiftConfig = LiftConfig(),
     ex: Annotated[ExecConfig, tyro.conf.OmitArgPrefixes] = ExecConfig(),
 ) -> int:
     """Run every query of the dataset at PATH (LERF-Mask or 3D-OVS layout, or a realm synthetic scene),
@@ -54,8 +53,7 @@ def eval_cmd(
         kind: which queries to run.
         out: output folder.
         masks: a dataset root: mask source of the fields it builds (see ``realm field build``).
-        assoc: a dataset root: association of the fields it builds.
-        train: a dataset root: training of the fields it builds.
+        lift: a dataset root: the lifting of the fields it builds.
         set_queries: also run the scene's set queries (queries.json of a realm synthetic scene: several
             objects, look-alike pairs, absent objects) with --targets many, and score them (union-mask
             mIoU, per-target IoU, target-set precision / recall, absent queries said "not found"); for a
@@ -86,7 +84,7 @@ def eval_cmd(
             set_queries=set_queries,
             sets=sets,
         )
-        fspec = FieldSpec(masks=masks, assoc=assoc, train=train)
+        fspec = FieldSpec(masks=masks, lift=lift)
         return eval_dataset(
             path, out=out, ex=ex, fields=field, spec=spec, field_spec=fspec, device=device, backend=backend
         )

@@ -8,7 +8,7 @@ from typing import Annotated
 import tyro
 
 from realm.exec import ExecConfig
-from realm.field._config import AssociationConfig, FieldTrainConfig
+from realm.field._config import LiftConfig
 
 
 def build(
@@ -17,11 +17,9 @@ def build(
     *,
     masks: str = "sim",
     out: Path = Path("field"),
-    assoc: AssociationConfig = AssociationConfig(),
-    train: FieldTrainConfig = FieldTrainConfig(),
+    lift: LiftConfig = LiftConfig(),
     device: str = "auto",
     backend: str = "auto",
-    resume: bool = False,
     ex: Annotated[ExecConfig, tyro.conf.OmitArgPrefixes] = ExecConfig(),
 ) -> int:
     """Build an identity field for the 3DGS scene at PATH.
@@ -34,10 +32,9 @@ def build(
         path: scene path (folder with a 3DGS PLY and cameras), or a dataset root.
         masks: mask source: 'sim[:seed=S]' (simulated, synthetic scenes only), 'sam:MODEL_DIR', 'sam3:MODEL_DIR' (automatic masks) or 'sam3:MODEL_DIR#PHRASE,...' (concept masks), or a folder.
         out: output folder of the field (field.json + tensors.pt); of a dataset root: the per-scene fields.
+        lift: how the masks are lifted onto the Gaussians (by blend weight).
         device: 'auto', 'cpu' or 'cuda[:i]'.
         backend: renderer backend: 'auto', 'torch' or 'gsplat'.
-        resume: continue from OUT.checkpoint.pt (beside OUT) when present; refused when it belongs to
-            another scene, mask source or training config.
     """
     from realm.exec import FieldSpec, is_dataset_root
     from realm.field._build import build_field
@@ -46,7 +43,7 @@ def build(
     if is_dataset_root(path):
         from realm.cli._dataset import field_dataset
 
-        spec = FieldSpec(masks=masks, assoc=assoc, train=train)
+        spec = FieldSpec(masks=masks, lift=lift)
         return field_dataset(path, out=out, spec=spec, ex=ex, device=device, backend=backend)
     if ex.ray is not None:
         from realm.errors import ConfigError
@@ -56,9 +53,7 @@ def build(
         print(
             "note: --masks sim uses SIMULATED masks (an evaluation tool reading ground truth), not a real model"
         )
-    rep = build_field(
-        path, masks, out, assoc=assoc, train=train, device=device, backend=backend, resume=resume
-    )
+    rep = build_field(path, masks, out, lift=lift, device=device, backend=backend)
     print(f"wrote {rep.field_path} ({rep.num_ids} ids from {rep.num_views} views)")
     return 0
 

@@ -103,15 +103,13 @@ class FieldSpec:
 
     masks: str = "sim"
     """Mask source: 'sim[:seed=S]' (SIMULATED, synthetic scenes only), 'sam:MODEL_DIR', or a folder."""
-    assoc: Any = None
-    """AssociationConfig (None: its defaults)."""
-    train: Any = None
-    """FieldTrainConfig (None: its defaults)."""
+    lift: Any = None
+    """LiftConfig (None: its defaults)."""
 
-    def configs(self):
-        from realm.field import AssociationConfig, FieldTrainConfig
+    def config(self):
+        from realm.field import LiftConfig
 
-        return self.assoc or AssociationConfig(), self.train or FieldTrainConfig()
+        return self.lift or LiftConfig()
 
 
 def _scene_sha(scene_dir: Path) -> str:
@@ -127,9 +125,8 @@ def field_fingerprint(scene_dir: str | Path, spec: FieldSpec) -> dict[str, Any]:
     """What a field built for ``scene_dir`` with ``spec`` depends on."""
     import realm
 
-    assoc, train = spec.configs()
     fp = {"scene_sha256": _scene_sha(Path(scene_dir)), "masks": spec.masks, "realm": realm.__version__}
-    return json.loads(json.dumps({**fp, "association": asdict(assoc), "train": asdict(train)}))
+    return json.loads(json.dumps({**fp, "lift": asdict(spec.config())}))
 
 
 def field_is_current(field_dir: Path, fingerprint: dict[str, Any]) -> bool:
@@ -155,13 +152,11 @@ def write_field(field_dir: Path, files: dict[str, bytes], fingerprint: dict[str,
 def _build_into(scene_dir: str, spec: FieldSpec, out: Path, *, device: str, backend: str) -> dict[str, Any]:
     from realm.field._build import build_field
 
-    assoc, train = spec.configs()
     rep = build_field(
         scene_dir,
         spec.masks,
         out,
-        assoc=assoc,
-        train=train,
+        lift=spec.config(),
         device=device,
         backend=backend,
         progress=False,

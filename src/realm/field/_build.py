@@ -1,8 +1,7 @@
-"""``realm field build``: masks -> association -> training -> a saved identity field."""
+"""``realm field build``: masks -> lifting by blend weight -> a saved identity field."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -14,13 +13,12 @@ import torch
 
 from realm._io import read_id_map, resize_nearest, view_stem
 from realm._limits import load_npy
-from realm._util import file_sha256, json_dumps, resolve_device
+from realm._util import file_sha256, resolve_device
 from realm.errors import ConfigError
-from realm.field._association import associate, compact_ids
-from realm.field._config import AssociationConfig, FieldTrainConfig
+from realm.field._config import LiftConfig
 from realm.field._field import IdentityField, best_match_iou, label_purity
+from realm.field._lifting import labels_field, lift_masks
 from realm.field._sources import load_masks
-from realm.field._train import train_field, training_cameras
 from realm.scene import Cameras, LoadedScene
 
 
@@ -35,7 +33,7 @@ class BuildReport:
     num_views: int
     """Training views whose masks it learnt from."""
     timings: dict[str, float]
-    """Seconds per step (load, masks, weights, association, train, quality)."""
+    """Seconds per step (load, masks, lifting, quality)."""
     quality: dict[str, Any] | None
     """Held-out figures when the scene has ground truth (synthetic scenes), else None."""
     field: IdentityField | None = None
@@ -99,11 +97,21 @@ def held_out_quality(
     return q
 
 
-def checkpoint_path(out: str | Path) -> Path:
-    """The resumable training checkpoint of a field build into ``out``: ``<out>.checkpoint.pt`` beside the
-    folder (never inside it, so an interrupted build leaves ``out`` as it was)."""
-    out = Path(out)
-    return out.parent / f"{out.name}.checkpoint.pt"
+def fit_max_side(cameras: Cameras, max_side: int) -> Cameras:
+    """Cameras downscaled so that their longer side is at most ``max_side`` pixels (never upscaled)."""
+    out = []
+    for i in range(len(cameras)):
+        c = cameras[i]
+        s = min(1.0, max_side / max(int(c.width[0]), int(c.height[0])))
+        out.append(c.scaled(s) if s < 1.0 else c)
+    return Cameras.concat(out)
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far, in MB (Linux reports ``ru_maxrss`` in kB)."""
+    import resource
+
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
 def build_field(
@@ -111,18 +119,18 @@ def build_field(
     masks: str,
     out: str | Path,
     *,
-    assoc: AssociationConfig = AssociationConfig(),
-    train: FieldTrainConfig = FieldTrainConfig(),
+    lift: LiftConfig = LiftConfig(),
     device: str = "auto",
     backend: str = "auto",
-    resume: bool = False,
     progress: bool = True,
     log=print,
 ) -> BuildReport:
+    """Build the identity field of the 3DGS scene ``path`` (a scene path or a loaded scene) from the mask
+    source ``masks`` ('sam:DIR', a mask folder, or a plugin's kind such as the SIMULATED 'sim') and save
+    it to ``out``: the masks are lifted onto the Gaussians by blend weight (:func:`realm.field.lift_masks`,
+    one render per view) and the field's features are the Gaussians' labels themselves."""
     from realm.scene import load_scene
 
-    """Build the identity field of the 3DGS scene ``path`` (a scene path or a loaded scene) from the mask
-    source ``masks`` ('sim[:seed=S]', 'sam:DIR' or a mask folder) and save it to ``out``."""
     t: dict[str, float] = {}
     t0 = time.perf_counter()
     loaded = path if isinstance(path, LoadedScene) else load_scene(path)
@@ -136,7 +144,7 @@ def build_field(
 
     t0 = time.perf_counter()
     ms = load_masks(masks, root, train_cams, progress=progress, device=str(dev))
-    small = training_cameras(train_cams, train.max_side)
+    small = fit_max_side(train_cams, lift.max_side)
     id_maps = [
         resize_nearest(m.ids, height=int(small.height[i]), width=int(small.width[i]))
         for i, m in enumerate(ms.masks)
@@ -144,84 +152,30 @@ def build_field(
     t["masks"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    weights = None
-    train_on_weights = train.renderer == "weights" or (train.renderer == "auto" and dev.type != "cuda")
-    # sparse blend weights: from the reference rasteriser on the CPU (cheap at training resolution),
-    # from gsplat's per-pixel lists on CUDA ('weights' there is opt-in: it holds every view's weights in
-    # GPU memory; 'auto' on CUDA gets the per-mask weight masses from one gsplat backward pass per view
-    # and blends features with gsplat every step)
-    if train_on_weights:
-        from realm.render._weights import view_blend_weights
-
-        weights = view_blend_weights(scene, small, backend=backend)
-        log(f"blend weights of {len(small)} views: {sum(w.nnz for w in weights) / 1e6:.1f}M non-zeros")
-    t["weights"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    if ms.associated:
-        id_maps, num_ids, _ = compact_ids(id_maps)
-        sets = None
-    else:
-        a = associate(scene, small, id_maps, cfg=assoc, backend=backend, weights=weights, progress=progress)
-        id_maps, num_ids, sets = a.id_maps, a.num_objects, a.gaussian_sets
-    t["association"] = time.perf_counter() - t0
+    lifting = lift_masks(
+        scene, small, id_maps, cfg=lift, backend=backend, progress=progress, associated=ms.associated
+    )
+    t["lifting"] = time.perf_counter() - t0
     log(
-        f"masks: {ms.description}, {len(id_maps)} views, {num_ids} global ids"
-        + ("" if ms.associated else " after association")
+        f"masks: {ms.description}, {len(id_maps)} views, {lifting.num_objects} global ids"
+        + ("" if ms.associated else " after lifting")
     )
-
-    out = Path(out)
-    ckpt = checkpoint_path(out)
+    if lifting.num_objects < 1:
+        raise ConfigError(f"{masks}: no object found in the masks (all empty, too small or unmatched)")
+    field = labels_field(lifting, sharpness=lift.sharpness)
+    counts = np.bincount(lifting.labels, minlength=lifting.num_objects + 1)
+    field.ids = [{"id": k, "gaussians": int(counts[k])} for k in range(1, lifting.num_objects + 1)]
     scene_sha = file_sha256(loaded.ply_path) if loaded.ply_path else None
-    fingerprint = hashlib.sha256(
-        json_dumps(
-            {
-                "scene_sha256": scene_sha,
-                "num_gaussians": scene.num_gaussians,
-                "mask_source": ms.description,
-                "train_views": list(train_cams.names),
-                "num_ids": num_ids,
-                "association": asdict(assoc),
-                "train": {k: v for k, v in asdict(train).items() if k not in ("steps", "checkpoint_every")},
-            },
-            sort_keys=True,
-        ).encode()
-    ).hexdigest()
-    t0 = time.perf_counter()
-    field = train_field(
-        scene,
-        small,
-        id_maps,
-        num_ids,
-        cfg=train,
-        backend=backend,
-        checkpoint=ckpt,
-        resume=resume,
-        fingerprint=fingerprint,
-        progress=progress,
-        bank=sets,
-    )
-    t["train"] = time.perf_counter() - t0
-    labels = field.gaussian_labels().cpu().numpy()
-    counts = np.bincount(labels, minlength=num_ids + 1)
-    field.ids = [
-        {
-            "id": k,
-            "gaussians": int(counts[k]),
-            "bank_gaussians": int(len(sets[k])) if sets and k in sets else None,
-        }
-        for k in range(1, num_ids + 1)
-    ]
     field.provenance = {
         "scene": str(Path(loaded.root if isinstance(path, LoadedScene) else path).resolve().name),
         "scene_format": loaded.format,
         "scene_sha256": scene_sha,
         "num_gaussians": scene.num_gaussians,
         "mask_source": ms.description,
-        "associated_by": "given" if ms.associated else "realm.field.associate",
+        "associated_by": "given" if ms.associated else "realm.field.lift_masks",
         "train_views": list(train_cams.names),
-        "association": asdict(assoc),
-        "train": asdict(train),
+        "lift": asdict(lift),
+        "unlabelled_gaussians": int(counts[0]),
         "device": str(dev),
         "torch": torch.__version__,
     }
@@ -229,12 +183,12 @@ def build_field(
     quality = held_out_quality(field, scene, test_cams, root, backend=backend)
     t["quality"] = time.perf_counter() - t0
     field.provenance["timings_s"] = {k: round(v, 3) for k, v in t.items()}
+    field.provenance["peak_rss_mb"] = peak_rss_mb()
     if quality is not None:
         field.provenance["quality"] = quality
     field.save(out)
-    ckpt.unlink(missing_ok=True)
     if quality is not None:
         log(f"held-out best-match IoU: {quality['best_match_iou_mean']:.3f}")
         if "label_purity" in quality:
             log(f"per-Gaussian label purity: {quality['label_purity']:.3f}")
-    return BuildReport(out, num_ids, len(id_maps), t, quality, field)
+    return BuildReport(Path(out), lifting.num_objects, len(id_maps), t, quality, field)

@@ -15,7 +15,8 @@ from realm.errors import SceneFormatError
 from realm.scene import Cameras, GaussianScene
 
 FIELD_FORMAT = "realm-identity-field"
-FIELD_VERSION = 1
+FIELD_VERSION = 2
+FIELD_KINDS = ("labels", "learned")
 
 
 @dataclass
@@ -27,6 +28,9 @@ class IdentityField:
     bias:       (K,) float32.
     ids:        per global id a dict ({"id", "gaussians", ...}).
     provenance: scene hash, mask source, config, timings.
+    kind:       'labels' (what ``realm field build`` makes: a Gaussian's feature is the one-hot of its
+                object, zero when it belongs to none, so a rendered feature is each object's blend weight at
+                the pixel) or 'learned' (free features and a trained classifier, as fields of version 1).
     """
 
     features: Tensor
@@ -34,8 +38,14 @@ class IdentityField:
     bias: Tensor
     ids: list[dict[str, Any]] = field(default_factory=list)
     provenance: dict[str, Any] = field(default_factory=dict)
+    kind: str = "learned"
+
+    LABEL_FLOOR = 0.05
+    """('labels') A pixel shows an object only when that object's blend weight there is at least this share
+    of the pixel's opacity (a pixel covered by Gaussians of no object shows none, not object 1)."""
 
     def __post_init__(self) -> None:
+        assert self.kind in FIELD_KINDS, self.kind
         n, d = self.features.shape
         assert self.weight.ndim == 2 and self.weight.shape[1] == d, (self.weight.shape, d)
         assert self.bias.shape == (self.weight.shape[0],), self.bias.shape
@@ -54,7 +64,12 @@ class IdentityField:
 
     def to(self, device: torch.device | str) -> IdentityField:
         return IdentityField(
-            self.features.to(device), self.weight.to(device), self.bias.to(device), self.ids, self.provenance
+            self.features.to(device),
+            self.weight.to(device),
+            self.bias.to(device),
+            self.ids,
+            self.provenance,
+            self.kind,
         )
 
     # ------------------------------------------------------------------ use
@@ -65,6 +80,27 @@ class IdentityField:
     def gaussian_logits(self) -> Tensor:
         """(N, K) per-Gaussian logits from each Gaussian's own feature."""
         return self.classify(self.features)
+
+    def pixel_ids(self, features: Tensor, alpha: Tensor, *, min_alpha: float) -> Tensor:
+        """(...) int64 id maps from rendered (..., D) features and (...) opacity: the classified argmax,
+        0 where the opacity is below ``min_alpha`` and, for a labels field, where no object holds
+        :attr:`LABEL_FLOOR` of the opacity. Every id map of realm comes from here."""
+        logits = self.classify(features)
+        ids = logits.argmax(-1) + 1
+        off = alpha < min_alpha
+        if self.kind == "labels" and self.num_ids:
+            off |= features.max(-1).values < self.LABEL_FLOOR * alpha
+        return ids.masked_fill(off, 0)
+
+    def target_probability(self, index: Tensor, target: int) -> Tensor:
+        """(L,) how sure the field is that the Gaussians ``index`` belong to object ``target``: the softmax
+        of a learned field; for a labels field 1 (labelled ``target``), 0 (labelled another object) or 0.5
+        (labelled none: ambiguous or unseen, so the local stage decides it)."""
+        feats = self.features[index]
+        if self.kind == "labels":
+            lab = self.gaussian_labels()[index]
+            return torch.where(lab == 0, 0.5, (lab == target).to(feats.dtype))
+        return self.classify(feats).softmax(-1)[:, target - 1]
 
     def gaussian_labels(self) -> Tensor:
         """(N,) int64 global id (1..K) of every Gaussian (argmax of its classified feature), 0 for a
@@ -97,11 +133,9 @@ class IdentityField:
                 backend=backend,
             )
             assert out.features is not None
-            logits = self.classify(out.features)
-            ids = logits.argmax(-1) + 1
-            ids[out.alpha[..., 0] < min_alpha] = 0
+            ids = self.pixel_ids(out.features, out.alpha[..., 0], min_alpha=min_alpha)
         if return_probs:
-            return ids, logits.softmax(-1)
+            return ids, self.classify(out.features).softmax(-1)
         return ids
 
     # ------------------------------------------------------------------ I/O
@@ -120,6 +154,7 @@ class IdentityField:
             "num_gaussians": self.num_gaussians,
             "feature_dim": self.feature_dim,
             "num_ids": self.num_ids,
+            "kind": self.kind,
             "ids": self.ids,
             "provenance": self.provenance,
         }
@@ -174,7 +209,10 @@ class IdentityField:
         prov = meta.get("provenance", {})
         if not isinstance(ids, list) or not isinstance(prov, dict):
             raise SceneFormatError(meta_path, "'ids' must be a list and 'provenance' an object")
-        f = IdentityField(feat, weight, bias, ids, prov)
+        kind = meta.get("kind", "learned")
+        if kind not in FIELD_KINDS:
+            raise SceneFormatError(meta_path, f"'kind' is {kind!r}, expected one of {', '.join(FIELD_KINDS)}")
+        f = IdentityField(feat, weight, bias, ids, prov, kind)
         if f.num_gaussians != count:
             raise SceneFormatError(tensor_path, f"holds {f.num_gaussians} features, field.json says {count}")
         return f

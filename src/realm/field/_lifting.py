@@ -1,8 +1,5 @@
-"""Lifting 2D instance masks onto the 3D Gaussians by blend weight (work in progress, not the default).
-
-``realm field build`` still associates masks with :func:`realm.field.associate` and trains features;
-this module is the blend-weight lifting that is meant to replace both (docs/BENCHMARKS.md, "Lifting by
-blend weight": its held-out IoU on the trained-like room is higher, its query mIoU not yet).
+"""Lifting 2D instance masks onto the 3D Gaussians by blend weight: how ``realm field build`` makes the
+identity field (``realm.field._build``), with no training.
 
 Every quantity here is a sum of compositing weights ``w = alpha * T`` (in pixel units): what a Gaussian
 really contributes to a view's pixels. A Gaussian ten times smaller, or ten times fainter, carries a
@@ -24,7 +21,9 @@ construction (FlashSplat's alpha-T assignment, Trace3D's weight-based labels).
    object holding at least ``label_share`` of its votes; a Gaussian whose weight is split between labels
    (a contact band, a huge faint Gaussian over several objects, a floater that lands on another surface
    in every view) is *ambiguous* and belongs to no object: it never drags a surface into an object.
-   Objects come from masks only, so a floater or a Gaussian no view sees well never opens one.
+   Objects come from masks only, so a floater or a Gaussian no view sees well never opens one. A mask
+   of one object that covers another (:func:`merged_masks`) votes for nothing, and a Gaussian no view
+   sees at all takes its neighbours' label (:func:`fill_unseen`).
 """
 
 from __future__ import annotations
@@ -36,51 +35,8 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from realm.field._config import LiftConfig
 from realm.scene import Cameras, GaussianScene
-
-
-@dataclass(frozen=True)
-class LiftConfig:
-    """How per-view masks are lifted onto the Gaussians by blend weight (:func:`lift_masks`)."""
-
-    seen_share: float = 0.1
-    """A view sees a Gaussian when the Gaussian's blend weight there is at least this share of its weight
-    in its best view (the weight is in pixels, so the rule is the same at any density)."""
-    core_share: float = 0.5
-    """In matching masks, a Gaussian counts for a mask only in the views where at least this share of
-    its weight falls inside it: a Gaussian straddling two masks (a large faint one over a corner, an
-    edge Gaussian) says nothing about which masks are one object."""
-    overlap_share: float = 0.3
-    """Two masks of different views are compared only when each puts at least this share of its blend
-    weight on Gaussians that the other's view sees (otherwise the pair says nothing: views of two
-    sides of an object, or of two ends of a wall)."""
-    link_affinity: float = 0.5
-    """Clusters of masks are joined (average linkage) while the mean affinity of their compared pairs is
-    at least this. A pair's affinity is the smaller of the two shares of one mask's weight, seen from the
-    other's view, that falls inside the other (one object: about 0.8-1; a mask two objects merged into,
-    or half of a split one, against either part: about 0.5 or less)."""
-    link_support: float = 0.5
-    """...and only over at least this many compared pairs per mask of the smaller cluster."""
-    merge_affinity: float = 0.5
-    """Clusters that share no view are then joined while their affinity, each cluster pooled over its
-    views as one mask, is at least this (the pieces of a large object seen from all sides)."""
-    min_views: int = 2
-    """A cluster becomes an object only when its masks come from at least this many views."""
-    label_share: float = 0.5
-    """A Gaussian takes the object holding at least this share of its blend weight over every view
-    (inside that object's masks, against inside other objects' masks and on unmasked pixels); below it
-    the Gaussian is ambiguous and belongs to no object."""
-    reassign_rounds: int = 3
-    """Rounds of re-deciding every mask's object from the Gaussians' labels, then voting again."""
-    mask_runner_up: float = 0.4
-    """In re-deciding, a mask whose affinity to a second object reaches this belongs to none (a mask
-    that two objects were merged into, 60 / 40, has affinities of about 0.77 and 0.63)."""
-    min_object_weight: float = 20.0
-    """Objects whose Gaussians carry less blend weight than this inside the object's masks (pixels,
-    summed over the views) are dropped: a cluster of masks that two objects were merged into, or a
-    recurring fragment, wins little or nothing of their Gaussians."""
-    sharpness: float = 10.0
-    """The field's classifier: logits are this times a pixel's (or Gaussian's) label shares."""
 
 
 @dataclass(frozen=True)
@@ -289,10 +245,10 @@ def cluster_masks(aff: np.ndarray, informative: np.ndarray, view: np.ndarray, cf
     return comp
 
 
-def _informative(mass: sp.spmatrix, pooled: sp.spmatrix, cfg: LiftConfig) -> np.ndarray:
+def _informative(mass: sp.spmatrix, pooled: sp.spmatrix, seen: sp.spmatrix, cfg: LiftConfig) -> np.ndarray:
     """(K, K) bool: each of two clusters puts at least ``cfg.overlap_share`` of its weight on Gaussians
     that the other's views see (opposite walls share only floaters, and are not compared)."""
-    seen_by = _seen_by(mass, pooled, pooled, cfg)
+    seen_by = _seen_by(mass, seen, pooled, cfg)
     return (seen_by >= cfg.overlap_share) & (seen_by.T >= cfg.overlap_share)
 
 
@@ -319,7 +275,7 @@ def merge_clusters(ev: Evidence, comp: np.ndarray, cfg: LiftConfig) -> np.ndarra
         num = (x.T @ x).toarray()
         sq = x.multiply(mass.multiply(sp.csc_matrix(1.0 / np.maximum(pooled.toarray(), 1e-12)))).T
         aff = _cosine(num, sq @ root, np.arange(k), np.arange(k))
-        aff[conflict | ~_informative(mass, pooled, cfg)] = -1.0
+        aff[conflict | ~_informative(mass, pooled, ev.seen, cfg)] = -1.0
         np.fill_diagonal(aff, -1.0)
         best = aff.argmax(1)
         val = aff[np.arange(k), best]
@@ -334,7 +290,10 @@ def merge_clusters(ev: Evidence, comp: np.ndarray, cfg: LiftConfig) -> np.ndarra
 
 
 def vote_labels(
-    ev: Evidence, mask_object: np.ndarray, num_objects: int, cfg: LiftConfig
+    ev: Evidence,
+    mask_object: np.ndarray,
+    num_objects: int,
+    cfg: LiftConfig,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(N,) label (0 = no object) and (N, K) vote shares of every Gaussian.
 
@@ -358,6 +317,26 @@ def vote_labels(
     labelled = (top_share >= cfg.label_share) & (total > 0)
     labels = np.where(labelled, top + 1, 0).astype(np.int64)
     return labels, share.astype(np.float32)
+
+
+def merged_masks(
+    ev: Evidence, labels: np.ndarray, mask_object: np.ndarray, num_objects: int, cfg: LiftConfig
+) -> np.ndarray:
+    """(M, K) bool: mask ``j`` of one object covers object ``k`` (``cfg.cover_share`` of the weight that
+    ``k``'s Gaussians carry in ``j``'s view, and at least ``cfg.cover_min_weight`` pixels of it). ``k``'s
+    Gaussians: those labelled ``k``."""
+    m = ev.mass.shape[1]
+    if num_objects < 2 or m == 0:
+        return np.zeros((m, max(num_objects, 0)), bool)
+    on = labels > 0
+    rows = np.nonzero(on)[0]
+    member = sp.csr_matrix((np.ones(len(rows)), (rows, labels[on] - 1)), shape=(len(labels), num_objects))
+    inside = np.asarray((ev.mass.tocsc().T @ member).toarray())  # (M, K) weight of k's Gaussians in j
+    in_view = np.asarray((member.T @ ev.seen.tocsr()).toarray())[:, ev.view].T  # (M, K) in j's view
+    cover = inside / np.maximum(in_view, 1e-12)
+    other = np.arange(num_objects)[None, :] + 1 != mask_object[:, None]
+    hit = other & (cover >= cfg.cover_share) & (inside >= cfg.cover_min_weight)
+    return hit & (mask_object > 0)[:, None]
 
 
 def reassign_masks(
@@ -440,6 +419,70 @@ class Lifting:
         return {k: np.nonzero(self.labels == k)[0] for k in range(1, self.num_objects + 1)}
 
 
+def fill_unseen(means: np.ndarray, labels: np.ndarray, weight: np.ndarray, cfg: LiftConfig) -> np.ndarray:
+    """(N,) labels where every Gaussian that no training view sees (its blend weight over all views below
+    ``cfg.unseen_weight`` pixels: the inside of an object, the face it stands on) takes the label most of
+    its ``cfg.fill_k`` nearest Gaussians carry, when at least ``cfg.fill_share`` of them carry it, ring
+    by ring (``cfg.fill_rounds``). It then goes with its object when the object is removed or restyled.
+    A Gaussian some view sees keeps its vote, so an ambiguous one is never filled."""
+    unseen = weight < cfg.unseen_weight
+    if cfg.fill_rounds == 0 or not unseen.any() or (labels > 0).sum() == 0 or len(labels) <= cfg.fill_k:
+        return labels
+    from scipy.spatial import cKDTree
+
+    idx = np.nonzero(unseen)[0]
+    _, nb = cKDTree(means).query(means[idx], k=cfg.fill_k + 1)
+    nb = nb[:, 1:]  # (U, k) without the Gaussian itself
+    out = labels.copy()
+    for _ in range(cfg.fill_rounds):
+        lab = out[nb]  # (U, k)
+        k = int(out.max()) + 1
+        counts = np.zeros((len(idx), k), np.int64)
+        np.add.at(counts, (np.repeat(np.arange(len(idx)), nb.shape[1]), lab.ravel()), 1)
+        counts[:, 0] = 0  # neighbours of no object do not vote
+        best = counts.argmax(1)
+        take = (counts[np.arange(len(idx)), best] >= cfg.fill_share * cfg.fill_k) & (out[idx] == 0)
+        if not take.any():
+            break
+        out[idx[take]] = best[take]
+    return out
+
+
+def decide(
+    ev: Evidence, cfg: LiftConfig, *, associated: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """From the stacked evidence to (N,) labels, (N, K) vote shares, (M,) object of every mask (0: of
+    none, or a merge of two objects) and the number of objects (steps 2 and 3 of the module doc)."""
+    if associated:  # ids already consistent across views: each id is one object
+        comp = ev.local_id.copy()
+    else:
+        aff, informative = mask_affinity(ev, cfg)
+        comp = merge_clusters(ev, cluster_masks(aff, informative, ev.view, cfg), cfg)
+    # candidate objects: clusters of masks from at least ``min_views`` views
+    reps, count = np.unique(comp, return_counts=True)
+    cand = reps[count >= cfg.min_views]
+    mask_object = np.zeros(len(comp), np.int64)
+    for i, r in enumerate(cand):
+        mask_object[comp == r] = i + 1
+    num = len(cand)
+    labels, shares = vote_labels(ev, mask_object, num, cfg)
+    mask_object, num = _keep_won(ev, labels, shares, mask_object, num, cfg)
+    labels, shares = vote_labels(ev, mask_object, num, cfg)
+    for _ in range(0 if associated else cfg.reassign_rounds):
+        new = reassign_masks(ev, labels, num, mask_object, cfg)
+        if np.array_equal(new, mask_object):
+            break
+        mask_object = new
+        labels, shares = vote_labels(ev, mask_object, num, cfg)
+    mask_object, num = _keep_won(ev, labels, shares, mask_object, num, cfg)
+    labels, shares = vote_labels(ev, mask_object, num, cfg)
+    voting = mask_object
+    for _ in range(cfg.cover_rounds):
+        voting = np.where(merged_masks(ev, labels, mask_object, num, cfg).any(1), 0, mask_object)
+        labels, shares = vote_labels(ev, voting, num, cfg)
+    return labels, shares, voting, num
+
+
 def lift_masks(
     scene: GaussianScene,
     cameras: Cameras,
@@ -471,29 +514,9 @@ def lift_masks(
         per_view.append(view_evidence(scene, cam, masks[v], backend=backend))
     ev = Evidence.stack(per_view)
     del per_view
-    if associated:  # ids already consistent across views: each id is one object
-        comp = ev.local_id.copy()
-    else:
-        aff, informative = mask_affinity(ev, cfg)
-        comp = merge_clusters(ev, cluster_masks(aff, informative, ev.view, cfg), cfg)
-    # candidate objects: clusters of masks from at least ``min_views`` views
-    reps, count = np.unique(comp, return_counts=True)
-    cand = reps[count >= cfg.min_views]
-    mask_object = np.zeros(len(comp), np.int64)
-    for i, r in enumerate(cand):
-        mask_object[comp == r] = i + 1
-    num = len(cand)
-    labels, shares = vote_labels(ev, mask_object, num, cfg)
-    mask_object, num = _keep_won(ev, labels, shares, mask_object, num, cfg)
-    labels, shares = vote_labels(ev, mask_object, num, cfg)
-    for _ in range(0 if associated else cfg.reassign_rounds):
-        new = reassign_masks(ev, labels, num, mask_object, cfg)
-        if np.array_equal(new, mask_object):
-            break
-        mask_object = new
-        labels, shares = vote_labels(ev, mask_object, num, cfg)
-    mask_object, num = _keep_won(ev, labels, shares, mask_object, num, cfg)
-    labels, shares = vote_labels(ev, mask_object, num, cfg)
+    labels, shares, mask_object, num = decide(ev, cfg, associated=associated)
+    weight = np.asarray(ev.seen.sum(1)).ravel()
+    labels = fill_unseen(scene.means.detach().cpu().numpy(), labels, weight, cfg)
     assignment: list[dict[int, int]] = [{} for _ in masks]
     for j in range(len(mask_object)):
         assignment[int(ev.view[j])][int(ev.local_id[j])] = int(mask_object[j])
@@ -521,4 +544,4 @@ def labels_field(lifting: Lifting, *, sharpness: float):
     lab = torch.as_tensor(lifting.labels)
     on = lab > 0
     feats[on, lab[on] - 1] = 1.0
-    return IdentityField(feats, sharpness * torch.eye(k, max(k, 1)), torch.zeros(k))
+    return IdentityField(feats, sharpness * torch.eye(k, max(k, 1)), torch.zeros(k), kind="labels")

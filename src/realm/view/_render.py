@@ -198,8 +198,7 @@ def _segment_map(scene, camera, segments, field_features, field, cfg) -> np.ndar
             raster=cfg.raster(),
         )
         assert out.features is not None
-        ids = field.classify(out.features[0]).argmax(-1) + 1
-        ids[out.alpha[0, ..., 0] < cfg.min_alpha] = 0
+        ids = field.pixel_ids(out.features[0], out.alpha[0, ..., 0], min_alpha=cfg.min_alpha)
         return ids.cpu().numpy()
     if segments is None:
         return None
