@@ -75,11 +75,6 @@ class QueryConfig:
     """Refined per-Gaussian mask values above this are in the 3D mask."""
     min_refine_weight: float = 0.5
     """Only Gaussians with at least this much blend weight (pixel units) in the local windows are refined."""
-    spatial_core: bool = False
-    """The coarse and refined 3D masks keep only the Gaussians connected to the mask's body at its own
-    spacing (``realm.agent._robust.spatial_core``): floaters and strays that the field labels like the
-    object do not enter the mask, nor move the close-ups placed from its bounds. Off by default until
-    measured on the surfel suite (meant for trained scenes)."""
     candidate_margin_px: int = 8
     """Gaussians projecting within this margin of a local target region take part in refinement."""
     min_alpha: float = 0.5

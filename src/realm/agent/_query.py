@@ -16,7 +16,6 @@ from realm.agent._lmseg import LMSegResult
 from realm.agent._oracle import GroundTruthSource
 from realm.agent._prepare import StagePrep
 from realm.agent._refine import RefineJob, refine_masks
-from realm.agent._robust import spatial_core
 from realm.agent._round import RoundLimits, RoundOutcome, Stage, TailRule, ViewJob, run_round
 from realm.agent._timing import ORACLE_KEY, StageTimer
 from realm.agent._view_cache import ViewCache
@@ -402,14 +401,8 @@ class QueryEngine:
         )
 
     def coarse(self, target: int, cfg: QueryConfig) -> np.ndarray:
-        """(N,) bool coarse mask of field id ``target`` (its Gaussians, ``QueryConfig.spatial_core``)."""
-        return self.spatial_core_of((self.labels == target).cpu().numpy(), cfg)
-
-    def spatial_core_of(self, mask3d: np.ndarray, cfg: QueryConfig) -> np.ndarray:
-        """``mask3d`` without the Gaussians apart from its body (floaters; ``QueryConfig.spatial_core``)."""
-        if not cfg.spatial_core:
-            return mask3d
-        return spatial_core(self.scene.means.detach().cpu().numpy(), mask3d)
+        """(N,) bool coarse mask of field id ``target``: the Gaussians the field labels so."""
+        return (self.labels == target).cpu().numpy()
 
     # ------------------------------------------------------------------ refinement
     def refine(

@@ -289,7 +289,6 @@ def _local(
                 target_id=target,
                 cfg=cfg,
             )
-            refined = engine.spatial_core_of(refined, cfg)
     return QueryResult(
         **common,
         mask3d=refined,

@@ -400,7 +400,7 @@ def refinement_stage(
         target_id=target,
         cfg=q.cfg,
     )
-    return e.spatial_core_of(refined, q.cfg)
+    return refined
 
 
 # ------------------------------------------------------------------------------------------ the query

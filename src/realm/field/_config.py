@@ -36,6 +36,9 @@ class LiftConfig:
     merge_affinity: float = 0.5
     """Clusters that share no view are then joined while their affinity, each cluster pooled over its
     views as one mask, is at least this (the pieces of a large object seen from all sides)."""
+    adjacent_share: float = 0.35
+    """Clusters that no view shows together are joined when at least this share of one's 3D contact
+    with other clusters is with the other (``realm.field._lifting.join_adjacent``; above 1: never)."""
     min_views: int = 2
     """A cluster becomes an object only when its masks come from at least this many views."""
     label_share: float = 0.5
@@ -63,7 +66,8 @@ class LiftConfig:
     """A Gaussian whose blend weight over all training views is below this many pixels is unseen (see
     :func:`realm.field._lifting.fill_unseen`)."""
     fill_k: int = 8
-    """An unseen Gaussian looks at this many nearest Gaussians in 3D..."""
+    """Nearest Gaussians in 3D that count as a Gaussian's neighbours (``adjacent_share``); an unseen
+    Gaussian looks at them..."""
     fill_share: float = 0.5
     """...and takes the label that at least this share of them carry..."""
     fill_rounds: int = 4

@@ -289,6 +289,59 @@ def merge_clusters(ev: Evidence, comp: np.ndarray, cfg: LiftConfig) -> np.ndarra
     return inv
 
 
+def join_adjacent(ev: Evidence, comp: np.ndarray, neighbours: np.ndarray, cfg: LiftConfig) -> np.ndarray:
+    """(M,) clusters after joining those that no view shows together and that touch in 3D: the pieces of
+    a floor, each seen by its own set of views, see too few common Gaussians for :func:`merge_clusters`.
+
+    A cluster's core is the Gaussians holding at least ``cfg.core_share`` of their weight in its views
+    inside its masks; among the ``neighbours`` edges (3D nearest neighbours) that leave a cluster's core
+    for another cluster's core, the share that reaches cluster ``j`` is the cluster's contact with ``j``.
+    A cluster joins the one it has most contact with when that is at least ``cfg.adjacent_share`` and
+    no view holds masks of both (two objects seen together are never joined)."""
+    if cfg.adjacent_share > 1.0 or len(comp) == 0:
+        return comp
+    reps, inv = np.unique(comp, return_inverse=True)
+    n = ev.mass.shape[0]
+    while len(reps) > 1:
+        k = len(reps)
+        member = sp.csr_matrix((np.ones(len(inv)), (np.arange(len(inv)), inv)), shape=(len(inv), k))
+        mass = (ev.mass.tocsr() @ member).tocoo()  # (N, K) weight inside each cluster's masks
+        views = sp.csr_matrix((np.ones(len(inv)), (ev.view, inv)), shape=(ev.num_views, k))
+        views = (views > 0).astype(np.float64)
+        pooled = (ev.seen.tocsr() @ views).tocsr()  # (N, K) weight in the cluster's views
+        q = mass.data / np.maximum(np.asarray(pooled[mass.row, mass.col]).ravel(), 1e-12)
+        owner = np.full(n, -1, np.int64)
+        best_q = np.zeros(n)
+        order = np.argsort(q, kind="stable")  # the largest membership written last wins
+        keep = q[order] >= cfg.core_share
+        owner[mass.row[order][keep]] = mass.col[order][keep]
+        best_q[mass.row[order][keep]] = q[order][keep]
+        a = np.repeat(owner, neighbours.shape[1])
+        b = owner[neighbours.ravel()]
+        cross = (a >= 0) & (b >= 0) & (a != b)
+        contact = sp.coo_matrix((np.ones(int(cross.sum())), (a[cross], b[cross])), shape=(k, k)).toarray()
+        out = contact.sum(1)
+        share = contact / np.maximum(out, 1)[:, None]
+        conflict = (views.T @ views).toarray() > 0
+        share[conflict] = 0.0
+        np.fill_diagonal(share, 0.0)
+        best = share.argmax(1)
+        val = share[np.arange(k), best]
+        done = np.zeros(k, bool)
+        merged = False
+        for i in np.argsort(-val, kind="stable"):
+            j = int(best[i])
+            if val[i] < cfg.adjacent_share or done[i] or done[j]:
+                continue
+            inv[inv == i] = j
+            done[i] = done[j] = True
+            merged = True
+        if not merged:
+            break
+        reps, inv = np.unique(inv, return_inverse=True)
+    return inv
+
+
 def vote_labels(
     ev: Evidence,
     mask_object: np.ndarray,
@@ -320,7 +373,11 @@ def vote_labels(
 
 
 def merged_masks(
-    ev: Evidence, labels: np.ndarray, mask_object: np.ndarray, num_objects: int, cfg: LiftConfig
+    ev: Evidence,
+    labels: np.ndarray,
+    mask_object: np.ndarray,
+    num_objects: int,
+    cfg: LiftConfig,
 ) -> np.ndarray:
     """(M, K) bool: mask ``j`` of one object covers object ``k`` (``cfg.cover_share`` of the weight that
     ``k``'s Gaussians carry in ``j``'s view, and at least ``cfg.cover_min_weight`` pixels of it). ``k``'s
@@ -419,20 +476,30 @@ class Lifting:
         return {k: np.nonzero(self.labels == k)[0] for k in range(1, self.num_objects + 1)}
 
 
-def fill_unseen(means: np.ndarray, labels: np.ndarray, weight: np.ndarray, cfg: LiftConfig) -> np.ndarray:
+def nearest_neighbours(means: np.ndarray, k: int) -> np.ndarray:
+    """(N, k) int64 each Gaussian's ``k`` nearest other Gaussians (by centre, in 3D)."""
+    from scipy.spatial import cKDTree
+
+    k = min(k, max(len(means) - 1, 0))
+    if k == 0:
+        return np.zeros((len(means), 0), np.int64)
+    _, nb = cKDTree(means).query(means, k=k + 1)
+    return np.asarray(nb[:, 1:], np.int64)
+
+
+def fill_unseen(
+    neighbours: np.ndarray, labels: np.ndarray, weight: np.ndarray, cfg: LiftConfig
+) -> np.ndarray:
     """(N,) labels where every Gaussian that no training view sees (its blend weight over all views below
     ``cfg.unseen_weight`` pixels: the inside of an object, the face it stands on) takes the label most of
-    its ``cfg.fill_k`` nearest Gaussians carry, when at least ``cfg.fill_share`` of them carry it, ring
+    its ``neighbours`` (its ``cfg.fill_k`` nearest Gaussians) carry, when at least ``cfg.fill_share`` of them carry it, ring
     by ring (``cfg.fill_rounds``). It then goes with its object when the object is removed or restyled.
     A Gaussian some view sees keeps its vote, so an ambiguous one is never filled."""
     unseen = weight < cfg.unseen_weight
-    if cfg.fill_rounds == 0 or not unseen.any() or (labels > 0).sum() == 0 or len(labels) <= cfg.fill_k:
+    if cfg.fill_rounds == 0 or not unseen.any() or (labels > 0).sum() == 0 or neighbours.shape[1] == 0:
         return labels
-    from scipy.spatial import cKDTree
-
     idx = np.nonzero(unseen)[0]
-    _, nb = cKDTree(means).query(means[idx], k=cfg.fill_k + 1)
-    nb = nb[:, 1:]  # (U, k) without the Gaussian itself
+    nb = neighbours[idx]  # (U, k)
     out = labels.copy()
     for _ in range(cfg.fill_rounds):
         lab = out[nb]  # (U, k)
@@ -441,7 +508,7 @@ def fill_unseen(means: np.ndarray, labels: np.ndarray, weight: np.ndarray, cfg: 
         np.add.at(counts, (np.repeat(np.arange(len(idx)), nb.shape[1]), lab.ravel()), 1)
         counts[:, 0] = 0  # neighbours of no object do not vote
         best = counts.argmax(1)
-        take = (counts[np.arange(len(idx)), best] >= cfg.fill_share * cfg.fill_k) & (out[idx] == 0)
+        take = (counts[np.arange(len(idx)), best] >= cfg.fill_share * nb.shape[1]) & (out[idx] == 0)
         if not take.any():
             break
         out[idx[take]] = best[take]
@@ -449,7 +516,7 @@ def fill_unseen(means: np.ndarray, labels: np.ndarray, weight: np.ndarray, cfg: 
 
 
 def decide(
-    ev: Evidence, cfg: LiftConfig, *, associated: bool = False
+    ev: Evidence, cfg: LiftConfig, *, associated: bool = False, neighbours: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """From the stacked evidence to (N,) labels, (N, K) vote shares, (M,) object of every mask (0: of
     none, or a merge of two objects) and the number of objects (steps 2 and 3 of the module doc)."""
@@ -458,6 +525,8 @@ def decide(
     else:
         aff, informative = mask_affinity(ev, cfg)
         comp = merge_clusters(ev, cluster_masks(aff, informative, ev.view, cfg), cfg)
+        if neighbours is not None:
+            comp = join_adjacent(ev, comp, neighbours, cfg)
     # candidate objects: clusters of masks from at least ``min_views`` views
     reps, count = np.unique(comp, return_counts=True)
     cand = reps[count >= cfg.min_views]
@@ -514,9 +583,9 @@ def lift_masks(
         per_view.append(view_evidence(scene, cam, masks[v], backend=backend))
     ev = Evidence.stack(per_view)
     del per_view
-    labels, shares, mask_object, num = decide(ev, cfg, associated=associated)
-    weight = np.asarray(ev.seen.sum(1)).ravel()
-    labels = fill_unseen(scene.means.detach().cpu().numpy(), labels, weight, cfg)
+    neighbours = nearest_neighbours(scene.means.detach().cpu().numpy(), cfg.fill_k)
+    labels, shares, mask_object, num = decide(ev, cfg, associated=associated, neighbours=neighbours)
+    labels = fill_unseen(neighbours, labels, np.asarray(ev.seen.sum(1)).ravel(), cfg)
     assignment: list[dict[int, int]] = [{} for _ in masks]
     for j in range(len(mask_object)):
         assignment[int(ev.view[j])][int(ev.local_id[j])] = int(mask_object[j])
