@@ -165,6 +165,33 @@ def test_tiled_matches_reference_kernel(
         assert_close(a / max(scale, 1.0), b / max(scale, 1.0), **tol, msg=lambda m, n=name: f"{n}: {m}")
 
 
+def test_frozen_geometry_backward_gives_the_same_colour_gradients() -> None:
+    """With the geometry frozen (no gradient asked for means, conics, opacities) the backward pass takes
+    its colours-only path; the colour gradients equal those of the full backward pass."""
+    scene = random_scene(300, seed=5)
+    scene.opacity_logits += 2.0  # early termination is part of the path
+    cams = random_cameras(2, seed=6, width=53, height=37)
+    p = project_gaussians(
+        scene.means, scene.quats, scene.scales, scene.opacities, cams.viewmats(), cams.Ks(), 53, 37
+    )
+    g = torch.Generator().manual_seed(3)
+    weights = (torch.randn(2, 37, 53, 6, generator=g), torch.randn(2, 37, 53, 1, generator=g))
+    colors = torch.rand(2, 300, 6, generator=g)
+    cfg = RasterConfig(segment=7, chunk_elements=4096)
+
+    def colour_grad(geometry_grad: bool) -> torch.Tensor:
+        geo = [x.detach().requires_grad_(geometry_grad) for x in (p.means2d, p.conics, p.opacities)]
+        c = colors.clone().requires_grad_()
+        img, alpha = rasterize(*geo, c, p.radii, p.depths, 53, 37, cfg=cfg)
+        ((img * weights[0]).sum() + (alpha * weights[1]).sum()).backward()
+        assert c.grad is not None
+        return c.grad
+
+    full, frozen = colour_grad(True), colour_grad(False)
+    assert full.abs().max() > 0
+    assert_close(frozen, full, atol=1e-6, rtol=1e-5)
+
+
 def test_chunking_does_not_change_results() -> None:
     scene = random_scene(400, seed=9)
     cams = random_cameras(1, seed=10, width=64, height=64)

@@ -335,9 +335,12 @@ def rasterize_backward(
     t_final: Tensor,
     g_acc: Tensor,
     g_t: Tensor,
+    colors_only: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Gradients w.r.t. means2d, conics, opacities, colors (flattened over C * N) given the
-    gradients of ``acc`` (tiles, P, D) and of the final transmittance (tiles, P).
+    gradients of ``acc`` (tiles, P, D) and of the final transmittance (tiles, P). ``colors_only``: the
+    geometry's gradients are not needed (returned as zeros) and only ``sum_p w_i(p) g(p)`` is computed,
+    for a frozen geometry (about half the work).
 
     For a pixel with weights w_i = alpha_i T_i (front to back, only contributions actually added):
     d acc / d alpha_i = T_i c_i - (sum_{k>i} w_k c_k) / (1 - alpha_i) and
@@ -363,6 +366,10 @@ def rasterize_backward(
         for tiles, ids, valid, xs, ys in walker.batches(active, s0):
             r = _segment(means2d, conics, opacities, ids, valid, xs, ys, t_run[tiles])
             g = g_acc[tiles]  # (B, P, D)
+            if colors_only:
+                v_colors.index_add_(0, ids.reshape(-1), torch.bmm(r["w"], g).reshape(-1, colors.shape[1]))
+                t_run[tiles] = _flush(r["next_t"][:, -1])
+                continue
             w, t_in, alpha = r["w"], r["t_in"], r["alpha"]
             gc = torch.bmm(colors[ids], g.transpose(1, 2))  # (B, S, P): g . c_i
             pre = w * gc
@@ -480,9 +487,20 @@ class _RasterizeFn(torch.autograd.Function):
         means2d, conics, opacities, colors, acc, t_final = ctx.saved_tensors
         g_acc = torch.zeros_like(acc) if g_acc is None else g_acc.contiguous()
         g_t = torch.zeros_like(t_final) if g_t is None else g_t.contiguous()
+        geometry = any(ctx.needs_input_grad[:3])
         with cpu_threads(ctx.cfg, colors.device):
             v = rasterize_backward(
-                means2d, conics, opacities, colors, ctx.bins, ctx.cfg, acc, t_final, g_acc, g_t
+                means2d,
+                conics,
+                opacities,
+                colors,
+                ctx.bins,
+                ctx.cfg,
+                acc,
+                t_final,
+                g_acc,
+                g_t,
+                colors_only=not geometry,
             )
         return (*v, None, None)
 
