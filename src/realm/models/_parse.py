@@ -517,39 +517,35 @@ def _decide(picks: list[_Pick], ctx: _Ctx, how: str) -> Grounding:
         ]
         if others:
             extra["others"] = others
-        return Grounding(
-            found=True,
-            box_xyxy=box,
-            label=p.label,
-            category=p.category,
-            explanation=p.explanation,
-            raw_text=ctx.raw,
-            extra=extra,
-        )
+        return _answer(p, ctx, extra, box=box)
     not_found = next((p for p in picks if p.found is False), None)
     if not_found is not None and first_error is None:
         if ignored:
             extra["ignored_box"] = ignored[0]
-        return Grounding(
-            found=False,
-            box_xyxy=None,
-            label=not_found.label,
-            category=not_found.category,
-            explanation=not_found.explanation,
-            raw_text=ctx.raw,
-            extra=extra,
-        )
+        return _answer(not_found, ctx, extra)
     p, err = (
         first_error if first_error is not None else (picks[0] if picks else _Pick(), "no box found in reply")
     )
+    return _answer(p, ctx, extra, error=err)
+
+
+def _answer(
+    p: _Pick,
+    ctx: _Ctx,
+    extra: dict,
+    *,
+    box: tuple[float, float, float, float] | None = None,
+    error: str | None = None,
+) -> Grounding:
+    """The answer that ``p`` names: found with ``box``, else not found (``error`` set when unusable)."""
     return Grounding(
-        found=False,
-        box_xyxy=None,
+        found=box is not None,
+        box_xyxy=box,
         label=p.label,
         category=p.category,
         explanation=p.explanation,
         raw_text=ctx.raw,
-        error=err,
+        error=error,
         extra=extra,
     )
 
