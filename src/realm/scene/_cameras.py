@@ -129,22 +129,14 @@ class Cameras:
         """The same cameras at ``factor`` times the resolution (intrinsics scaled to match)."""
         w = np.maximum(1, np.round(self.width * factor)).astype(np.int64)
         h = np.maximum(1, np.round(self.height * factor)).astype(np.int64)
-        sx, sy = w / self.width, h / self.height
-        return Cameras(
-            world_to_cam=self.world_to_cam.copy(),
-            fx=self.fx * sx,
-            fy=self.fy * sy,
-            cx=self.cx * sx,
-            cy=self.cy * sy,
-            width=w,
-            height=h,
-            distortion=list(self.distortion),
-            image_paths=list(self.image_paths),
-            names=list(self.names),
-        )
+        return self._at_size(w, h)
 
     def resized_to(self, width: int, height: int) -> Cameras:
         """The same cameras rendered at exactly ``width`` x ``height``."""
+        return self._at_size(np.full(len(self), width), np.full(len(self), height))
+
+    def _at_size(self, width: np.ndarray, height: np.ndarray) -> Cameras:
+        """The same cameras at (C,) image sizes ``width`` x ``height`` (intrinsics scaled to match)."""
         sx, sy = width / self.width, height / self.height
         return Cameras(
             world_to_cam=self.world_to_cam.copy(),
@@ -152,8 +144,8 @@ class Cameras:
             fy=self.fy * sy,
             cx=self.cx * sx,
             cy=self.cy * sy,
-            width=np.full(len(self), width),
-            height=np.full(len(self), height),
+            width=width,
+            height=height,
             distortion=list(self.distortion),
             image_paths=list(self.image_paths),
             names=list(self.names),
