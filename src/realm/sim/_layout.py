@@ -355,6 +355,18 @@ def _clear_of_table(eye: np.ndarray, point: np.ndarray, table: Table) -> bool:
     return not (abs(x) < table.half_x + 0.02 and abs(y) < table.half_y + 0.02)
 
 
+def _wander(rng: np.random.Generator, theta: np.ndarray, waves: tuple[int, int]) -> np.ndarray:
+    """A smooth share in about [0, 1] along the walk: two sines of ``waves`` periods per round (random
+    phases) plus a little noise."""
+    w = rng.uniform(0, 2 * math.pi, 2)
+    return (
+        0.5
+        + 0.35 * np.sin(waves[0] * theta + w[0])
+        + 0.15 * np.sin(waves[1] * theta + w[1])
+        + rng.normal(0, 0.05, len(theta))
+    )
+
+
 def orbit_cameras(
     rng: np.random.Generator,
     count: int,
@@ -391,20 +403,8 @@ def orbit_cameras(
     k = np.arange(count)
     if handheld:
         theta = phase0 + 2 * math.pi * (k + rng.uniform(-0.3, 0.3, count)) / count
-        wr = rng.uniform(0, 2 * math.pi, 2)
-        u_r = (
-            0.5
-            + 0.35 * np.sin(2 * theta + wr[0])
-            + 0.15 * np.sin(5 * theta + wr[1])
-            + rng.normal(0, 0.05, count)
-        )
-        wh = rng.uniform(0, 2 * math.pi, 2)
-        u_h = (
-            0.5
-            + 0.35 * np.sin(3 * theta + wh[0])
-            + 0.15 * np.sin(7 * theta + wh[1])
-            + rng.normal(0, 0.05, count)
-        )
+        u_r = _wander(rng, theta, (2, 5))
+        u_h = _wander(rng, theta, (3, 7))
     else:
         theta = phase0 + 2 * math.pi * (k + rng.uniform(0.25, 0.75, count)) / count
         u_r, u_h = rng.uniform(0, 1, count), rng.uniform(0, 1, count)
