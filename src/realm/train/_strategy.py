@@ -44,23 +44,18 @@ def make_strategy(cfg: TrainConfig, device: torch.device) -> Any:
         return SimpleDensifier(cfg)
     from gsplat.strategy import DefaultStrategy, MCMCStrategy
 
+    schedule = dict(
+        refine_start_iter=cfg.refine_start, refine_stop_iter=cfg.refine_stop, refine_every=cfg.refine_every
+    )
     if cfg.strategy == "mcmc":
-        return MCMCStrategy(
-            cap_max=cfg.cap_max,
-            refine_start_iter=cfg.refine_start,
-            refine_stop_iter=cfg.refine_stop,
-            refine_every=cfg.refine_every,
-            min_opacity=cfg.prune_opacity,
-        )
+        return MCMCStrategy(cap_max=cfg.cap_max, min_opacity=cfg.prune_opacity, **schedule)
     return DefaultStrategy(
         prune_opa=cfg.prune_opacity,
         grow_grad2d=cfg.grow_grad2d,
         grow_scale3d=cfg.grow_scale3d,
         prune_scale3d=cfg.prune_scale3d,
-        refine_start_iter=cfg.refine_start,
-        refine_stop_iter=cfg.refine_stop,
         reset_every=cfg.reset_every,
-        refine_every=cfg.refine_every,
+        **schedule,
     )
 
 
