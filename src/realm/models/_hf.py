@@ -113,6 +113,15 @@ def load_local_model(
     return model, model_dir, model_type
 
 
+def load_local_tokenizer(model_dir: Path) -> Any:
+    """The tokenizer saved in ``model_dir`` (never downloads; ModelError naming the directory if it can't load)."""
+    tf = require_transformers()
+    try:
+        return tf.AutoTokenizer.from_pretrained(model_dir, local_files_only=True)
+    except Exception as e:
+        raise ModelError(f"{model_dir}: could not load the tokenizer ({type(e).__name__}: {e})") from e
+
+
 def resolve_dtype(dtype: str | torch.dtype, device: torch.device) -> torch.dtype:
     """``"auto"`` -> float32 on CPU, bfloat16 on CUDA when supported else float16; names/torch dtypes pass."""
     if isinstance(dtype, torch.dtype):

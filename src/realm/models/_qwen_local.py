@@ -26,7 +26,7 @@ from PIL import Image
 from realm._util import resolve_device
 from realm.errors import ConfigError, ModelError
 from realm.models._frames import QWEN_MAX_PIXELS, QWEN_MIN_PIXELS, BoxFrame, smart_resize
-from realm.models._hf import load_local_model, read_optional_json, require_transformers, resolve_dtype
+from realm.models._hf import load_local_model, load_local_tokenizer, read_optional_json, resolve_dtype
 from realm.models._parse import parse_grounding, parse_multi_grounding
 from realm.models._prompt import (
     grounding_system_prompt,
@@ -205,13 +205,7 @@ class QwenVLGrounder:
         self.patcher = QwenImagePatcher.from_model_dir(
             self.model_dir, min_pixels=min_pixels, max_pixels=max_pixels, defaults=self.PATCHER_DEFAULTS
         )
-        tf = require_transformers()
-        try:
-            self.tokenizer = tf.AutoTokenizer.from_pretrained(self.model_dir, local_files_only=True)
-        except Exception as e:
-            raise ModelError(
-                f"{self.model_dir}: could not load the tokenizer ({type(e).__name__}: {e})"
-            ) from e
+        self.tokenizer = load_local_tokenizer(self.model_dir)
         self.model = model.to(self.device).eval()
         self.name = f"{model_type}-local:{self.model_dir.name}"
 

@@ -42,6 +42,7 @@ from realm.models._accounting import record_call
 from realm.models._concept import ConceptInstance, ConceptMasks, concept_id_map
 from realm.models._hf import (
     load_local_model,
+    load_local_tokenizer,
     read_model_config,
     read_optional_json,
     require_transformers,
@@ -195,13 +196,7 @@ class Sam3ConceptSegmenter:
                 f"{d}: the SAM 3 detector weights are incomplete ({len(missing)} missing, e.g. {missing[0]})"
             )
         self.model = model.to(device=self.device, dtype=self.dtype).eval()
-        tf = require_transformers()
-        try:
-            self.tokenizer = tf.AutoTokenizer.from_pretrained(self.model_dir, local_files_only=True)
-        except Exception as e:
-            raise ModelError(
-                f"{self.model_dir}: could not load the tokenizer ({type(e).__name__}: {e})"
-            ) from e
+        self.tokenizer = load_local_tokenizer(self.model_dir)
         self.threshold = float(threshold)
         self.mask_threshold = float(mask_threshold)
         self.batch_size = int(batch_size)
