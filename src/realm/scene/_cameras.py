@@ -129,14 +129,12 @@ class Cameras:
         """The same cameras at ``factor`` times the resolution (intrinsics scaled to match)."""
         w = np.maximum(1, np.round(self.width * factor)).astype(np.int64)
         h = np.maximum(1, np.round(self.height * factor)).astype(np.int64)
-        return self._at_size(w, h)
+        return self.resized_to(w, h)
 
-    def resized_to(self, width: int, height: int) -> Cameras:
-        """The same cameras rendered at exactly ``width`` x ``height``."""
-        return self._at_size(np.full(len(self), width), np.full(len(self), height))
-
-    def _at_size(self, width: np.ndarray, height: np.ndarray) -> Cameras:
-        """The same cameras at (C,) image sizes ``width`` x ``height`` (intrinsics scaled to match)."""
+    def resized_to(self, width: int | np.ndarray, height: int | np.ndarray) -> Cameras:
+        """The same cameras rendered at exactly ``width`` x ``height``: one size for all, or (C,) sizes,
+        one per camera (intrinsics scaled to match)."""
+        width, height = np.full(len(self), width), np.full(len(self), height)
         sx, sy = width / self.width, height / self.height
         return Cameras(
             world_to_cam=self.world_to_cam.copy(),

@@ -16,7 +16,6 @@ into it, so an interrupted run leaves no half-written PLY.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import shutil
 import tempfile
@@ -80,10 +79,7 @@ def _at_image_size(cams: Cameras) -> Cameras:
         return cams
     w = np.array([s[0] for s in sizes], dtype=cams.width.dtype)  # type: ignore[index]
     h = np.array([s[1] for s in sizes], dtype=cams.height.dtype)  # type: ignore[index]
-    sx, sy = w / cams.width, h / cams.height
-    return dataclasses.replace(
-        cams, fx=cams.fx * sx, fy=cams.fy * sy, cx=cams.cx * sx, cy=cams.cy * sy, width=w, height=h
-    )
+    return cams.resized_to(w, h)
 
 
 def write_iteration(out: Path, step: int, scene: GaussianScene) -> Path:
