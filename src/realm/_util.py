@@ -1,4 +1,4 @@
-"""Small shared helpers: devices, seeds, atomic writes, whole output sets.
+"""Small shared helpers: devices, seeds, config limits, atomic writes, whole output sets.
 
 Writing a command's outputs
 ---------------------------
@@ -18,6 +18,7 @@ interrupted or failing run leaves the earlier complete set (or nothing): never a
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import math
@@ -49,6 +50,52 @@ def resolve_device(device: str | torch.device | None = "auto") -> torch.device:
 def rng(seed: int) -> np.random.Generator:
     """The one way realm makes a numpy random generator: always from an explicit seed."""
     return np.random.default_rng(int(seed))
+
+
+_LIMITS = "realm.limits"
+"""Key of a :func:`bounded` field's limits in its dataclass field metadata."""
+
+
+def bounded(
+    default: Any,
+    *,
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+    lt: float | None = None,
+) -> Any:
+    """A config dataclass field defaulting to ``default`` whose value must be ``>= ge``, ``> gt``, ``<= le``
+    and ``< lt`` (the limits given); the dataclass's ``__post_init__`` checks them with :func:`check_bounds`."""
+    return dataclasses.field(default=default, metadata={_LIMITS: (ge, gt, le, lt)})
+
+
+def check_bounds(cfg: Any) -> None:
+    """Raise :class:`ConfigError` naming the first field of the dataclass ``cfg`` (in field order) whose
+    value is outside its :func:`bounded` limits; NaN is outside every limit."""
+    for f in dataclasses.fields(cfg):
+        limits = f.metadata.get(_LIMITS)
+        if limits is None:
+            continue
+        v = getattr(cfg, f.name)
+        ge, gt, le, lt = limits
+        if not (
+            (ge is None or v >= ge)
+            and (gt is None or v > gt)
+            and (le is None or v <= le)
+            and (lt is None or v < lt)
+        ):
+            raise ConfigError(f"{type(cfg).__name__}.{f.name}={v!r}: must be {_limits_text(ge, gt, le, lt)}")
+
+
+def _limits_text(ge: float | None, gt: float | None, le: float | None, lt: float | None) -> str:
+    """``in [0, 1)``, ``>= 1``, ``> 0``, ... for the limits of :func:`bounded`."""
+    low = f"[{ge:g}" if ge is not None else f"({gt:g}" if gt is not None else ""
+    high = f"{le:g}]" if le is not None else f"{lt:g})" if lt is not None else ""
+    if low and high:
+        return f"in {low}, {high}"
+    if low:
+        return f">= {ge:g}" if ge is not None else f"> {gt:g}"
+    return f"<= {le:g}" if le is not None else f"< {lt:g}"
 
 
 @contextlib.contextmanager

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from realm._util import bounded, check_bounds
 from realm.errors import ConfigError, ModelError
 from realm.models import ConceptInstance, ConceptMasks, ViewContext, spec_options
 from realm.sim._masks import seeded_rng
@@ -42,7 +43,6 @@ from realm.sim._models import (
     SimulatedSegmenter,
     _as_row,
     _check_image,
-    _rate,
     _scalar_fields,
     instance_bbox,
     normalize_query,
@@ -53,11 +53,11 @@ from realm.sim._models import (
 class SimConceptConfig:
     """Error model of :class:`SimulatedConceptSegmenter` (see the module docstring)."""
 
-    miss_rate: float = 0.1
+    miss_rate: float = bounded(0.1, ge=0.0, le=1.0)
     """Probability that a visible meant instance is not returned in a view."""
-    false_positive_rate: float = 0.1
+    false_positive_rate: float = bounded(0.1, ge=0.0, le=1.0)
     """Probability that one other visible object is returned too in a view."""
-    min_visible_px: int = 40
+    min_visible_px: int = bounded(40, ge=1)
     """Instances with fewer visible pixels than this are neither returned nor drawn as false positives."""
     hit_score_min: float = 0.6
     """Meant instances score uniformly in [hit_score_min, 1)."""
@@ -67,15 +67,12 @@ class SimConceptConfig:
     """Instance kinds a false positive can be (walls and floors never are)."""
 
     def __post_init__(self) -> None:
-        _rate("SimConceptConfig.miss_rate", self.miss_rate)
-        _rate("SimConceptConfig.false_positive_rate", self.false_positive_rate)
+        check_bounds(self)
         if not 0.0 <= self.false_positive_score_min <= self.hit_score_min < 1.0:
             raise ConfigError(
                 f"SimConceptConfig scores: need 0 <= false_positive_score_min ({self.false_positive_score_min:g})"
                 f" <= hit_score_min ({self.hit_score_min:g}) < 1"
             )
-        if self.min_visible_px < 1:
-            raise ConfigError(f"SimConceptConfig.min_visible_px={self.min_visible_px!r}: must be >= 1")
 
 
 class SimulatedConceptSegmenter(SimulatedSegmenter):

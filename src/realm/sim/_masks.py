@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 from scipy import ndimage
 
-from realm._util import rng
+from realm._util import bounded, check_bounds, rng
 from realm.errors import ConfigError
 from realm.models import InstanceMasks
 
@@ -35,33 +35,25 @@ from realm.models import InstanceMasks
 class SimMaskConfig:
     """Error model of :func:`simulate_instance_masks` (all rates are per view)."""
 
-    merge_rate: float = 0.1
+    merge_rate: float = bounded(0.1, ge=0.0, le=1.0)
     """Probability that two instances sharing a boundary in the view are merged into one mask."""
-    split_rate: float = 0.1
+    split_rate: float = bounded(0.1, ge=0.0, le=1.0)
     """Probability that a segment of at least ``split_min_area_px`` pixels is split in two."""
-    split_min_area_px: int = 400
+    split_min_area_px: int = bounded(400, ge=2)
     """Segments smaller than this many pixels are never split."""
     boundary_px_min: int = 1
     """Smallest erosion/dilation radius (pixels) applied to every segment."""
     boundary_px_max: int = 3
     """Largest erosion/dilation radius (pixels) applied to every segment."""
-    min_region_px: int = 30
+    min_region_px: int = bounded(30, ge=0)
     """4-connected regions with fewer pixels than this are dropped (set to 0)."""
 
     def __post_init__(self) -> None:
-        for name in ("merge_rate", "split_rate"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ConfigError(f"SimMaskConfig.{name}={v!r}: must be in [0, 1]")
+        check_bounds(self)
         if not 0 <= self.boundary_px_min <= self.boundary_px_max:
             raise ConfigError(
                 f"SimMaskConfig.boundary_px_min={self.boundary_px_min!r}, boundary_px_max="
                 f"{self.boundary_px_max!r}: need 0 <= min <= max"
-            )
-        if self.split_min_area_px < 2 or self.min_region_px < 0:
-            raise ConfigError(
-                f"SimMaskConfig split_min_area_px={self.split_min_area_px!r} (need >= 2), "
-                f"min_region_px={self.min_region_px!r} (need >= 0)"
             )
 
 

@@ -21,6 +21,7 @@ from typing import Any, Literal
 import numpy as np
 from scipy import ndimage
 
+from realm._util import bounded, check_bounds
 from realm.errors import ConfigError, ModelError
 from realm.models import BoxMask, BoxXYXY, Grounding, MultiGrounding, ViewContext, box_iou_xyxy, spec_options
 from realm.sim._masks import disc, seeded_rng
@@ -62,49 +63,35 @@ def _rate(name: str, v: float) -> None:
 class SimGrounderConfig:
     """Error model of :class:`SimulatedGrounder` (besides the wrong-answer probability ``p``)."""
 
-    base_weight: float = 1.0
+    base_weight: float = bounded(1.0, ge=0.0)
     """Weight every visible distractor gets when a wrong answer is drawn."""
-    same_category_weight: float = 4.0
+    same_category_weight: float = bounded(4.0, ge=0.0)
     """Extra weight of a distractor with the target's category (look-alikes are confused most)."""
-    neighbour_weight: float = 2.0
+    neighbour_weight: float = bounded(2.0, ge=0.0)
     """Extra weight of a spatial neighbour: ``neighbour_weight * exp(-d / (neighbour_scale * diag))``,
     d = distance between the pixel centroids of target and distractor, diag = image diagonal."""
-    neighbour_scale: float = 0.15
+    neighbour_scale: float = bounded(0.15, gt=0.0)
     """Length scale of the neighbour weight, as a fraction of the image diagonal."""
     distractor_kinds: tuple[str, ...] = ("object", "furniture")
     """Instance kinds a wrong answer can pick (rooms -- walls, floor -- are never answered)."""
-    min_visible_px: int = 40
+    min_visible_px: int = bounded(40, ge=1)
     """A target with fewer visible pixels than this is "barely visible": the answer is not-found."""
-    min_visible_share: float = 0.001
+    min_visible_share: float = bounded(0.001, ge=0.0, le=1.0)
     """... or with a smaller share of the image area than this (the larger threshold applies).
     The same threshold decides which distractors are visible enough to be answered."""
-    jitter_frac: float = 0.03
+    jitter_frac: float = bounded(0.03, ge=0.0)
     """Std of the offset of each box edge, as a fraction of the box width (x edges) or height (y edges)."""
-    jitter_max_sigmas: float = 2.0
+    jitter_max_sigmas: float = bounded(2.0, ge=0.0)
     """Edge offsets are truncated at this many standard deviations."""
-    malformed_rate: float = 0.03
+    malformed_rate: float = bounded(0.03, ge=0.0, le=1.0)
     """Probability that the raw reply is malformed (truncated JSON or prose without a box)."""
-    absent_answer_rate: float = 0.0
+    absent_answer_rate: float = bounded(0.0, ge=0.0, le=1.0)
     """Probability of boxing a distractor anyway when the target is not (or barely) visible; for a
     multi-target query, when none of its targets is, which includes every query for an object absent
     from the scene (e.g. 0.1: one absent query in ten still gets a box)."""
 
     def __post_init__(self) -> None:
-        for name in ("malformed_rate", "absent_answer_rate", "min_visible_share"):
-            _rate(f"SimGrounderConfig.{name}", getattr(self, name))
-        for name in (
-            "base_weight",
-            "same_category_weight",
-            "neighbour_weight",
-            "jitter_frac",
-            "jitter_max_sigmas",
-        ):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"SimGrounderConfig.{name}={getattr(self, name)!r}: must be >= 0")
-        if self.neighbour_scale <= 0:
-            raise ConfigError(f"SimGrounderConfig.neighbour_scale={self.neighbour_scale!r}: must be > 0")
-        if self.min_visible_px < 1:
-            raise ConfigError(f"SimGrounderConfig.min_visible_px={self.min_visible_px!r}: must be >= 1")
+        check_bounds(self)
 
 
 def _as_row(item: Any) -> dict[str, Any]:
@@ -566,24 +553,18 @@ class SimSegmenterConfig:
     covering most of the box; ties go to more pixels inside); "iou" = the instance whose whole mask in
     the view has the highest IoU with the box rectangle; "majority" = the instance with the most pixels
     inside the box."""
-    max_boundary_px: int = 2
+    max_boundary_px: int = bounded(2, ge=0)
     """The mask is eroded/dilated by a uniform random integer radius in [-r, r] pixels per call, with
     r = min(max_boundary_px, round(max_boundary_frac * sqrt(clean mask area)))."""
-    max_boundary_frac: float = 0.1
+    max_boundary_frac: float = bounded(0.1, ge=0.0)
     """Caps the radius for small masks (a 10x10 px object gets at most 1 px, 20x20 and larger 2 px)."""
-    leak_rate: float = 0.05
+    leak_rate: float = bounded(0.05, ge=0.0, le=1.0)
     """Probability that the mask leaks into a touching instance (adds its pixels inside the box)."""
 
     def __post_init__(self) -> None:
-        _rate("SimSegmenterConfig.leak_rate", self.leak_rate)
+        check_bounds(self)
         if self.pick not in ("bbox", "iou", "majority"):
             raise ConfigError(f"SimSegmenterConfig.pick={self.pick!r}: must be 'bbox', 'iou' or 'majority'")
-        if self.max_boundary_px < 0:
-            raise ConfigError(f"SimSegmenterConfig.max_boundary_px={self.max_boundary_px!r}: must be >= 0")
-        if self.max_boundary_frac < 0:
-            raise ConfigError(
-                f"SimSegmenterConfig.max_boundary_frac={self.max_boundary_frac!r}: must be >= 0"
-            )
 
 
 def _best_bbox_instance(gt: np.ndarray, box: tuple[int, int, int, int], inside: np.ndarray) -> int:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from realm._io import write_png
-from realm._util import resolve_device, rng, umask
+from realm._util import bounded, check_bounds, resolve_device, rng, umask
 from realm.errors import ConfigError
 from realm.scene import Cameras, GaussianScene
 from realm.sim import _layout as lay
@@ -52,17 +52,17 @@ class SynthConfig:
 
     seed: int = 0
     """seed of every random choice"""
-    num_objects: int = 10
+    num_objects: int = bounded(10, ge=1)
     """queryable objects on and around the table"""
-    width: int = 320
+    width: int = bounded(320, ge=8)
     """image width in pixels"""
-    height: int = 240
+    height: int = bounded(240, ge=8)
     """image height in pixels"""
-    num_train_views: int = 120
+    num_train_views: int = bounded(120, ge=1)
     """training cameras (a handheld walk around the table)"""
-    num_test_views: int = 12
+    num_test_views: int = bounded(12, ge=1)
     """held-out cameras on the same band"""
-    gaussians_per_object: int = 3000
+    gaussians_per_object: int = bounded(3000, ge=20)
     """Gaussian budget of an object of ``reference_area`` (scaled by sqrt(area / reference_area))"""
     reference_area: float = 0.04
     """surface area (m^2) that gets exactly ``gaussians_per_object``"""
@@ -92,7 +92,7 @@ class SynthConfig:
     """normal standard deviation of a surfel as a multiple of the sample spacing"""
     min_thickness: float = 0.0003
     """smallest normal standard deviation"""
-    opacity: float = 0.98
+    opacity: float = bounded(0.98, gt=0.0, lt=1.0)
     """opacity of every Gaussian"""
     sh_degree: int = 1
     """SH degree of the colours (0: view independent; 1: adds a small highlight)"""
@@ -146,18 +146,9 @@ class SynthConfig:
     """cameras rendered per call"""
 
     def __post_init__(self) -> None:
-        if self.num_objects < 1:
-            raise ConfigError(f"num_objects={self.num_objects} must be >= 1")
-        if self.width < 8 or self.height < 8:
-            raise ConfigError(f"resolution {self.width}x{self.height} is too small (at least 8x8)")
-        if self.num_train_views < 1 or self.num_test_views < 1:
-            raise ConfigError("need at least one train and one test view")
+        check_bounds(self)
         if self.sh_degree not in (0, 1):
             raise ConfigError(f"sh_degree={self.sh_degree} must be 0 or 1")
-        if not 0 < self.opacity < 1:
-            raise ConfigError(f"opacity={self.opacity} must be in (0, 1)")
-        if self.gaussians_per_object < 20:
-            raise ConfigError(f"gaussians_per_object={self.gaussians_per_object} must be >= 20")
 
     @staticmethod
     def preset(name: str, **overrides: Any) -> SynthConfig:

@@ -61,6 +61,7 @@ from typing import Any
 
 import numpy as np
 
+from realm._util import bounded, check_bounds
 from realm.errors import ConfigError, ModelError
 from realm.models import (
     QWEN_MAX_PIXELS,
@@ -91,29 +92,21 @@ Answerer = Callable[[np.ndarray, str], str]
 class LatencyConfig:
     """How long the simulated server takes (see the module docstring)."""
 
-    latency_s: float = 1.5
+    latency_s: float = bounded(1.5, ge=0.0)
     """Service time of one request once it holds a batch slot (seconds)."""
-    jitter: float = 0.1
+    jitter: float = bounded(0.1, ge=0.0, le=1.0)
     """Each service time is multiplied by 1 + jitter * u, u uniform in [-1, 1]."""
-    tail_rate: float = 0.1
+    tail_rate: float = bounded(0.1, ge=0.0, le=1.0)
     """Share of the replies that are slow."""
-    tail_factor: float = 3.0
+    tail_factor: float = bounded(3.0, ge=1.0)
     """A slow reply's service time is this multiple of the normal one."""
-    concurrency: int = 16
+    concurrency: int = bounded(16, ge=1)
     """Requests served at once (a batch-limited server, vLLM's --max-num-seqs); the rest queue (FIFO)."""
     seed: int = 0
     """Seed of the latency draws."""
 
     def __post_init__(self) -> None:
-        if self.latency_s < 0 or not 0 <= self.jitter <= 1 or not 0 <= self.tail_rate <= 1:
-            raise ConfigError(
-                f"LatencyConfig: latency_s={self.latency_s} must be >= 0, jitter={self.jitter} and "
-                f"tail_rate={self.tail_rate} in [0, 1]"
-            )
-        if self.tail_factor < 1 or self.concurrency < 1:
-            raise ConfigError(
-                f"LatencyConfig: tail_factor={self.tail_factor} and concurrency={self.concurrency} must be >= 1"
-            )
+        check_bounds(self)
 
     def service_time(self, *parts: str) -> float:
         """Seconds one request holds its slot, drawn from ``(seed, *parts)``."""
@@ -138,11 +131,11 @@ class ServerConfig:
     """Lower pixel budget of the server's image processor (for the image token count)."""
     max_pixels: int = QWEN_MAX_PIXELS
     """Upper pixel budget of the server's image processor (vLLM: --mm-processor-kwargs max_pixels)."""
-    limit_images: int = 1
+    limit_images: int = bounded(1, ge=1)
     """Images allowed in one request (vLLM: --limit-mm-per-prompt); more answer HTTP 400."""
-    max_model_len: int = 32768
+    max_model_len: int = bounded(32768, ge=1)
     """Prompt plus max_tokens allowed (vLLM: --max-model-len); more answer HTTP 400."""
-    chars_per_token: float = 4.0
+    chars_per_token: float = bounded(4.0, gt=0.0)
     """Text tokens are estimated as ceil(UTF-8 bytes / this)."""
     match_tolerance: float = 12.0
     """Largest mean absolute thumbnail difference (0-255) at which a received image is a registered view."""
@@ -152,11 +145,7 @@ class ServerConfig:
     """Registered views kept (the oldest are forgotten first)."""
 
     def __post_init__(self) -> None:
-        if self.limit_images < 1 or self.max_model_len < 1 or self.chars_per_token <= 0:
-            raise ConfigError(
-                f"ServerConfig: limit_images={self.limit_images} and max_model_len={self.max_model_len} "
-                f"must be >= 1, chars_per_token={self.chars_per_token} > 0"
-            )
+        check_bounds(self)
 
 
 class HTTPFailure(Exception):
