@@ -41,7 +41,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
 
-from realm.errors import ConfigError
+from realm._util import bounded, check_bounds
 
 TargetMode = Literal["one", "many", "auto"]
 """How many objects a query may name: "one" (the single-object path, exactly as before), "many" (set
@@ -65,40 +65,29 @@ def wants_many(sentence: str) -> bool:
 class SetConfig:
     """The set rule of multi-target queries (module notes of :mod:`realm.agent._sets`)."""
 
-    vote_share: float = 0.5
+    vote_share: float = bounded(0.5, gt=0.0, le=1.0)
     """An id is a target when voted in at least this share of the views asked that show it."""
-    min_votes: int = 2
+    min_votes: int = bounded(2, ge=1)
     """... and in at least this many views (one stray box never makes a target)."""
-    verify_share: float = 0.2
+    verify_share: float = bounded(0.2, gt=0.0)
     """Ids below the rule with at least this share get verification close-ups (>= 1: never)."""
-    verify_candidates: int = 4
+    verify_candidates: int = bounded(4, ge=0)
     """At most this many ids (best share first) are verified."""
-    verify_views: int = 6
+    verify_views: int = bounded(6, ge=0)
     """Verification close-ups per verified id (in one round: at most ``verify_candidates`` times this
     many calls). An id near the rule's share needs this many more views before its share says which side
     it is on (docs/BENCHMARKS.md, full suite at p = 0.3: target recall 87.9 % with 3 close-ups, 94.7 %
     with 6)."""
-    max_targets: int = 8
+    max_targets: int = bounded(8, ge=1)
     """At most this many targets (most votes first) are kept."""
-    shown_share: float = 0.001
+    shown_share: float = bounded(0.001, ge=0.0, lt=1.0)
     """A view counts as showing an id (the rule's denominator) only when the id covers at least this
     share of the view's pixels (and ``QueryConfig.min_id_pixels``): a grounder seldom names an object
     smaller than that (0.1 % of a 1-Mpx image is about one 28-px patch of Qwen2.5-VL), so such a view is
     no evidence against it (0: the pixel count alone)."""
 
     def __post_init__(self) -> None:
-        for name in ("vote_share", "verify_share"):
-            v = getattr(self, name)
-            if not 0.0 < v <= 1.0 and not (name == "verify_share" and v > 1.0):
-                raise ConfigError(f"SetConfig.{name}={v!r}: must be in (0, 1]")
-        if not 0.0 <= self.shown_share < 1.0:
-            raise ConfigError(f"SetConfig.shown_share={self.shown_share!r}: must be in [0, 1)")
-        for name in ("min_votes", "max_targets"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"SetConfig.{name}={getattr(self, name)!r}: must be >= 1")
-        for name in ("verify_candidates", "verify_views"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"SetConfig.{name}={getattr(self, name)!r}: must be >= 0")
+        check_bounds(self)
 
 
 # ------------------------------------------------------------------------------------------ the rule

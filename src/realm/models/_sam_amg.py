@@ -17,6 +17,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from realm._util import bounded, check_bounds
 from realm.errors import ConfigError
 from realm.models._sam import SamBoxSegmenter
 from realm.models._types import InstanceMasks
@@ -26,19 +27,19 @@ from realm.models._types import InstanceMasks
 class AmgConfig:
     """Options of :class:`SamAutomaticMaskGenerator` (segment-anything's names and defaults)."""
 
-    points_per_side: int = 32
+    points_per_side: int = bounded(32, ge=1)
     """Point prompts per image side: the grid has points_per_side**2 points at cell centres."""
-    points_per_batch: int = 64
+    points_per_batch: int = bounded(64, ge=1)
     """Points decoded together (memory: points_per_batch * 3 full-size float masks at a time)."""
     pred_iou_thresh: float = 0.88
     """Keep candidates whose predicted IoU is above this (0 or less: no IoU filter)."""
     stability_score_thresh: float = 0.95
     """Keep candidates whose stability score is at least this (0 or less: no stability filter)."""
-    stability_score_offset: float = 1.0
+    stability_score_offset: float = bounded(1.0, ge=0.0)
     """Logit offset of the stability score: IoU of the masks thresholded at (t + offset) and (t - offset)."""
-    box_nms_thresh: float = 0.7
+    box_nms_thresh: float = bounded(0.7, ge=0.0, le=1.0)
     """Box IoU above which the lower-scoring of two candidates is dropped (1.0: no NMS)."""
-    min_mask_region_area: int = 100
+    min_mask_region_area: int = bounded(100, ge=0)
     """Holes and islands smaller than this many pixels are filled / removed (0: no cleanup)."""
     multimask: bool = True
     """Decode SAM's 3 candidate masks per point (whole, part, sub-part); False: one mask per point."""
@@ -46,16 +47,7 @@ class AmgConfig:
     """Logit threshold of the masks; None: the segmenter's ``mask_threshold``."""
 
     def __post_init__(self) -> None:
-        if self.points_per_side < 1:
-            raise ConfigError(f"points_per_side {self.points_per_side}: must be >= 1")
-        if self.points_per_batch < 1:
-            raise ConfigError(f"points_per_batch {self.points_per_batch}: must be >= 1")
-        if self.stability_score_offset < 0:
-            raise ConfigError(f"stability_score_offset {self.stability_score_offset}: must be >= 0")
-        if not 0.0 <= self.box_nms_thresh <= 1.0:
-            raise ConfigError(f"box_nms_thresh {self.box_nms_thresh}: must be in [0, 1]")
-        if self.min_mask_region_area < 0:
-            raise ConfigError(f"min_mask_region_area {self.min_mask_region_area}: must be >= 0")
+        check_bounds(self)
 
 
 @dataclass(frozen=True)
