@@ -18,6 +18,7 @@ from torch import Tensor
 from realm.errors import ConfigError, DeviceError
 from realm.render._projection import project_points
 from realm.render._rasterize import RasterConfig
+from realm.render._torch_backend import BackendArgs, render_torch
 from realm.scene import Cameras, GaussianScene
 
 DepthMode = Literal["expected", "accumulated", "none"]
@@ -200,25 +201,15 @@ def render(
         features = features.to(device=device, dtype=dtype)
     bg = _check_backgrounds(backgrounds, c, scene.means) if rgb else None
     viewmats, Ks = _camera_tensors(cameras, device, dtype)
-    kwargs = dict(
-        features=features,
-        rgb=rgb,
-        sh_degree=sh_degree,
-        backgrounds=bg,
-        depth=depth,
-        near=near,
-        far=far,
-        eps2d=eps2d,
-        antialiased=antialiased,
+    args = BackendArgs(
+        viewmats, Ks, width, height, features, rgb, sh_degree, bg, depth, near, far, eps2d, antialiased
     )
     if name == "gsplat":
         from realm.render._gsplat_backend import render_gsplat
 
-        maps, alpha, meta = render_gsplat(scene, viewmats, Ks, width, height, **kwargs)
+        maps, alpha, meta = render_gsplat(scene, args)
     else:
-        from realm.render._torch_backend import render_torch
-
-        maps, alpha, meta = render_torch(scene, viewmats, Ks, width, height, raster=raster, **kwargs)
+        maps, alpha, meta = render_torch(scene, args, raster=raster)
     # channel layout shared by the backends: [RGB (3)] [features (D)] [depth (1)]
     i = 0
     colors = feats = dep = None

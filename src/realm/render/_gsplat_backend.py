@@ -7,7 +7,7 @@ from torch import Tensor
 
 from realm.errors import DeviceError
 from realm.render._sh import sh_to_rgb
-from realm.render._torch_backend import camera_positions, make_meta
+from realm.render._torch_backend import BackendArgs, camera_positions, make_meta
 from realm.scene import GaussianScene
 
 
@@ -47,30 +47,16 @@ def activated(scene: GaussianScene) -> tuple[Tensor, Tensor]:
     return scales, opac
 
 
-def render_gsplat(
-    scene: GaussianScene,
-    viewmats: Tensor,
-    Ks: Tensor,
-    width: int,
-    height: int,
-    *,
-    features: Tensor | None,
-    rgb: bool,
-    sh_degree: int,
-    backgrounds: Tensor | None,
-    depth: str,
-    near: float,
-    far: float,
-    eps2d: float,
-    antialiased: bool,
-) -> tuple[Tensor, Tensor, dict]:
+def render_gsplat(scene: GaussianScene, args: BackendArgs) -> tuple[Tensor, Tensor, dict]:
     """Render with gsplat's CUDA rasterizer; same contract (channel layout) as ``render_torch``."""
     rasterization = _rasterization(scene.device)
 
+    viewmats, width, height = args.viewmats, args.width, args.height
+    features, rgb, sh_degree, depth = args.features, args.rgb, args.sh_degree, args.depth
     c = viewmats.shape[0]
     n = scene.num_gaussians
     with_depth = depth != "none"
-    bg = backgrounds
+    bg = args.backgrounds
     if rgb and features is None:
         colors, sh_arg = scene.sh, sh_degree  # gsplat evaluates SH itself (fastest path)
         mode = "RGB"
@@ -96,17 +82,17 @@ def render_gsplat(
         opacities,
         colors,
         viewmats,
-        Ks,
+        args.Ks,
         width,
         height,
-        near_plane=near,
-        far_plane=far,
-        eps2d=eps2d,
+        near_plane=args.near,
+        far_plane=args.far,
+        eps2d=args.eps2d,
         sh_degree=sh_arg,
         packed=False,
         backgrounds=bg,
         render_mode=mode,
-        rasterize_mode="antialiased" if antialiased else "classic",
+        rasterize_mode="antialiased" if args.antialiased else "classic",
     )
     radii = gmeta["radii"]
     if radii.ndim == 2:  # gsplat < 1.5: one isotropic radius per Gaussian

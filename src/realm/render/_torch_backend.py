@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+
 import torch
 from torch import Tensor
 
@@ -67,23 +69,31 @@ def make_meta(
     )
 
 
+@dataclass(frozen=True)
+class BackendArgs:
+    """Everything :func:`realm.render.render` hands a backend besides the Gaussians, checked and on the
+    scene's device (see its arguments)."""
+
+    viewmats: Tensor
+    """(C, 4, 4) world-to-camera matrices."""
+    Ks: Tensor
+    """(C, 3, 3) intrinsics."""
+    width: int
+    height: int
+    features: Tensor | None
+    rgb: bool
+    sh_degree: int
+    backgrounds: Tensor | None
+    """(C, 3) or None."""
+    depth: str
+    near: float
+    far: float
+    eps2d: float
+    antialiased: bool
+
+
 def render_torch(
-    scene: GaussianScene,
-    viewmats: Tensor,
-    Ks: Tensor,
-    width: int,
-    height: int,
-    *,
-    features: Tensor | None,
-    rgb: bool,
-    sh_degree: int,
-    backgrounds: Tensor | None,
-    depth: str,
-    near: float,
-    far: float,
-    eps2d: float,
-    antialiased: bool,
-    raster: RasterConfig | None = None,
+    scene: GaussianScene, args: BackendArgs, *, raster: RasterConfig | None = None
 ) -> tuple[Tensor, Tensor, dict]:
     """Render with the reference backend; see :func:`realm.render.render` for the arguments.
 
@@ -98,47 +108,16 @@ def render_torch(
         s = scene.replace(
             means=means, quats=quats, log_scales=log_scales, opacity_logits=opacity_logits, sh=sh
         )
-        return _render(
-            s,
-            viewmats,
-            Ks,
-            width,
-            height,
-            features=feats,
-            rgb=rgb,
-            sh_degree=sh_degree,
-            backgrounds=bg,
-            depth=depth,
-            near=near,
-            far=far,
-            eps2d=eps2d,
-            antialiased=antialiased,
-            cfg=cfg,
-        )
+        return _render(s, replace(args, features=feats, backgrounds=bg), cfg)
 
-    inputs = [getattr(scene, k) for k in names] + [features, backgrounds]
+    inputs = [getattr(scene, k) for k in names] + [args.features, args.backgrounds]
     img, alpha, meta = thread_scoped(cfg, scene.device, inputs, run)
     return img, alpha, meta
 
 
-def _render(
-    scene: GaussianScene,
-    viewmats: Tensor,
-    Ks: Tensor,
-    width: int,
-    height: int,
-    *,
-    features: Tensor | None,
-    rgb: bool,
-    sh_degree: int,
-    backgrounds: Tensor | None,
-    depth: str,
-    near: float,
-    far: float,
-    eps2d: float,
-    antialiased: bool,
-    cfg: RasterConfig,
-) -> tuple[Tensor, Tensor, dict]:
+def _render(scene: GaussianScene, args: BackendArgs, cfg: RasterConfig) -> tuple[Tensor, Tensor, dict]:
+    viewmats, width, height = args.viewmats, args.width, args.height
+    features, backgrounds, depth = args.features, args.backgrounds, args.depth
     c = viewmats.shape[0]
     proj = project_gaussians(
         scene.means,
@@ -146,20 +125,20 @@ def _render(
         scene.scales,
         scene.opacities,
         viewmats,
-        Ks,
+        args.Ks,
         width,
         height,
-        eps2d=eps2d,
-        near=near,
-        far=far,
-        antialiased=antialiased,
+        eps2d=args.eps2d,
+        near=args.near,
+        far=args.far,
+        antialiased=args.antialiased,
     )
     parts: list[Tensor] = []
     bg_parts: list[Tensor] = []
     dtype = scene.means.dtype
-    if rgb:
+    if args.rgb:
         dirs = scene.means[None, :, :] - camera_positions(viewmats)[:, None, :]  # (C, N, 3)
-        colors = sh_to_rgb(sh_degree, dirs, scene.sh[None].expand(c, -1, -1, -1))  # (C, N, 3)
+        colors = sh_to_rgb(args.sh_degree, dirs, scene.sh[None].expand(c, -1, -1, -1))  # (C, N, 3)
         parts.append(colors)
         bg_parts.append(
             backgrounds if backgrounds is not None else torch.zeros(c, 3, dtype=dtype, device=viewmats.device)
@@ -171,7 +150,7 @@ def _render(
         parts.append(proj.depths[..., None])
         bg_parts.append(torch.zeros(c, 1, dtype=dtype, device=viewmats.device))
     channels = torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
-    bg = torch.cat(bg_parts, dim=-1) if (rgb and backgrounds is not None) else None
+    bg = torch.cat(bg_parts, dim=-1) if (args.rgb and backgrounds is not None) else None
 
     img, alpha = rasterize(
         proj.means2d,
