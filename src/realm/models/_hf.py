@@ -6,6 +6,7 @@ cache (resolved with ``local_files_only=True``).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Mapping
 from pathlib import Path
@@ -120,6 +121,12 @@ def load_local_tokenizer(model_dir: Path) -> Any:
         return tf.AutoTokenizer.from_pretrained(model_dir, local_files_only=True)
     except Exception as e:
         raise ModelError(f"{model_dir}: could not load the tokenizer ({type(e).__name__}: {e})") from e
+
+
+def options_of(cfg: Any) -> dict[str, Any]:
+    """The fields of the dataclass ``cfg`` as keywords, for a model whose config's fields are its constructor's
+    parameters one for one (``cls(**options_of(cfg))``)."""
+    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
 
 
 def resolve_dtype(dtype: str | torch.dtype, device: torch.device) -> torch.dtype:

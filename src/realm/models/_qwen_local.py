@@ -26,7 +26,13 @@ from PIL import Image
 from realm._util import resolve_device
 from realm.errors import ConfigError, ModelError
 from realm.models._frames import QWEN_MAX_PIXELS, QWEN_MIN_PIXELS, BoxFrame, smart_resize
-from realm.models._hf import load_local_model, load_local_tokenizer, read_optional_json, resolve_dtype
+from realm.models._hf import (
+    load_local_model,
+    load_local_tokenizer,
+    options_of,
+    read_optional_json,
+    resolve_dtype,
+)
 from realm.models._parse import parse_grounding, parse_multi_grounding
 from realm.models._prompt import (
     grounding_system_prompt,
@@ -225,15 +231,7 @@ class QwenVLGrounder:
 
     @classmethod
     def from_config(cls, cfg: QwenLocalConfig) -> QwenVLGrounder:
-        return cls(
-            cfg.model_dir,
-            device=cfg.device,
-            dtype=cfg.dtype,
-            max_new_tokens=cfg.max_new_tokens,
-            min_pixels=cfg.min_pixels,
-            max_pixels=cfg.max_pixels,
-            attn_implementation=cfg.attn_implementation,
-        )
+        return cls(**options_of(cfg))
 
     # ------------------------------------------------------------------ prompt
     def build_prompt(self, query: str, input_wh: tuple[int, int], *, multi: bool = False) -> str:

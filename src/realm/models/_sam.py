@@ -21,7 +21,7 @@ import torch
 from realm._util import resolve_device
 from realm.errors import ConfigError, ModelError
 from realm.models._accounting import record_call
-from realm.models._hf import load_local_model, read_optional_json, resolve_dtype
+from realm.models._hf import load_local_model, options_of, read_optional_json, resolve_dtype
 from realm.models._resize import IMAGENET_MEAN, IMAGENET_STD, ResizeLongestSide, check_rgb_image
 from realm.models._types import BoxMask, BoxXYXY, ViewContext
 
@@ -119,14 +119,7 @@ class SamBoxSegmenter:
 
     @classmethod
     def from_config(cls, cfg: SamSegmenterConfig) -> SamBoxSegmenter:
-        return cls(
-            cfg.model_dir,
-            device=cfg.device,
-            dtype=cfg.dtype,
-            multimask=cfg.multimask,
-            mask_threshold=cfg.mask_threshold,
-            cache_size=cfg.cache_size,
-        )
+        return cls(**options_of(cfg))
 
     # ------------------------------------------------------------------ encoder
     def transform_for(self, orig_hw: tuple[int, int]) -> ResizeLongestSide:
