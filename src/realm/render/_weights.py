@@ -243,21 +243,6 @@ def gsplat_setup(scene: GaussianScene, cameras: Cameras, *, near: float = 0.01) 
 
 
 @torch.no_grad()
-def view_blend_weights(
-    scene: GaussianScene, cameras: Cameras, *, backend: str = "auto", min_weight: float = 1e-3
-) -> list[BlendWeights]:
-    """Blend weights of every camera, one :class:`BlendWeights` (H, W) per view: from gsplat's per-pixel
-    lists on CUDA (:func:`blend_weights_gsplat`, fast), else from the reference rasteriser
-    (:func:`blend_weights`). Either way a render is then a sparse product (forward and backward)."""
-    from realm.render._api import resolve_backend
-
-    geo = scene.detached()
-    if resolve_backend(backend, scene.device) == "gsplat":
-        return [blend_weights_gsplat(geo, cameras[[i]], min_weight=min_weight) for i in range(len(cameras))]
-    return blend_weights(geo, cameras, min_weight=min_weight)
-
-
-@torch.no_grad()
 def blend_weights_gsplat(
     scene: GaussianScene,
     cameras: Cameras,
