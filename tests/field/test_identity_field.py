@@ -143,3 +143,29 @@ def test_loading_bad_fields_fails_clearly(tmp_path):
     (tmp_path / "tensors.pt").write_bytes(b"x")
     with pytest.raises(SceneFormatError, match="malformed JSON"):
         IdentityField.load(tmp_path)
+
+
+def test_field_kinds_load_and_render_their_own_way(tmp_path):
+    """A labels field (what ``realm field build`` writes) shows no id where no object holds the pixel; a
+    version-1 field without a kind loads as a learned one; an unknown kind is a clear error."""
+    import json
+
+    feats = torch.tensor([[1.0, 0.0], [0.0, 0.0]])
+    f = IdentityField(feats, 10 * torch.eye(2), torch.zeros(2), kind="labels")
+    rendered = torch.tensor([[0.9, 0.0], [0.02, 0.0], [0.0, 0.0]])  # object 1, a trace of it, nothing
+    ids = f.pixel_ids(rendered, torch.tensor([1.0, 1.0, 1.0]), min_alpha=0.5)
+    assert ids.tolist() == [1, 0, 0]  # a learned field would say id 1 everywhere
+    learned = IdentityField(feats, 10 * torch.eye(2), torch.zeros(2))
+    assert learned.pixel_ids(rendered, torch.ones(3), min_alpha=0.5).tolist() == [1, 1, 1]
+    assert f.target_probability(torch.tensor([0, 1]), 1).tolist() == [1.0, 0.5]  # labelled, undecided
+    f.save(tmp_path / "f")
+    meta = json.loads((tmp_path / "f" / "field.json").read_text())
+    assert meta["kind"] == "labels" and meta["version"] == 2
+    del meta["kind"]
+    meta["version"] = 1
+    (tmp_path / "f" / "field.json").write_text(json.dumps(meta))
+    assert IdentityField.load(tmp_path / "f").kind == "learned"
+    meta["kind"] = "soft"
+    (tmp_path / "f" / "field.json").write_text(json.dumps(meta))
+    with pytest.raises(SceneFormatError, match="'kind' is 'soft'"):
+        IdentityField.load(tmp_path / "f")
