@@ -151,13 +151,12 @@ def run_density(
     ``--reference base``."""
     from bench_field import _quality
     from realm.field import LiftConfig, best_match_iou, labels_field, lift_masks
-    from realm.field._build import fit_max_side
 
     n = max(1, round(big.scene.num_gaussians * factor))
     scene = resample_gaussians(big.scene, n, seed=args.seed)
     dense = dataclasses.replace(big, scene=scene)
     cfg = LiftConfig()
-    small = fit_max_side(big.train, cfg.max_side)
+    small = big.train.fit_max_side(cfg.max_side)
     gt_train, gt_test, masks = reference_maps(big, scene, base_gt, small, args)
     t0 = time.perf_counter()
     lifting = lift_masks(scene, small, masks, cfg=cfg, backend=args.backend)
@@ -183,14 +182,13 @@ def run_density(
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from realm.field import LiftConfig
-    from realm.field._build import fit_max_side
 
     dev = resolve(args.device)
     backend = render_backend(args.backend, dev)
     big = base_scene(args, dev)
     gt_train = render_gt_maps(big.scene, big.train, batch=args.gt_batch, backend=args.backend)
     gt_test = render_gt_maps(big.scene, big.test, batch=args.gt_batch, backend=args.backend)
-    small = fit_max_side(big.train, LiftConfig().max_side)
+    small = big.train.fit_max_side(LiftConfig().max_side)
     base_gt = (gt_train, gt_test, simulated_masks(big, gt_train, small, args.seed))
     rows = [run_density(big, f, base_gt, args) for f in args.factors]
     return {

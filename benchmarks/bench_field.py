@@ -119,7 +119,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     """Run the benchmark; returns the report (also printed by :func:`main`)."""
     from realm._io import resize_nearest
     from realm.field import LiftConfig, best_match_iou, labels_field, lift_masks
-    from realm.field._build import fit_max_side, peak_rss_mb
+    from realm.field._build import peak_rss_mb
 
     dev = resolve(args.device)
     backend = render_backend(args.backend, dev)
@@ -142,7 +142,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         gt_test = render_gt_maps(scene, big.test, batch=args.gt_batch, backend=args.backend)
 
     cfg = LiftConfig(max_side=args.max_side)
-    small = fit_max_side(big.train, cfg.max_side)
+    small = big.train.fit_max_side(cfg.max_side)
 
     with clock("masks (simulated)"):
         masks = [

@@ -184,10 +184,9 @@ def gt_field(big: BigScene, *, noise: float, scale: float, seed: int) -> Any:
 def lifted_field(big: BigScene, *, backend: str) -> Any:
     """The lifting of the training views' ground-truth id maps (already associated), as the field."""
     from realm.field import LiftConfig, labels_field, lift_masks
-    from realm.field._build import fit_max_side
 
     cfg = LiftConfig()
-    small = fit_max_side(big.train, cfg.max_side)
+    small = big.train.fit_max_side(cfg.max_side)
     maps = render_gt_maps(big.scene, small, backend=backend)
     top = len(big.instances)
     lifting = lift_masks(big.scene, small, maps, cfg=cfg, backend=backend, associated=True)

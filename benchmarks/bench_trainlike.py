@@ -92,17 +92,14 @@ def ceilings(engine, ds, root: Path, gt: np.ndarray, name_to_id: dict[str, int])
     from realm.eval._metrics import aggregate, score_view
     from realm.eval._runner import _test_truth, render_mask
     from realm.field import best_match_iou
-    from realm.field._build import split_cameras
     from realm.render import render_id_map
-    from realm.scene import load_scene
 
-    loaded = load_scene(root)
-    _, test = split_cameras(loaded.cameras, root)
+    test = ds.load_cameras()[ds.view_indices(ds.test_views)]
+    ids = torch.as_tensor(gt, device=engine.scene.device)
     preds, gts = [], []
-    for i in range(len(test) if test is not None else 0):
+    for i in range(len(test)):
         g = read_id_map(root / "gt_ids" / f"{view_stem(test.names[i])}.png")
         cam = test[i].resized_to(g.shape[1], g.shape[0])
-        ids = torch.as_tensor(gt, device=engine.scene.device)
         preds.append(
             render_id_map(engine.scene, cam, ids, background=0, backend=engine.backend)[0].cpu().numpy()
         )

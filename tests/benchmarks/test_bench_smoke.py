@@ -180,13 +180,12 @@ def test_density_reference_is_the_dense_scenes_own_truth() -> None:
     longer fit, score it below 1; ``--reference base`` keeps the 1x maps and masks."""
     bench = _load("bench_density")
     from realm.field import LiftConfig, Lifting, best_match_iou, labels_field
-    from realm.field._build import fit_max_side
 
     args = bench.parse_args(["--views", "3", "--test-views", "2", "--threads", "1"])
     big = bench.base_scene(args, torch.device("cpu"))
     gt_train = bench.render_gt_maps(big.scene, big.train)
     gt_test = bench.render_gt_maps(big.scene, big.test)
-    small = fit_max_side(big.train, LiftConfig().max_side)
+    small = big.train.fit_max_side(LiftConfig().max_side)
     base_gt = (gt_train, gt_test, bench.simulated_masks(big, gt_train, small, args.seed))
     dense = bench.resample_gaussians(big.scene, 3 * big.scene.num_gaussians, seed=0)
     own = bench.reference_maps(big, dense, base_gt, small, args)

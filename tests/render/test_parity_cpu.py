@@ -165,9 +165,19 @@ def test_tiled_matches_reference_kernel(
         assert_close(a / max(scale, 1.0), b / max(scale, 1.0), **tol, msg=lambda m, n=name: f"{n}: {m}")
 
 
-def test_frozen_geometry_backward_gives_the_same_colour_gradients() -> None:
+def test_frozen_geometry_backward_gives_the_same_colour_gradients(monkeypatch) -> None:
     """With the geometry frozen (no gradient asked for means, conics, opacities) the backward pass takes
     its colours-only path; the colour gradients equal those of the full backward pass."""
+    import realm.render._rasterize as r
+
+    paths: list[bool] = []
+    backward = r.rasterize_backward
+
+    def recording(*args, colors_only=False, **kwargs):
+        paths.append(colors_only)
+        return backward(*args, colors_only=colors_only, **kwargs)
+
+    monkeypatch.setattr(r, "rasterize_backward", recording)
     scene = random_scene(300, seed=5)
     scene.opacity_logits += 2.0  # early termination is part of the path
     cams = random_cameras(2, seed=6, width=53, height=37)
@@ -188,6 +198,7 @@ def test_frozen_geometry_backward_gives_the_same_colour_gradients() -> None:
         return c.grad
 
     full, frozen = colour_grad(True), colour_grad(False)
+    assert paths == [False, True]  # the full pass, then the colours-only one
     assert full.abs().max() > 0
     assert_close(frozen, full, atol=1e-6, rtol=1e-5)
 

@@ -123,3 +123,23 @@ def test_no_cameras_and_bad_paths(tmp_path, make_scene, make_cameras):
     assert scene.format == "3dgs-ply+colmap" and len(scene.cameras) == 2
     with pytest.raises(SceneFormatError, match="not a cameras source"):
         load_scene(tmp_path, cameras=tmp_path)
+
+
+def test_fit_max_side_downscales_each_camera_to_its_own_bound():
+    from realm.scene import Cameras
+
+    eye = np.eye(4)[None].repeat(2, 0)
+    cams = Cameras(
+        world_to_cam=eye,
+        fx=np.array([100.0, 50.0]),
+        fy=np.array([100.0, 50.0]),
+        cx=np.array([320.0, 80.0]),
+        cy=np.array([240.0, 60.0]),
+        width=np.array([640, 160]),
+        height=np.array([480, 120]),
+        names=["big", "small"],
+    )
+    fit = cams.fit_max_side(320)
+    assert fit.width.tolist() == [320, 160] and fit.height.tolist() == [240, 120]  # never upscaled
+    assert fit.fx.tolist() == [50.0, 50.0] and fit.cx.tolist() == [160.0, 80.0]
+    assert cams.fit_max_side(1000) is cams

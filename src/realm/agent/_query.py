@@ -159,11 +159,6 @@ def no_stage(_: str) -> None:
     return None
 
 
-def _fit_max_side(cams: Cameras, max_side: int) -> Cameras:
-    s = min(1.0, max_side / float(max(int(cams.width.max()), int(cams.height.max()))))
-    return cams.scaled(s) if s < 1.0 else cams
-
-
 class QueryEngine:
     """Runs queries on one scene and identity field; caches what does not depend on the query
     (candidate views, their renders and id maps, per-Gaussian labels), so later queries skip it.
@@ -218,7 +213,7 @@ class QueryEngine:
         """RGB renders and field id maps of ``cams`` (longer side at most ``cfg.render_max_side``); a view
         rendered before for this field is taken from :attr:`views` (:class:`ViewCache`)."""
         cfg = cfg or self.cfg
-        cams = _fit_max_side(cams, cfg.render_max_side)
+        cams = cams.fit_max_side(cfg.render_max_side)
         images, ids = self.views.render(cams, cfg.min_alpha, partial(self._render_uncached, cfg=cfg))
         return RenderedViews(cams, images, ids, source)
 

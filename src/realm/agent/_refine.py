@@ -127,8 +127,7 @@ def _setup(
     dev = scene.device
     cams = job.cams
     # rescale to the refinement resolution
-    s = min(1.0, cfg.refine_max_side / float(max(int(cams.width.max()), int(cams.height.max()))))
-    small = cams.scaled(s) if s < 1.0 else cams
+    small = cams.fit_max_side(cfg.refine_max_side)
     tm = [
         resize_nearest(m, height=int(small.height[i]), width=int(small.width[i]))
         for i, m in enumerate(job.masks)

@@ -97,16 +97,6 @@ def held_out_quality(
     return q
 
 
-def fit_max_side(cameras: Cameras, max_side: int) -> Cameras:
-    """Cameras downscaled so that their longer side is at most ``max_side`` pixels (never upscaled)."""
-    out = []
-    for i in range(len(cameras)):
-        c = cameras[i]
-        s = min(1.0, max_side / max(int(c.width[0]), int(c.height[0])))
-        out.append(c.scaled(s) if s < 1.0 else c)
-    return Cameras.concat(out)
-
-
 def peak_rss_mb() -> float:
     """This process's peak resident memory so far, in MB (Linux reports ``ru_maxrss`` in kB)."""
     import resource
@@ -144,7 +134,7 @@ def build_field(
 
     t0 = time.perf_counter()
     ms = load_masks(masks, root, train_cams, progress=progress, device=str(dev))
-    small = fit_max_side(train_cams, lift.max_side)
+    small = train_cams.fit_max_side(lift.max_side)
     id_maps = [
         resize_nearest(m.ids, height=int(small.height[i]), width=int(small.width[i]))
         for i, m in enumerate(ms.masks)

@@ -98,8 +98,9 @@ class IdentityField:
         (labelled none: ambiguous or unseen, so the local stage decides it)."""
         feats = self.features[index]
         if self.kind == "labels":
-            lab = self.gaussian_labels()[index]
-            return torch.where(lab == 0, 0.5, (lab == target).to(feats.dtype))
+            lab = self.classify(feats).argmax(-1) + 1
+            on = (lab == target).to(feats.dtype)
+            return torch.where(feats.abs().sum(-1) > 0, on, 0.5)
         return self.classify(feats).softmax(-1)[:, target - 1]
 
     def gaussian_labels(self) -> Tensor:

@@ -131,6 +131,16 @@ class Cameras:
         h = np.maximum(1, np.round(self.height * factor)).astype(np.int64)
         return self.resized_to(w, h)
 
+    def fit_max_side(self, max_side: int) -> Cameras:
+        """These cameras downscaled so that each one's longer side is at most ``max_side`` pixels (never
+        upscaled; intrinsics scaled to match)."""
+        s = np.minimum(1.0, max_side / np.maximum(self.width, self.height).astype(np.float64))
+        if (s >= 1.0).all():
+            return self
+        w = np.maximum(1, np.round(self.width * s)).astype(np.int64)
+        h = np.maximum(1, np.round(self.height * s)).astype(np.int64)
+        return self.resized_to(w, h)
+
     def resized_to(self, width: int | np.ndarray, height: int | np.ndarray) -> Cameras:
         """The same cameras rendered at exactly ``width`` x ``height``: one size for all, or (C,) sizes,
         one per camera (intrinsics scaled to match)."""
