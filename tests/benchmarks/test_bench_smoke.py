@@ -192,9 +192,7 @@ def test_density_reference_is_the_dense_scenes_own_truth() -> None:
     assert len(own[0]) == len(own[2]) == 3 and len(own[1]) == 2
     assert not all(np.array_equal(a, b) for a, b in zip(own[1], gt_test, strict=True))
     ids = dense.attributes["instance_id"].numpy()
-    perfect = labels_field(
-        Lifting([], int(ids.max()), ids.astype(np.int64), np.zeros((0, 0)), []), sharpness=10
-    )
+    perfect = labels_field(Lifting([], int(ids.max()), ids.astype(np.int64), []), sharpness=10)
     pred = list(perfect.render_ids(dense, big.test).numpy())
 
     def iou(gt):

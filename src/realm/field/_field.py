@@ -118,8 +118,7 @@ class IdentityField:
         *,
         min_alpha: float = 0.5,
         backend: str = "auto",
-        return_probs: bool = False,
-    ) -> Tensor | tuple[Tensor, Tensor]:
+    ) -> Tensor:
         """(C, H, W) int64 rendered id maps (0 where the rendered opacity < ``min_alpha``)."""
         from realm.render import render
 
@@ -134,10 +133,7 @@ class IdentityField:
                 backend=backend,
             )
             assert out.features is not None
-            ids = self.pixel_ids(out.features, out.alpha[..., 0], min_alpha=min_alpha)
-        if return_probs:
-            return ids, self.classify(out.features).softmax(-1)
-        return ids
+            return self.pixel_ids(out.features, out.alpha[..., 0], min_alpha=min_alpha)
 
     # ------------------------------------------------------------------ I/O
     def save(self, path: str | Path) -> Path:

@@ -465,8 +465,6 @@ class Lifting:
     """Global ids run from 1 to ``num_objects``."""
     labels: np.ndarray
     """(N,) int64 object of every Gaussian, 0 = none (ambiguous, background, or seen by no view)."""
-    shares: np.ndarray
-    """(N, K) float32 each Gaussian's vote share per object (the evidence behind ``labels``)."""
     mask_assignment: list[dict[int, int]]
     """Per view: mask id -> global id (0 when the mask belongs to no object)."""
 
@@ -584,7 +582,7 @@ def lift_masks(
     ev = Evidence.stack(per_view)
     del per_view
     neighbours = nearest_neighbours(scene.means.detach().cpu().numpy(), cfg.fill_k)
-    labels, shares, mask_object, num = decide(ev, cfg, associated=associated, neighbours=neighbours)
+    labels, _, mask_object, num = decide(ev, cfg, associated=associated, neighbours=neighbours)
     labels = fill_unseen(neighbours, labels, np.asarray(ev.seen.sum(1)).ravel(), cfg)
     assignment: list[dict[int, int]] = [{} for _ in masks]
     for j in range(len(mask_object)):
@@ -596,7 +594,7 @@ def lift_masks(
             if lb < len(lut):
                 lut[lb] = g
         id_maps.append(lut[m])
-    return Lifting(id_maps=id_maps, num_objects=num, labels=labels, shares=shares, mask_assignment=assignment)
+    return Lifting(id_maps=id_maps, num_objects=num, labels=labels, mask_assignment=assignment)
 
 
 def labels_field(lifting: Lifting, *, sharpness: float):
